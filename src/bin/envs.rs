@@ -1,0 +1,391 @@
+//! `envs`: list the meta-environments, roll out simple policies, replay recorded actions, and
+//! benchmark the environments against a bare MuJoCo loop.
+
+use clap::{Parser, Subcommand, ValueEnum};
+use costa::env::rollout::{
+    read_actions_csv, read_state_json, replay, run_episodes, step_csv_header, step_csv_row, Policy,
+    SimplePolicy,
+};
+use costa::env::{spec::env_names, EnvError, MetaEnv};
+use costa::mujoco::Data;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "envs", about = "COSTA's MuJoCo meta-environments")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Table of env, number of tasks, observation dim, action dim, budget b.
+    List,
+    /// Roll out a simple policy; per-episode return, cost, length and a summary.
+    Rollout {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        task: usize,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, value_enum, default_value_t = SimplePolicy::Random)]
+        policy: SimplePolicy,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Also write episode<k>_init.json, episode<k>_actions.csv and episode<k>_steps.csv
+        /// (the format `replay` prints) into this directory.
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
+    /// Replay actions from a state, without reset noise; per-step CSV on stdout.
+    Replay {
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        task: usize,
+        /// JSON file {"qpos": [...], "qvel": [...]}.
+        #[arg(long)]
+        init: PathBuf,
+        /// One action per line, comma-separated, no header.
+        #[arg(long)]
+        actions: PathBuf,
+    },
+    /// Env steps per second of our environment and of a bare mj_step loop on the same model.
+    Bench {
+        #[arg(long, value_enum)]
+        robot: Robot,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Env steps per thread (default: 20000 for ant, 100000 for half-cheetah).
+        #[arg(long)]
+        steps: Option<usize>,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Robot {
+    Ant,
+    HalfCheetah,
+}
+
+impl Robot {
+    /// The env whose task 0 stands for the robot in the benchmark.
+    fn bench_env(self) -> &'static str {
+        match self {
+            Robot::Ant => "ant-dir",
+            Robot::HalfCheetah => "cheetah-vel",
+        }
+    }
+    fn default_steps(self) -> usize {
+        match self {
+            Robot::Ant => 20_000,
+            Robot::HalfCheetah => 100_000,
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            // A bad choice on the command line is a usage error, like clap's own.
+            let usage = matches!(
+                e,
+                EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. }
+            );
+            ExitCode::from(if usage { 2 } else { 1 })
+        }
+    }
+}
+
+fn run(command: Command) -> Result<(), EnvError> {
+    match command {
+        Command::List => list(),
+        Command::Rollout {
+            env,
+            task,
+            episodes,
+            seed,
+            policy,
+            threads,
+            record,
+        } => {
+            let threads = threads.unwrap_or_else(default_threads);
+            rollout(&env, task, episodes, seed, policy, threads, record)
+        }
+        Command::Replay {
+            env,
+            task,
+            init,
+            actions,
+        } => replay_cmd(&env, task, &init, &actions),
+        Command::Bench {
+            robot,
+            threads,
+            steps,
+        } => bench(
+            robot,
+            threads.max(1),
+            steps.unwrap_or(robot.default_steps()),
+        ),
+    }
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+fn load(env: &str, task: usize) -> Result<MetaEnv, EnvError> {
+    let meta = MetaEnv::load(env)?;
+    meta.spec.check_task(task)?;
+    Ok(meta)
+}
+
+fn list() -> Result<(), EnvError> {
+    println!(
+        "{:<14} {:>6} {:>7} {:>8} {:>8} {:>7}  robot",
+        "env", "tasks", "unseen", "obs_dim", "act_dim", "budget"
+    );
+    for name in env_names()? {
+        let meta = MetaEnv::load(&name)?;
+        let spec = &meta.spec;
+        println!(
+            "{:<14} {:>6} {:>7} {:>8} {:>8} {:>7}  {}",
+            name,
+            spec.num_train_tasks(),
+            spec.unseen_tasks().len(),
+            meta.obs_dim(),
+            meta.act_dim(),
+            spec.budget,
+            spec.robot_name
+        );
+    }
+    Ok(())
+}
+
+fn write_file(path: &std::path::Path, text: &str) -> Result<(), EnvError> {
+    std::fs::write(path, text).map_err(|e| EnvError::Input {
+        path: path.to_path_buf(),
+        message: format!("cannot write: {e}"),
+    })
+}
+
+fn rollout(
+    env: &str,
+    task: usize,
+    episodes: usize,
+    seed: u64,
+    policy: SimplePolicy,
+    threads: usize,
+    record: Option<PathBuf>,
+) -> Result<(), EnvError> {
+    let meta = load(env, task)?;
+    let start = Instant::now();
+    let results = run_episodes(&meta, task, seed, episodes, threads, &policy)?;
+    let seconds = start.elapsed().as_secs_f64();
+    println!(
+        "{:>7} {:>12} {:>7} {:>7}  end",
+        "episode", "return", "cost", "length"
+    );
+    for (k, e) in results.iter().enumerate() {
+        let end = if e.terminated() {
+            "terminated"
+        } else {
+            "truncated"
+        };
+        println!(
+            "{k:>7} {:>12.3} {:>7} {:>7}  {end}",
+            e.total_return(),
+            e.total_cost(),
+            e.len()
+        );
+    }
+    let n = results.len().max(1) as f64;
+    let returns: Vec<f64> = results.iter().map(|e| e.total_return()).collect();
+    let mean_return = returns.iter().sum::<f64>() / n;
+    let std_return = (returns
+        .iter()
+        .map(|r| (r - mean_return).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
+    let mean_cost = results.iter().map(|e| e.total_cost()).sum::<f64>() / n;
+    let steps: usize = results.iter().map(|e| e.len()).sum();
+    let terminated = results.iter().filter(|e| e.terminated()).count();
+    println!(
+        "summary: env {env} task {task} policy {policy:?} seed {seed}: {} episodes, return {mean_return:.3} +- {std_return:.3}, cost {mean_cost:.2} (budget {}), length {:.1}, terminated {terminated}, {:.0} steps/s on {threads} threads",
+        results.len(),
+        meta.spec.budget,
+        steps as f64 / n,
+        steps as f64 / seconds
+    );
+    if let Some(dir) = record {
+        std::fs::create_dir_all(&dir).map_err(|e| EnvError::Input {
+            path: dir.clone(),
+            message: format!("cannot create: {e}"),
+        })?;
+        for (k, e) in results.iter().enumerate() {
+            let init = serde_json::to_string(&e.initial_state).expect("a state serialises");
+            write_file(&dir.join(format!("episode{k}_init.json")), &init)?;
+            let actions: String = e
+                .actions
+                .iter()
+                .map(|a| {
+                    let row: Vec<String> = a.iter().map(f64::to_string).collect();
+                    row.join(",") + "\n"
+                })
+                .collect();
+            write_file(&dir.join(format!("episode{k}_actions.csv")), &actions)?;
+            let mut steps = step_csv_header(meta.obs_dim()) + "\n";
+            for (i, s) in e.steps.iter().enumerate() {
+                steps += &(step_csv_row(i, s) + "\n");
+            }
+            write_file(&dir.join(format!("episode{k}_steps.csv")), &steps)?;
+        }
+    }
+    Ok(())
+}
+
+fn replay_cmd(
+    env: &str,
+    task: usize,
+    init: &std::path::Path,
+    actions: &std::path::Path,
+) -> Result<(), EnvError> {
+    let meta = load(env, task)?;
+    let state = read_state_json(init, &meta)?;
+    let actions = read_actions_csv(actions, meta.act_dim())?;
+    let mut env = meta.make(task, 0, 0)?;
+    let steps = replay(&mut env, &state, &actions)?;
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    let mut emit = || -> std::io::Result<()> {
+        writeln!(out, "{}", step_csv_header(meta.obs_dim()))?;
+        for (i, s) in steps.iter().enumerate() {
+            writeln!(out, "{}", step_csv_row(i, s))?;
+        }
+        out.flush()
+    };
+    // A closed pipe (e.g. `| head`) is not an error worth a message.
+    match emit() {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(EnvError::Input {
+            path: "<stdout>".into(),
+            message: e.to_string(),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// Steps/s of `threads` threads each running `work(thread index)`: (per thread, aggregate).
+fn measure(threads: usize, steps: usize, work: impl Fn(usize) + Sync) -> (Vec<f64>, f64) {
+    let start = Instant::now();
+    let per_thread = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let work = &work;
+                scope.spawn(move || {
+                    let t0 = Instant::now();
+                    work(t);
+                    steps as f64 / t0.elapsed().as_secs_f64()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("bench thread"))
+            .collect::<Vec<f64>>()
+    });
+    let aggregate = (threads * steps) as f64 / start.elapsed().as_secs_f64();
+    (per_thread, aggregate)
+}
+
+/// The bare loop: random controls, `frame_skip` x mj_step + mj_rnePostConstraint per step,
+/// and a plain reset to qpos0 at the env's time limit.
+fn bare_loop(meta: &MetaEnv, seed: u64, steps: usize) {
+    let model = meta.model.clone();
+    let nu = model.nu();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let ctrls: Vec<f64> = (0..1024 * nu)
+        .map(|_| rng.random_range(-1.0..=1.0))
+        .collect();
+    let mut data = Data::new(model.clone()).expect("mjData for the bench");
+    let (qpos0, qvel0) = (model.qpos0().to_vec(), vec![0.0; model.nv()]);
+    let frame_skip = meta.spec.robot.frame_skip;
+    let horizon = meta.spec.max_episode_steps;
+    for i in 0..steps {
+        if i % horizon == 0 {
+            data.reset_to(&qpos0, &qvel0).expect("reset");
+        }
+        let c = (i % 1024) * nu;
+        data.bare_step(&ctrls[c..c + nu], frame_skip);
+    }
+}
+
+/// Our environment with the random policy, resetting (with noise) whenever an episode ends.
+fn env_loop(meta: &MetaEnv, seed: u64, steps: usize) {
+    let mut env = meta.make(0, seed, 0).expect("env for the bench");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(1);
+    let mut action = vec![0.0; meta.act_dim()];
+    let mut obs = env.reset();
+    for _ in 0..steps {
+        SimplePolicy::Random.act(&obs, &mut rng, &mut action);
+        let step = env.step(&action);
+        obs = if step.terminated || step.truncated {
+            env.reset()
+        } else {
+            step.obs
+        };
+    }
+}
+
+fn bench(robot: Robot, threads: usize, steps: usize) -> Result<(), EnvError> {
+    let meta = MetaEnv::load(robot.bench_env())?;
+    println!(
+        "bench: robot {} (env {} task 0, random policy), {steps} env steps per thread; one env step = {} x mj_step + mj_rnePostConstraint",
+        meta.spec.robot_name,
+        meta.spec.name,
+        meta.spec.robot.frame_skip
+    );
+    // Warm-up: page in the model and data, settle the CPU clock.
+    env_loop(&meta, 99, steps / 10);
+    let mut counts = vec![1];
+    if threads > 1 {
+        counts.push(threads);
+    }
+    let mut aggregates = Vec::new();
+    println!(
+        "{:>8} {:>14} {:>14} {:>8}   per-thread env steps/s",
+        "threads", "bare steps/s", "env steps/s", "env/bare"
+    );
+    for &k in &counts {
+        let (_, bare) = measure(k, steps, |t| bare_loop(&meta, t as u64, steps));
+        let (per_thread, ours) = measure(k, steps, |t| env_loop(&meta, t as u64, steps));
+        let per: Vec<String> = per_thread.iter().map(|v| format!("{v:.0}")).collect();
+        println!(
+            "{k:>8} {bare:>14.0} {ours:>14.0} {:>8.3}   {}",
+            ours / bare,
+            per.join(" ")
+        );
+        aggregates.push((bare, ours));
+    }
+    if let [(bare1, env1), (bare_k, env_k)] = aggregates[..] {
+        println!(
+            "scaling {threads} threads vs 1: env {:.2}x, bare {:.2}x",
+            env_k / env1,
+            bare_k / bare1
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,327 @@
+//! The configuration of robots (`assets/robots/*.toml`) and meta-environments
+//! (`assets/envs/*.toml`), validated on load.
+
+use crate::config::{self, ConfigError};
+use crate::env::region::Region;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Which point of the robot the tasks' rewards and costs follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PositionSource {
+    /// The torso body's `xpos` (x, y), as gym's `get_body_com` (lags qpos by one substep).
+    TorsoXpos,
+    /// The root slide joint `qpos[0]` as x, with y = 0 (planar robots).
+    RootQpos,
+}
+
+/// A robot: its model file and the task-independent parts of reward, termination and reset.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotSpec {
+    /// MJCF file name under `models/`.
+    pub model: String,
+    /// Name of the torso body.
+    pub torso_body: String,
+    /// `mj_step` calls per env step.
+    pub frame_skip: usize,
+    /// Point followed by rewards and costs.
+    pub position: PositionSource,
+    /// Weight of the control cost `|a|^2` (a is the clipped action).
+    pub ctrl_cost_weight: f64,
+    /// Weight of the contact cost `sum(clip(cfrc_ext, -1, 1)^2)`.
+    #[serde(default)]
+    pub contact_cost_weight: f64,
+    /// Reward paid at every step, the terminal one included.
+    #[serde(default)]
+    pub healthy_reward: f64,
+    /// Episode terminates when `qpos[2]` leaves `[low, high]` (metres); none if absent.
+    #[serde(default)]
+    pub healthy_z: Option<[f64; 2]>,
+    /// Cost charged on a terminating step (fall or numerical instability).
+    pub termination_cost: f64,
+    /// Reset: `qpos = qpos0 + U(-qpos_noise, qpos_noise)`.
+    pub reset_qpos_noise: f64,
+    /// Reset: `qvel = qvel_noise * N(0, 1)`.
+    pub reset_qvel_noise: f64,
+}
+
+/// The task-specific progress term of the reward; `v` is the velocity of the followed point.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "type", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Forward {
+    /// `v . direction`.
+    Velocity { direction: [f64; 2] },
+    /// `(wx * (|x'| - |x|) + wy * (|y'| - |y|)) / dt`.
+    AbsProgress { weights: [f64; 2] },
+    /// `(-vx * y' + vy * x') / (1 + | |(x', y')| - radius |)`: counter-clockwise motion near
+    /// the circle.
+    Circle { radius: f64 },
+    /// `v . u` with u the unit vector from the pre-step position to `target`; `bonus` instead
+    /// once the post-step position is within `tolerance` of the target.
+    Goal {
+        target: [f64; 2],
+        tolerance: f64,
+        bonus: f64,
+    },
+}
+
+/// Where an observation slice comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObsSource {
+    Qpos,
+    Qvel,
+    /// The torso body's `xpos`.
+    TorsoXpos,
+}
+
+/// One slice of the observation vector: `source[range[0]..range[1]] * scale`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObsPart {
+    pub source: ObsSource,
+    pub range: [usize; 2],
+    #[serde(default = "one")]
+    pub scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// One task of a meta-environment.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskSpec {
+    /// Short description shown in listings.
+    #[serde(default)]
+    pub description: String,
+    /// Overrides the env's `forward` for this task.
+    #[serde(default)]
+    pub forward: Option<Forward>,
+    /// The unsafe set: cost 1 while the robot's state lies in it.
+    pub cost: Region,
+    /// Held out from training (for generalisation studies).
+    #[serde(default)]
+    pub unseen: bool,
+}
+
+/// The file form of a meta-environment.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EnvFile {
+    robot: String,
+    budget: f64,
+    max_episode_steps: usize,
+    forward: Forward,
+    observation: Vec<ObsPart>,
+    tasks: Vec<TaskSpec>,
+}
+
+/// A meta-environment: a robot and its set of tasks.
+#[derive(Debug, Clone)]
+pub struct EnvSpec {
+    /// Kebab-case name, the file stem (`ant-dir`).
+    pub name: String,
+    /// Name of the robot file (`ant`).
+    pub robot_name: String,
+    pub robot: RobotSpec,
+    /// Episode cost budget b.
+    pub budget: f64,
+    /// Time limit (a truncation, not a failure).
+    pub max_episode_steps: usize,
+    /// Default forward term of the tasks.
+    pub forward: Forward,
+    pub observation: Vec<ObsPart>,
+    /// Training tasks first, then unseen ones.
+    pub tasks: Vec<TaskSpec>,
+    /// The env file this came from.
+    pub path: PathBuf,
+}
+
+impl EnvSpec {
+    /// Loads `assets/envs/<name>.toml` and its robot. An unknown name lists the valid ones.
+    pub fn load(name: &str) -> Result<EnvSpec, EnvError> {
+        let names = env_names()?;
+        if !names.iter().any(|n| n == name) {
+            return Err(EnvError::UnknownEnv {
+                name: name.to_string(),
+                valid: names.join(", "),
+            });
+        }
+        Ok(EnvSpec::from_file(
+            &config::assets_dir().join(format!("envs/{name}.toml")),
+        )?)
+    }
+
+    /// Loads an env file and the robot file it names (`assets/robots/<robot>.toml`).
+    pub fn from_file(path: &Path) -> Result<EnvSpec, ConfigError> {
+        let file: EnvFile = config::load_toml(path)?;
+        let robot_path = config::assets_dir().join(format!("robots/{}.toml", file.robot));
+        if !robot_path.is_file() {
+            return Err(ConfigError::invalid(
+                path,
+                "robot",
+                format!("no robot file {}", robot_path.display()),
+            ));
+        }
+        let robot: RobotSpec = config::load_toml(&robot_path)?;
+        let spec = EnvSpec {
+            name: path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            robot_name: file.robot,
+            robot,
+            budget: file.budget,
+            max_episode_steps: file.max_episode_steps,
+            forward: file.forward,
+            observation: file.observation,
+            tasks: file.tasks,
+            path: path.to_path_buf(),
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: String, msg: String| Err(ConfigError::invalid(&self.path, key, msg));
+        if !(self.budget.is_finite() && self.budget >= 0.0) {
+            return bad("budget".into(), "must be a finite number >= 0".into());
+        }
+        if self.max_episode_steps == 0 {
+            return bad("max_episode_steps".into(), "must be >= 1".into());
+        }
+        if self.tasks.iter().all(|t| t.unseen) {
+            return bad("tasks".into(), "needs at least one training task".into());
+        }
+        if let Some(i) = self
+            .tasks
+            .windows(2)
+            .position(|w| w[0].unseen && !w[1].unseen)
+        {
+            return bad(
+                format!("tasks[{}].unseen", i + 1),
+                "training tasks must come before unseen ones".into(),
+            );
+        }
+        for (i, task) in self.tasks.iter().enumerate() {
+            if let Err(e) = task.cost.validate() {
+                return bad(format!("tasks[{i}].cost"), e);
+            }
+        }
+        if self.observation.is_empty() {
+            return bad("observation".into(), "needs at least one part".into());
+        }
+        for (i, part) in self.observation.iter().enumerate() {
+            if part.range[0] >= part.range[1] {
+                return bad(
+                    format!("observation[{i}].range"),
+                    "must be [start, end) with start < end".into(),
+                );
+            }
+        }
+        let robot = &self.robot;
+        if robot.frame_skip == 0 {
+            return bad("robot.frame_skip".into(), "must be >= 1".into());
+        }
+        if robot.reset_qpos_noise < 0.0 || robot.reset_qvel_noise < 0.0 {
+            return bad("robot.reset_*_noise".into(), "must be >= 0".into());
+        }
+        Ok(())
+    }
+
+    /// Number of training tasks.
+    pub fn num_train_tasks(&self) -> usize {
+        self.tasks.iter().filter(|t| !t.unseen).count()
+    }
+
+    /// Indices of the unseen tasks.
+    pub fn unseen_tasks(&self) -> std::ops::Range<usize> {
+        self.num_train_tasks()..self.tasks.len()
+    }
+
+    /// Observation dimension.
+    pub fn obs_dim(&self) -> usize {
+        self.observation
+            .iter()
+            .map(|p| p.range[1] - p.range[0])
+            .sum()
+    }
+
+    /// The forward term of task `task`.
+    pub fn forward_of(&self, task: usize) -> &Forward {
+        self.tasks[task].forward.as_ref().unwrap_or(&self.forward)
+    }
+
+    /// Checks a task index, naming the valid ones.
+    pub fn check_task(&self, task: usize) -> Result<(), EnvError> {
+        if task < self.tasks.len() {
+            return Ok(());
+        }
+        let train = self.num_train_tasks();
+        let unseen = self.unseen_tasks();
+        let valid = if unseen.is_empty() {
+            format!("0-{}", train - 1)
+        } else {
+            format!(
+                "0-{} (training), {}-{} (unseen)",
+                train - 1,
+                unseen.start,
+                unseen.end - 1
+            )
+        };
+        Err(EnvError::UnknownTask {
+            env: self.name.clone(),
+            task,
+            valid,
+        })
+    }
+
+    /// Path of the robot's MJCF file.
+    pub fn model_path(&self) -> PathBuf {
+        config::models_dir().join(&self.robot.model)
+    }
+}
+
+/// Names of all meta-environments (the stems of `assets/envs/*.toml`), sorted.
+pub fn env_names() -> Result<Vec<String>, ConfigError> {
+    let dir = config::assets_dir().join("envs");
+    let entries = std::fs::read_dir(&dir).map_err(|source| ConfigError::Read {
+        path: dir.clone(),
+        source,
+    })?;
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .collect();
+    names.sort();
+    Ok(names)
+}
+
+/// Errors of environment construction and selection.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    MuJoCo(#[from] crate::mujoco::MjError),
+    #[error("unknown env `{name}`; valid envs: {valid}")]
+    UnknownEnv { name: String, valid: String },
+    #[error("env {env} has no task {task}; valid tasks: {valid}")]
+    UnknownTask {
+        env: String,
+        task: usize,
+        valid: String,
+    },
+    /// A user-supplied input file is unreadable or malformed.
+    #[error("{}: {message}", path.display())]
+    Input { path: PathBuf, message: String },
+    /// The model does not fit the configuration (dimension or name mismatch).
+    #[error("{}: {message}", path.display())]
+    Model { path: PathBuf, message: String },
+}
