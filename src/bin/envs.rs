@@ -6,9 +6,9 @@ use costa::env::rollout::{
     read_actions_csv, read_state_json, replay, run_episodes, step_csv_header, step_csv_row, Policy,
     SimplePolicy,
 };
-use costa::env::{spec::env_names, EnvError, MetaEnv};
+use costa::env::{spec::env_names, EnvError, MetaEnv, State};
 use costa::mujoco::Data;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
 use std::path::PathBuf;
@@ -65,9 +65,12 @@ enum Command {
         robot: Robot,
         #[arg(long, default_value_t = 1)]
         threads: usize,
-        /// Env steps per thread (default: 20000 for ant, 100000 for half-cheetah).
+        /// Env steps per thread and round (default: 6000 for ant, 40000 for half-cheetah).
         #[arg(long)]
         steps: Option<usize>,
+        /// Measurement rounds; medians are reported (this machine's speed drifts).
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
     },
 }
 
@@ -87,8 +90,8 @@ impl Robot {
     }
     fn default_steps(self) -> usize {
         match self {
-            Robot::Ant => 20_000,
-            Robot::HalfCheetah => 100_000,
+            Robot::Ant => 6_000,
+            Robot::HalfCheetah => 40_000,
         }
     }
 }
@@ -134,10 +137,12 @@ fn run(command: Command) -> Result<(), EnvError> {
             robot,
             threads,
             steps,
+            rounds,
         } => bench(
             robot,
             threads.max(1),
             steps.unwrap_or(robot.default_steps()),
+            rounds.max(1),
         ),
     }
 }
@@ -310,81 +315,117 @@ fn measure(threads: usize, steps: usize, work: impl Fn(usize) + Sync) -> (Vec<f6
     (per_thread, aggregate)
 }
 
-/// The bare loop: random controls, `frame_skip` x mj_step + mj_rnePostConstraint per step,
-/// and a plain reset to qpos0 at the env's time limit.
-fn bare_loop(meta: &MetaEnv, seed: u64, steps: usize) {
-    let model = meta.model.clone();
-    let nu = model.nu();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let ctrls: Vec<f64> = (0..1024 * nu)
-        .map(|_| rng.random_range(-1.0..=1.0))
-        .collect();
-    let mut data = Data::new(model.clone()).expect("mjData for the bench");
-    let (qpos0, qvel0) = (model.qpos0().to_vec(), vec![0.0; model.nv()]);
-    let frame_skip = meta.spec.robot.frame_skip;
-    let horizon = meta.spec.max_episode_steps;
-    for i in 0..steps {
-        if i % horizon == 0 {
-            data.reset_to(&qpos0, &qvel0).expect("reset");
-        }
-        let c = (i % 1024) * nu;
-        data.bare_step(&ctrls[c..c + nu], frame_skip);
-    }
-}
+/// What the physics of one env run did: per step, the state it was reset to (if any) before the
+/// step, and the clipped control applied.
+type PhysicsTrace = Vec<(Option<State>, Vec<f64>)>;
 
 /// Our environment with the random policy, resetting (with noise) whenever an episode ends.
-fn env_loop(meta: &MetaEnv, seed: u64, steps: usize) {
+/// With `trace`, records the resets and controls so that [`bare_loop`] can redo the same physics.
+fn env_loop(meta: &MetaEnv, seed: u64, steps: usize, mut trace: Option<&mut PhysicsTrace>) {
     let mut env = meta.make(0, seed, 0).expect("env for the bench");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(1);
     let mut action = vec![0.0; meta.act_dim()];
     let mut obs = env.reset();
+    let mut reset_state = Some(env.state());
     for _ in 0..steps {
         SimplePolicy::Random.act(&obs, &mut rng, &mut action);
+        if let Some(trace) = trace.as_deref_mut() {
+            let ctrl = action.iter().map(|a| a.clamp(-1.0, 1.0)).collect();
+            trace.push((reset_state.take(), ctrl));
+        }
         let step = env.step(&action);
         obs = if step.terminated || step.truncated {
-            env.reset()
+            let obs = env.reset();
+            reset_state = Some(env.state());
+            obs
         } else {
             step.obs
         };
     }
 }
 
-fn bench(robot: Robot, threads: usize, steps: usize) -> Result<(), EnvError> {
+/// The bare loop: the same resets and controls as the env run that made `trace`, each step
+/// `frame_skip` x mj_step + mj_rnePostConstraint, with nothing else.
+fn bare_loop(meta: &MetaEnv, trace: &PhysicsTrace) {
+    let mut data = Data::new(meta.model.clone()).expect("mjData for the bench");
+    let frame_skip = meta.spec.robot.frame_skip;
+    for (reset, ctrl) in trace {
+        if let Some(state) = reset {
+            data.reset_to(&state.qpos, &state.qvel).expect("reset");
+        }
+        data.bare_step(ctrl, frame_skip);
+    }
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<(), EnvError> {
     let meta = MetaEnv::load(robot.bench_env())?;
     println!(
-        "bench: robot {} (env {} task 0, random policy), {steps} env steps per thread; one env step = {} x mj_step + mj_rnePostConstraint",
+        "bench: robot {} (env {} task 0, random policy), {steps} env steps per thread per round, {rounds} rounds alternating bare/env, medians; one env step = {} x mj_step + mj_rnePostConstraint; the bare loop replays the env's resets and controls",
         meta.spec.robot_name,
         meta.spec.name,
         meta.spec.robot.frame_skip
     );
-    // Warm-up: page in the model and data, settle the CPU clock.
-    env_loop(&meta, 99, steps / 10);
+    // Untimed: record each thread's physics so both loops compute identical trajectories.
+    let traces: Vec<PhysicsTrace> = (0..threads)
+        .map(|t| {
+            let mut trace = Vec::with_capacity(steps);
+            env_loop(&meta, t as u64, steps, Some(&mut trace));
+            trace
+        })
+        .collect();
     let mut counts = vec![1];
     if threads > 1 {
         counts.push(threads);
     }
-    let mut aggregates = Vec::new();
+    // Per thread count: bare and env aggregates, env/bare ratios, per-thread env figures.
+    let mut bare = vec![Vec::new(); counts.len()];
+    let mut ours = vec![Vec::new(); counts.len()];
+    let mut ratios = vec![Vec::new(); counts.len()];
+    let mut per_thread: Vec<Vec<Vec<f64>>> = counts.iter().map(|&k| vec![Vec::new(); k]).collect();
+    let mut scaling = Vec::new();
+    // Every round measures every configuration, so slow drifts of the machine cancel in ratios.
+    for _ in 0..rounds {
+        for (c, &k) in counts.iter().enumerate() {
+            let (_, b) = measure(k, steps, |t| bare_loop(&meta, &traces[t]));
+            let (per, e) = measure(k, steps, |t| env_loop(&meta, t as u64, steps, None));
+            per.iter()
+                .zip(&mut per_thread[c])
+                .for_each(|(v, all)| all.push(*v));
+            bare[c].push(b);
+            ours[c].push(e);
+            ratios[c].push(e / b);
+        }
+        if counts.len() == 2 {
+            scaling.push(ours[1].last().unwrap() / ours[0].last().unwrap());
+        }
+    }
     println!(
-        "{:>8} {:>14} {:>14} {:>8}   per-thread env steps/s",
+        "{:>8} {:>14} {:>14} {:>9}   per-thread env steps/s",
         "threads", "bare steps/s", "env steps/s", "env/bare"
     );
-    for &k in &counts {
-        let (_, bare) = measure(k, steps, |t| bare_loop(&meta, t as u64, steps));
-        let (per_thread, ours) = measure(k, steps, |t| env_loop(&meta, t as u64, steps));
-        let per: Vec<String> = per_thread.iter().map(|v| format!("{v:.0}")).collect();
+    for (c, &k) in counts.iter().enumerate() {
+        let per: Vec<String> = per_thread[c]
+            .iter_mut()
+            .map(|v| format!("{:.0}", median(v)))
+            .collect();
         println!(
-            "{k:>8} {bare:>14.0} {ours:>14.0} {:>8.3}   {}",
-            ours / bare,
+            "{k:>8} {:>14.0} {:>14.0} {:>9.3}   {}",
+            median(&mut bare[c]),
+            median(&mut ours[c]),
+            median(&mut ratios[c]),
             per.join(" ")
         );
-        aggregates.push((bare, ours));
     }
-    if let [(bare1, env1), (bare_k, env_k)] = aggregates[..] {
+    if !scaling.is_empty() {
         println!(
-            "scaling {threads} threads vs 1: env {:.2}x, bare {:.2}x",
-            env_k / env1,
-            bare_k / bare1
+            "scaling: env aggregate with {threads} threads = {:.2}x one thread (median of per-round ratios)",
+            median(&mut scaling)
         );
     }
     Ok(())
