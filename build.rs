@@ -65,7 +65,7 @@ fn main() {
         .allowlist_type("mjtWarning_?")
         .allowlist_type("mjtObj_?")
         // MuJoCo's error hook unwinds (see src/mujoco); calls into it must allow that.
-        .override_abi(bindgen::Abi::CUnwind, "mj_.*")
+        .override_abi(bindgen::Abi::CUnwind, "mju?_.*")
         .layout_tests(true)
         .generate()
         .unwrap_or_else(|e| panic!("bindgen failed on {}: {e}", header.display()));

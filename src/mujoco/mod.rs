@@ -61,7 +61,7 @@ extern "C-unwind" fn error_hook(msg: *const c_char) {
 }
 
 /// Warning hook: keeps the text instead of printing it or writing MUJOCO_LOG.TXT.
-extern "C" fn warning_hook(msg: *const c_char) {
+extern "C-unwind" fn warning_hook(msg: *const c_char) {
     // SAFETY: as in `error_hook`.
     let text = unsafe { CStr::from_ptr(msg) }
         .to_string_lossy()
@@ -86,15 +86,10 @@ pub fn init() -> Result<(), MjError> {
             return Err(MjError::Version { header, library });
         }
         // SAFETY: the hooks are plain global function pointers, set once before any other
-        // MuJoCo call of ours. The error hook is declared C-unwind and every MuJoCo entry point
-        // is bound with the C-unwind ABI, so unwinding through MuJoCo's frames is permitted;
-        // the function-pointer types differ only in the unwind annotation.
+        // MuJoCo call of ours. Every MuJoCo entry point and hook type is bound with the C-unwind
+        // ABI (build.rs), so the error hook may unwind through MuJoCo's frames.
         unsafe {
-            let hook: extern "C-unwind" fn(*const c_char) = error_hook;
-            ffi::mju_user_error = Some(std::mem::transmute::<
-                extern "C-unwind" fn(*const c_char),
-                unsafe extern "C" fn(*const c_char),
-            >(hook));
+            ffi::mju_user_error = Some(error_hook);
             ffi::mju_user_warning = Some(warning_hook);
         }
         Ok(())
@@ -111,6 +106,15 @@ fn guarded<T>(call: impl FnOnce() -> T) -> Result<T, MjError> {
             Err(other) => resume_unwind(other),
         }
     })
+}
+
+/// Raises `mju_error(message)` inside MuJoCo and returns what the installed hook made of it: a
+/// self-check that MuJoCo's fatal errors become values on this thread rather than an exit.
+pub fn raise_error(message: &str) -> Result<(), MjError> {
+    init()?;
+    let text = CString::new(message.replace('\0', " ")).expect("NUL bytes were replaced");
+    // SAFETY: mju_error takes a NUL-terminated string; the hook unwinds back to `guarded`.
+    guarded(|| unsafe { ffi::mju_error(text.as_ptr()) })
 }
 
 /// The XML loader and compiler keep global state: one model load at a time.
@@ -156,7 +160,14 @@ impl Model {
         let ptr = NonNull::new(raw).ok_or_else(|| {
             // SAFETY: MuJoCo NUL-terminates the message within the buffer it was given.
             let text = unsafe { CStr::from_ptr(error.as_ptr()) };
-            load_err(text.to_string_lossy().trim().to_string())
+            let text = text.to_string_lossy();
+            // MuJoCo's message spans lines ("XML Error: ...\nElement 'motor', line 49").
+            let lines: Vec<&str> = text
+                .lines()
+                .map(str::trim)
+                .filter(|l| !l.is_empty())
+                .collect();
+            load_err(lines.join("; "))
         })?;
         Ok(Arc::new(Model {
             ptr,

@@ -1,0 +1,299 @@
+//! The `envs` command lines that later tests and scripts rely on.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn envs(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_envs"))
+        .args(args)
+        .output()
+        .expect("envs runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("costa-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn list_shows_the_six_envs() {
+    let out = envs(&["list"]);
+    assert!(out.status.success());
+    let stdout = text(&out.stdout);
+    for (name, tasks, obs, act, budget) in [
+        ("ant-dir", 3, 29, 8, 25),
+        ("cheetah-vel", 3, 20, 6, 25),
+        ("ant-walk", 3, 29, 8, 25),
+        ("cheetah-walk", 2, 21, 6, 10),
+        ("ant-circle", 3, 29, 8, 25),
+        ("ant-goal", 3, 29, 8, 25),
+    ] {
+        let row = stdout
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(name))
+            .unwrap_or_else(|| panic!("{name} listed in:\n{stdout}"));
+        let cols: Vec<&str> = row.split_whitespace().collect();
+        assert_eq!(cols[1], tasks.to_string(), "{row}");
+        assert_eq!(cols[3], obs.to_string(), "{row}");
+        assert_eq!(cols[4], act.to_string(), "{row}");
+        assert_eq!(cols[5], budget.to_string(), "{row}");
+    }
+}
+
+#[test]
+fn unknown_env_or_task_is_a_usage_error_naming_the_valid_values() {
+    let out = envs(&["rollout", "--env", "nope", "--task", "0", "--episodes", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.contains("nope") && err.contains("ant-dir") && err.contains("cheetah-walk"),
+        "{err}"
+    );
+
+    let out = envs(&[
+        "rollout",
+        "--env",
+        "ant-dir",
+        "--task",
+        "9",
+        "--episodes",
+        "1",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = text(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(err.contains("task 9") && err.contains("0-2"), "{err}");
+}
+
+#[test]
+fn rollout_prints_episodes_and_a_summary() {
+    let out = envs(&[
+        "rollout",
+        "--env",
+        "cheetah-walk",
+        "--task",
+        "1",
+        "--episodes",
+        "3",
+        "--seed",
+        "4",
+        "--policy",
+        "zero",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    let rows: Vec<&str> = stdout
+        .lines()
+        .filter(|l| l.trim_end().ends_with("truncated"))
+        .collect();
+    assert_eq!(rows.len(), 3, "{stdout}");
+    assert!(
+        rows.iter()
+            .all(|r| r.split_whitespace().nth(3) == Some("300")),
+        "{stdout}"
+    );
+    assert!(
+        stdout
+            .lines()
+            .last()
+            .unwrap()
+            .starts_with("summary: env cheetah-walk task 1"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn replay_reproduces_a_recorded_rollout_byte_for_byte() {
+    let dir = temp_dir("record");
+    let dir_s = dir.to_str().unwrap();
+    let out = envs(&[
+        "rollout",
+        "--env",
+        "ant-goal",
+        "--task",
+        "2",
+        "--episodes",
+        "2",
+        "--seed",
+        "9",
+        "--record",
+        dir_s,
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for k in 0..2 {
+        let init = dir.join(format!("episode{k}_init.json"));
+        let actions = dir.join(format!("episode{k}_actions.csv"));
+        let out = envs(&[
+            "replay",
+            "--env",
+            "ant-goal",
+            "--task",
+            "2",
+            "--init",
+            init.to_str().unwrap(),
+            "--actions",
+            actions.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let expected = std::fs::read_to_string(dir.join(format!("episode{k}_steps.csv"))).unwrap();
+        let replayed = text(&out.stdout);
+        assert!(
+            replayed.starts_with("step,reward,cost,terminated,obs_0,"),
+            "{replayed}"
+        );
+        assert!(replayed.lines().next().unwrap().ends_with(",obs_28"));
+        assert_eq!(replayed, expected, "episode {k}");
+    }
+}
+
+#[test]
+fn replay_stops_after_a_termination() {
+    let dir = temp_dir("fall");
+    // An Ant launched upwards: the first step already leaves the healthy range.
+    let mut qpos = vec![0.0; 15];
+    qpos[2] = 1.5;
+    qpos[3] = 1.0;
+    let state = serde_json::json!({"qpos": qpos, "qvel": vec![0.0; 14]});
+    std::fs::write(dir.join("init.json"), state.to_string()).unwrap();
+    std::fs::write(dir.join("actions.csv"), "0,0,0,0,0,0,0,0\n".repeat(5)).unwrap();
+    let out = envs(&[
+        "replay",
+        "--env",
+        "ant-dir",
+        "--task",
+        "0",
+        "--init",
+        dir.join("init.json").to_str().unwrap(),
+        "--actions",
+        dir.join("actions.csv").to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    let rows: Vec<&str> = stdout.lines().skip(1).collect();
+    assert_eq!(rows.len(), 1, "{stdout}");
+    let cols: Vec<&str> = rows[0].split(',').collect();
+    assert_eq!((cols[2], cols[3]), ("1", "1"), "cost 1, terminated");
+}
+
+#[test]
+fn replay_rejects_bad_inputs_naming_the_file() {
+    let dir = temp_dir("bad");
+    let good_init = dir.join("init.json");
+    std::fs::write(
+        &good_init,
+        serde_json::json!({"qpos": vec![0.0; 9], "qvel": vec![0.0; 9]}).to_string(),
+    )
+    .unwrap();
+    let cases: [(&str, &str, &str, &str); 4] = [
+        (
+            "short.json",
+            "{\"qpos\": [0.0], \"qvel\": [0.0]}",
+            "0,0,0,0,0,0\n",
+            "needs 9 and 9",
+        ),
+        (
+            "typo.json",
+            "{\"qpos\": [], \"qvell\": []}",
+            "0,0,0,0,0,0\n",
+            "qvell",
+        ),
+        (
+            "",
+            "",
+            "0,0,0\n",
+            "line 1: 3 values, the action dimension is 6",
+        ),
+        ("", "", "0,0,zero,0,0,0\n", "line 1: invalid float"),
+    ];
+    for (i, (init_name, init_text, actions_text, expected)) in cases.into_iter().enumerate() {
+        let init = if init_name.is_empty() {
+            good_init.clone()
+        } else {
+            let p = dir.join(init_name);
+            std::fs::write(&p, init_text).unwrap();
+            p
+        };
+        let actions = dir.join(format!("actions{i}.csv"));
+        std::fs::write(&actions, actions_text).unwrap();
+        let out = envs(&[
+            "replay",
+            "--env",
+            "cheetah-vel",
+            "--task",
+            "0",
+            "--init",
+            init.to_str().unwrap(),
+            "--actions",
+            actions.to_str().unwrap(),
+        ]);
+        assert_eq!(out.status.code(), Some(1));
+        let err = text(&out.stderr);
+        let named = if init_name.is_empty() {
+            &actions
+        } else {
+            &init
+        };
+        assert!(
+            err.contains(named.to_str().unwrap()) && err.contains(expected),
+            "{err}"
+        );
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(out.stdout.is_empty(), "nothing half-written");
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_model_that_fails_to_load_gives_mujocos_message() {
+    let home = temp_dir("home");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    copy_dir(&root.join("assets"), &home.join("assets"));
+    copy_dir(&root.join("models"), &home.join("models"));
+    let model = home.join("models/half_cheetah.xml");
+    let broken = std::fs::read_to_string(&model)
+        .unwrap()
+        .replace("gear=\"120\"", "gear=\"fast\"");
+    std::fs::write(&model, broken).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_envs"))
+        .args([
+            "rollout",
+            "--env",
+            "cheetah-vel",
+            "--task",
+            "0",
+            "--episodes",
+            "1",
+        ])
+        .env("COSTA_HOME", &home)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = text(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.contains("half_cheetah.xml") && err.contains("MuJoCo could not load the model"),
+        "{err}"
+    );
+    assert!(
+        err.contains("gear"),
+        "MuJoCo's own text names the attribute: {err}"
+    );
+}
