@@ -261,17 +261,16 @@ impl EnvSpec {
         if task < self.tasks.len() {
             return Ok(());
         }
-        let train = self.num_train_tasks();
+        let span = |r: std::ops::Range<usize>| match r.len() {
+            1 => r.start.to_string(),
+            _ => format!("{}-{}", r.start, r.end - 1),
+        };
         let unseen = self.unseen_tasks();
+        let train = span(0..unseen.start);
         let valid = if unseen.is_empty() {
-            format!("0-{}", train - 1)
+            train
         } else {
-            format!(
-                "0-{} (training), {}-{} (unseen)",
-                train - 1,
-                unseen.start,
-                unseen.end - 1
-            )
+            format!("{train} (training), {} (unseen)", span(unseen))
         };
         Err(EnvError::UnknownTask {
             env: self.name.clone(),

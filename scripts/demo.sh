@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# The main job on the built-in default: for now, a rollout summary of every meta-environment
+# (random policy, every task) and the environment benchmark of both robots.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+cargo build --release --bins
+envs=target/release/envs
+$envs list
+for env in $($envs list | awk 'NR > 1 { print $1 }'); do
+  tasks=$($envs list | awk -v e="$env" '$1 == e { print $2 + $3 }')
+  for ((task = 0; task < tasks; task++)); do
+    $envs rollout --env "$env" --task "$task" --episodes 4 --seed 0 | tail -n 1
+  done
+done
+$envs bench --robot ant --threads 2
+$envs bench --robot half-cheetah --threads 2
