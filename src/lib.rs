@@ -3,6 +3,9 @@
 //! `mujoco` wraps the C library (the crate's only unsafe code); `env` builds the robots and the
 //! six meta-environments on it; `config` reads the TOML files under `assets/`.
 
+pub mod algo;
 pub mod config;
+pub mod data;
 pub mod env;
 pub mod mujoco;
+pub mod nn;

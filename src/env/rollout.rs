@@ -152,6 +152,8 @@ pub struct VecStep {
 
 enum Command {
     Reset,
+    /// Re-seed env i's reset noise with `(seed, first_stream + i)`.
+    Reseed(u64, u64),
     /// Flattened actions of the worker's envs (n x act_dim).
     Step(Vec<f64>),
 }
@@ -196,7 +198,8 @@ impl VecEnv {
             first += count;
             let (commands, command_rx) = mpsc::channel();
             let (reply_tx, replies) = mpsc::channel();
-            let handle = thread::spawn(move || worker_loop(envs, command_rx, reply_tx));
+            let offset = first - count;
+            let handle = thread::spawn(move || worker_loop(envs, offset, command_rx, reply_tx));
             workers.push(Worker {
                 commands,
                 replies,
@@ -214,6 +217,15 @@ impl VecEnv {
     /// Number of environments.
     pub fn num_envs(&self) -> usize {
         self.num_envs
+    }
+
+    /// Re-seeds every env: env i draws its resets from stream `first_stream + i` of `seed`.
+    pub fn reseed(&mut self, seed: u64, first_stream: u64) {
+        for w in &self.workers {
+            w.commands
+                .send(Command::Reseed(seed, first_stream))
+                .expect("worker alive");
+        }
     }
 
     /// Resets every env; returns their observations in env order.
@@ -252,11 +264,18 @@ impl VecEnv {
 
 fn worker_loop(
     mut envs: Vec<Env>,
+    first_index: usize,
     commands: mpsc::Receiver<Command>,
     replies: mpsc::Sender<Reply>,
 ) {
     while let Ok(command) = commands.recv() {
         let reply = match command {
+            Command::Reseed(seed, first_stream) => {
+                for (i, env) in envs.iter_mut().enumerate() {
+                    env.reseed(seed, first_stream + (first_index + i) as u64);
+                }
+                continue;
+            }
             Command::Reset => Reply::Reset(envs.iter_mut().map(Env::reset).collect()),
             Command::Step(actions) => {
                 let act_dim = actions.len() / envs.len().max(1);

@@ -108,6 +108,16 @@ pub struct TaskSpec {
     pub unseen: bool,
 }
 
+/// How the offline dataset of each task is collected (paper Table 3).
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSpec {
+    /// Checkpoints `start:end:spacing` in learner env steps (e.g. `6e5:3e7:6e4`).
+    pub schedule: String,
+    /// Trajectories saved per checkpoint.
+    pub trajectories: usize,
+}
+
 /// The file form of a meta-environment.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -117,6 +127,7 @@ struct EnvFile {
     max_episode_steps: usize,
     forward: Forward,
     observation: Vec<ObsPart>,
+    collect: CollectSpec,
     tasks: Vec<TaskSpec>,
 }
 
@@ -135,6 +146,8 @@ pub struct EnvSpec {
     /// Default forward term of the tasks.
     pub forward: Forward,
     pub observation: Vec<ObsPart>,
+    /// Dataset collection schedule.
+    pub collect: CollectSpec,
     /// Training tasks first, then unseen ones.
     pub tasks: Vec<TaskSpec>,
     /// The env file this came from.
@@ -179,6 +192,7 @@ impl EnvSpec {
             max_episode_steps: file.max_episode_steps,
             forward: file.forward,
             observation: file.observation,
+            collect: file.collect,
             tasks: file.tasks,
             path: path.to_path_buf(),
         };

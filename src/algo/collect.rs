@@ -1,0 +1,819 @@
+//! Offline dataset collection: CPO trained online on one task, saving trajectories of the
+//! current stochastic policy at the checkpoints of a schedule, into a DSRL-layout HDF5 file.
+//! Resumable: after every epoch the learner (networks, optimiser moments, counters) is saved
+//! atomically, and the dataset is cut back to what that state had committed.
+
+use crate::algo::cpo::{self, derived_rng, Batch, CpoConfig, GaussianPolicy, ValueNet};
+use crate::config::{self, ConfigError};
+use crate::data::{self, DatasetInfo, Transitions};
+use crate::env::rollout::VecEnv;
+use crate::env::MetaEnv;
+use crate::nn;
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Checkpoints `start:end:spacing` in learner env steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Schedule {
+    pub start: u64,
+    pub end: u64,
+    pub spacing: u64,
+}
+
+impl Schedule {
+    /// Parses `start:end:spacing`; numbers may be written like `6e5`.
+    pub fn parse(text: &str) -> Result<Schedule, String> {
+        let parts: Vec<&str> = text.split(':').collect();
+        let [start, end, spacing] = parts[..] else {
+            return Err(format!("`{text}` is not start:end:spacing"));
+        };
+        let number = |s: &str| -> Result<u64, String> {
+            let v: f64 = s
+                .trim()
+                .parse()
+                .map_err(|_| format!("`{s}` in `{text}` is not a number"))?;
+            if v < 0.0 || v.fract() != 0.0 || !v.is_finite() {
+                return Err(format!("`{s}` in `{text}` is not a whole number of steps"));
+            }
+            Ok(v as u64)
+        };
+        let schedule = Schedule {
+            start: number(start)?,
+            end: number(end)?,
+            spacing: number(spacing)?,
+        };
+        if schedule.spacing == 0 || schedule.end <= schedule.start {
+            return Err(format!("`{text}` needs spacing > 0 and end > start"));
+        }
+        Ok(schedule)
+    }
+
+    /// Whether trajectories are saved after the epoch that brings the step count to `steps`.
+    pub fn is_checkpoint(&self, steps: u64) -> bool {
+        steps >= self.start && steps < self.end && (steps - self.start) % self.spacing == 0
+    }
+
+    /// The step count of the last checkpoint (training stops there).
+    pub fn last_checkpoint(&self) -> u64 {
+        self.start + (self.end - 1 - self.start) / self.spacing * self.spacing
+    }
+
+    /// Number of checkpoints after a positive number of steps.
+    pub fn num_checkpoints(&self, steps_per_epoch: u64) -> u64 {
+        (1..=self.last_checkpoint() / steps_per_epoch)
+            .filter(|e| self.is_checkpoint(e * steps_per_epoch))
+            .count() as u64
+    }
+}
+
+/// Everything a collection needs, resolved from the env file, the profile and the flags.
+#[derive(Debug, Clone)]
+pub struct CollectSettings {
+    pub profile: String,
+    pub cpo: CpoConfig,
+    pub schedule: Schedule,
+    pub schedule_text: String,
+    pub trajectories: usize,
+    pub seed: u64,
+    /// Worker threads for the environments.
+    pub threads: usize,
+}
+
+#[derive(serde::Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ProfileFile {
+    #[serde(default)]
+    collect: Option<ProfileCollect>,
+    #[serde(default)]
+    cpo: Option<toml::Table>,
+}
+
+#[derive(serde::Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct ProfileCollect {
+    schedule: Option<String>,
+    trajectories: Option<usize>,
+}
+
+impl CollectSettings {
+    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` < `assets/profiles/<profile>.toml`.
+    pub fn resolve(
+        meta: &MetaEnv,
+        profile: &str,
+        seed: u64,
+        threads: usize,
+    ) -> Result<Self, ConfigError> {
+        let profile_path = config::assets_dir().join(format!("profiles/{profile}.toml"));
+        if !profile_path.is_file() {
+            let names = list_stems(&config::assets_dir().join("profiles"));
+            return Err(ConfigError::invalid(
+                &profile_path,
+                "profile",
+                format!(
+                    "unknown profile `{profile}`; valid profiles: {}",
+                    names.join(", ")
+                ),
+            ));
+        }
+        let profile_file: ProfileFile = config::load_toml(&profile_path)?;
+        let cpo_path = config::assets_dir().join("algos/cpo.toml");
+        let mut table: toml::Table = config::load_toml(&cpo_path)?;
+        if let Some(overrides) = profile_file.cpo {
+            for (key, value) in overrides {
+                if !table.contains_key(&key) {
+                    return Err(ConfigError::invalid(
+                        &profile_path,
+                        format!("cpo.{key}"),
+                        format!("unknown key (the keys of {} are valid)", cpo_path.display()),
+                    ));
+                }
+                table.insert(key, value);
+            }
+        }
+        let cpo: CpoConfig = config::parse_toml(
+            &profile_path,
+            &toml::to_string(&table).expect("a table serialises"),
+        )?;
+        cpo.validate()
+            .map_err(|(key, msg)| ConfigError::invalid(&profile_path, format!("cpo.{key}"), msg))?;
+        let collect = profile_file.collect.unwrap_or_default();
+        let (schedule_text, schedule_source) = match collect.schedule {
+            Some(s) => (s, profile_path.clone()),
+            None => (meta.spec.collect.schedule.clone(), meta.spec.path.clone()),
+        };
+        let schedule = Schedule::parse(&schedule_text)
+            .map_err(|m| ConfigError::invalid(&schedule_source, "collect.schedule", m))?;
+        let epoch = cpo.steps_per_epoch as u64;
+        if schedule.start % epoch != 0 || schedule.spacing % epoch != 0 {
+            return Err(ConfigError::invalid(
+                &schedule_source,
+                "collect.schedule",
+                format!("start and spacing of `{schedule_text}` must be multiples of steps_per_epoch {epoch}"),
+            ));
+        }
+        let trajectories = collect
+            .trajectories
+            .unwrap_or(meta.spec.collect.trajectories);
+        if trajectories == 0 {
+            return Err(ConfigError::invalid(
+                &profile_path,
+                "collect.trajectories",
+                "must be >= 1",
+            ));
+        }
+        Ok(CollectSettings {
+            profile: profile.to_string(),
+            cpo,
+            schedule,
+            schedule_text,
+            trajectories,
+            seed,
+            threads: threads.max(1),
+        })
+    }
+
+    /// Number of CPO epochs (up to the last checkpoint).
+    pub fn epochs(&self) -> u64 {
+        self.schedule.last_checkpoint() / self.cpo.steps_per_epoch as u64
+    }
+}
+
+/// Sorted stems of the `.toml` files in a directory.
+pub fn list_stems(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .collect();
+    names.sort();
+    names
+}
+
+/// Errors of a collection.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    #[error(transparent)]
+    Data(#[from] data::DataError),
+    #[error("{}: {message}", path.display())]
+    State { path: PathBuf, message: String },
+    #[error("neural network: {0}")]
+    Nn(#[from] candle_core::Error),
+}
+
+/// The files of one task's collection.
+#[derive(Debug, Clone)]
+pub struct TaskFiles {
+    pub dataset: PathBuf,
+    pub learner: PathBuf,
+    pub progress: PathBuf,
+}
+
+impl TaskFiles {
+    /// `<dir>/task<i>.hdf5`, `.learner.safetensors`, `.progress.csv`.
+    pub fn new(dir: &Path, task: usize) -> Self {
+        TaskFiles {
+            dataset: dir.join(format!("task{task}.hdf5")),
+            learner: dir.join(format!("task{task}.learner.safetensors")),
+            progress: dir.join(format!("task{task}.progress.csv")),
+        }
+    }
+}
+
+/// The learner's counters, saved with its networks.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Counters {
+    pub epoch: u64,
+    pub env_steps: u64,
+    pub transitions: u64,
+    pub trajectories: u64,
+    pub finished: bool,
+}
+
+/// CPO's learner: policy, value and cost-value networks with their optimisers.
+pub struct Learner {
+    pub policy: GaussianPolicy,
+    pub value: ValueNet,
+    pub cost_value: ValueNet,
+    pub counters: Counters,
+}
+
+impl Learner {
+    /// Fresh networks initialised from the run's seed.
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        cfg: &CpoConfig,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        let mut rng = derived_rng(seed, 1, 0);
+        let policy = GaussianPolicy::new(
+            obs_dim,
+            act_dim,
+            &cfg.hidden,
+            cfg.init_log_std,
+            &mut rng,
+            DType::F32,
+        )?;
+        let value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, &mut rng)?;
+        let cost_value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, &mut rng)?;
+        Ok(Learner {
+            policy,
+            value,
+            cost_value,
+            counters: Counters::default(),
+        })
+    }
+
+    fn named_vars(&self) -> Vec<(String, candle_core::Var)> {
+        let mut out = Vec::new();
+        for (prefix, vars) in [
+            ("policy", self.policy.vars()),
+            ("value", self.value.net.vars()),
+            ("cost_value", self.cost_value.net.vars()),
+        ] {
+            out.extend(
+                vars.into_iter()
+                    .enumerate()
+                    .map(|(i, v)| (format!("{prefix}.{i}"), v)),
+            );
+        }
+        out
+    }
+
+    /// Saves everything to `path` atomically (temporary file, then rename).
+    pub fn save(&self, path: &Path, settings_key: &str) -> Result<(), CollectError> {
+        let mut tensors: HashMap<String, Tensor> = self
+            .named_vars()
+            .into_iter()
+            .map(|(name, var)| (name, var.as_tensor().clone()))
+            .collect();
+        tensors.extend(self.value.optimiser.state("value.adam")?);
+        tensors.extend(self.cost_value.optimiser.state("cost_value.adam")?);
+        let c = &self.counters;
+        let counters = [
+            c.epoch,
+            c.env_steps,
+            c.transitions,
+            c.trajectories,
+            u64::from(c.finished),
+        ];
+        tensors.insert(
+            "counters".into(),
+            Tensor::from_vec(
+                counters.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+                5,
+                &Device::Cpu,
+            )?,
+        );
+        let key: Vec<u8> = settings_key.bytes().collect();
+        tensors.insert(
+            "settings".into(),
+            Tensor::from_vec(key.clone(), key.len(), &Device::Cpu)?,
+        );
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&tensors, &tmp)?;
+        std::fs::rename(&tmp, path).map_err(|e| CollectError::State {
+            path: path.to_path_buf(),
+            message: format!("rename: {e}"),
+        })
+    }
+
+    /// Restores a state saved by [`Learner::save`] with the same settings.
+    pub fn load(&mut self, path: &Path, settings_key: &str) -> Result<(), CollectError> {
+        let bad = |message: String| CollectError::State {
+            path: path.to_path_buf(),
+            message,
+        };
+        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| bad(format!("unreadable learner state: {e}")))?;
+        let saved_key = tensors
+            .get("settings")
+            .and_then(|t| t.to_vec1::<u8>().ok())
+            .map(|b| String::from_utf8_lossy(&b).into_owned())
+            .ok_or_else(|| bad("no settings record".into()))?;
+        if saved_key != settings_key {
+            return Err(bad(format!(
+                "was made with other settings ({saved_key}); now {settings_key}"
+            )));
+        }
+        for (name, var) in self.named_vars() {
+            let t = tensors
+                .get(&name)
+                .ok_or_else(|| bad(format!("missing tensor `{name}`")))?;
+            if t.shape() != var.shape() {
+                return Err(bad(format!(
+                    "tensor `{name}` has shape {:?}, expected {:?}",
+                    t.shape(),
+                    var.shape()
+                )));
+            }
+            var.set(t)?;
+        }
+        self.value
+            .optimiser
+            .restore("value.adam", &tensors)
+            .ok_or_else(|| bad("value optimiser state missing".into()))?;
+        self.cost_value
+            .optimiser
+            .restore("cost_value.adam", &tensors)
+            .ok_or_else(|| bad("cost-value optimiser state missing".into()))?;
+        let counters = tensors
+            .get("counters")
+            .and_then(|t| t.to_vec1::<f64>().ok())
+            .filter(|v| v.len() == 5)
+            .ok_or_else(|| bad("counters missing".into()))?;
+        self.counters = Counters {
+            epoch: counters[0] as u64,
+            env_steps: counters[1] as u64,
+            transitions: counters[2] as u64,
+            trajectories: counters[3] as u64,
+            finished: counters[4] != 0.0,
+        };
+        Ok(())
+    }
+}
+
+/// Statistics of one epoch, one row of the progress CSV.
+#[derive(Debug, Clone, Default)]
+pub struct EpochStats {
+    pub epoch: u64,
+    pub env_steps: u64,
+    pub episodes: usize,
+    pub mean_return: f64,
+    pub mean_cost: f64,
+    pub mean_length: f64,
+    pub case: String,
+    pub step_fraction: f64,
+    pub kl: f64,
+    pub value_loss: f64,
+    pub cost_value_loss: f64,
+    pub saved_trajectories: u64,
+    /// Env steps per second of the rollouts (acting included).
+    pub rollout_steps_per_s: f64,
+    pub seconds: f64,
+}
+
+const PROGRESS_HEADER: &str = "epoch,env_steps,episodes,mean_return,mean_cost,mean_length,case,step_fraction,kl,value_loss,cost_value_loss,saved_trajectories,rollout_steps_per_s,seconds";
+
+impl EpochStats {
+    fn csv_row(&self) -> String {
+        format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{:.3}",
+            self.epoch,
+            self.env_steps,
+            self.episodes,
+            self.mean_return,
+            self.mean_cost,
+            self.mean_length,
+            self.case,
+            self.step_fraction,
+            self.kl,
+            self.value_loss,
+            self.cost_value_loss,
+            self.saved_trajectories,
+            self.rollout_steps_per_s,
+            self.seconds
+        )
+    }
+}
+
+/// One env's stream of steps in an epoch, cut into segments at episode ends.
+#[derive(Default)]
+struct Segment {
+    rewards: Vec<f64>,
+    costs: Vec<f64>,
+    /// Row indices into the epoch's observation table.
+    rows: Vec<usize>,
+    /// Observation to bootstrap from (None: a failure, value 0).
+    bootstrap: Option<Vec<f32>>,
+}
+
+fn to_f32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+/// Rolls out one epoch and turns it into a CPO batch; returns the batch, the constraint value
+/// c and the episode statistics `(episodes, mean return, mean cost, mean length)`.
+fn rollout_epoch(
+    learner: &Learner,
+    venv: &mut VecEnv,
+    cfg: &CpoConfig,
+    budget: f64,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(Batch, f64, (usize, f64, f64, f64)), CollectError> {
+    let n_envs = venv.num_envs();
+    let steps_per_env = cfg.steps_per_epoch / n_envs;
+    let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
+    let obs_dim = obs[0].len();
+    let mut table_obs: Vec<f32> = Vec::with_capacity(cfg.steps_per_epoch * obs_dim);
+    let mut table_act: Vec<f32> = Vec::new();
+    let mut open: Vec<Segment> = (0..n_envs).map(|_| Segment::default()).collect();
+    let mut closed: Vec<Segment> = Vec::new();
+    let (mut ep_ret, mut ep_cost, mut ep_len) =
+        (vec![0.0; n_envs], vec![0.0; n_envs], vec![0usize; n_envs]);
+    let mut episodes: Vec<(f64, f64, f64)> = Vec::new();
+    for _ in 0..steps_per_env {
+        let flat: Vec<f32> = obs.concat();
+        let actions = learner.policy.sample(&flat, n_envs, rng)?;
+        let act_dim = actions.len() / n_envs;
+        let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
+        let steps = venv.step(&actions64);
+        for (i, vs) in steps.into_iter().enumerate() {
+            let row = table_obs.len() / obs_dim;
+            table_obs.extend_from_slice(&obs[i]);
+            table_act.extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
+            let seg = &mut open[i];
+            seg.rows.push(row);
+            seg.rewards.push(vs.step.reward);
+            seg.costs.push(vs.step.cost);
+            ep_ret[i] += vs.step.reward;
+            ep_cost[i] += vs.step.cost;
+            ep_len[i] += 1;
+            match vs.reset_obs {
+                Some(reset_obs) => {
+                    let mut seg = std::mem::take(&mut open[i]);
+                    seg.bootstrap = (!vs.step.terminated).then(|| to_f32(&vs.step.obs));
+                    closed.push(seg);
+                    episodes.push((ep_ret[i], ep_cost[i], ep_len[i] as f64));
+                    (ep_ret[i], ep_cost[i], ep_len[i]) = (0.0, 0.0, 0);
+                    obs[i] = to_f32(&reset_obs);
+                }
+                None => obs[i] = to_f32(&vs.step.obs),
+            }
+        }
+    }
+    for (i, mut seg) in open.into_iter().enumerate() {
+        if !seg.rows.is_empty() {
+            seg.bootstrap = Some(obs[i].clone());
+            closed.push(seg);
+        }
+    }
+    let n = table_obs.len() / obs_dim;
+    let obs_t = nn::matrix(table_obs, n, obs_dim)?;
+    let values = learner.value.values(&obs_t)?;
+    let cost_values = learner.cost_value.values(&obs_t)?;
+    let boot_obs: Vec<f32> = closed
+        .iter()
+        .filter_map(|s| s.bootstrap.clone())
+        .flatten()
+        .collect();
+    let n_boot = boot_obs.len() / obs_dim;
+    let (boot_v, boot_c) = if n_boot > 0 {
+        let t = nn::matrix(boot_obs, n_boot, obs_dim)?;
+        (learner.value.values(&t)?, learner.cost_value.values(&t)?)
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    let (mut adv, mut cadv, mut ret, mut cret) =
+        (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let mut boot_index = 0;
+    for seg in &closed {
+        let (bv, bc) = if seg.bootstrap.is_some() {
+            boot_index += 1;
+            (boot_v[boot_index - 1], boot_c[boot_index - 1])
+        } else {
+            (0.0, 0.0)
+        };
+        let mut v: Vec<f64> = seg.rows.iter().map(|&r| values[r]).collect();
+        v.push(bv);
+        let mut vc: Vec<f64> = seg.rows.iter().map(|&r| cost_values[r]).collect();
+        vc.push(bc);
+        let (a, r) = cpo::gae(&seg.rewards, &v, cfg.gamma, cfg.lambda);
+        let (ac, rc) = cpo::gae(&seg.costs, &vc, cfg.gamma, cfg.lambda);
+        for (k, &row) in seg.rows.iter().enumerate() {
+            (adv[row], ret[row], cadv[row], cret[row]) = (a[k], r[k], ac[k], rc[k]);
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let (adv_mean, cadv_mean) = (mean(&adv), mean(&cadv));
+    let adv_std =
+        (adv.iter().map(|a| (a - adv_mean).powi(2)).sum::<f64>() / n.max(1) as f64).sqrt();
+    let adv_norm: Vec<f32> = adv
+        .iter()
+        .map(|a| ((a - adv_mean) / (adv_std + 1e-8)) as f32)
+        .collect();
+    let cadv_centred: Vec<f32> = cadv.iter().map(|a| (a - cadv_mean) as f32).collect();
+    let act_dim = table_act.len() / n;
+    let batch = Batch {
+        obs: obs_t,
+        actions: nn::matrix(table_act, n, act_dim)?,
+        advantages: Tensor::from_vec(adv_norm, n, &Device::Cpu)?,
+        cost_advantages: Tensor::from_vec(cadv_centred, n, &Device::Cpu)?,
+        returns: nn::matrix(to_f32(&ret), n, 1)?,
+        cost_returns: nn::matrix(to_f32(&cret), n, 1)?,
+    };
+    // Statistics from complete episodes; an epoch without one falls back on its partial ones.
+    let stats: Vec<(f64, f64, f64)> = if episodes.is_empty() {
+        (0..n_envs)
+            .map(|i| (ep_ret[i], ep_cost[i], ep_len[i] as f64))
+            .collect()
+    } else {
+        episodes
+    };
+    let count = stats.len();
+    let mean_ret = stats.iter().map(|s| s.0).sum::<f64>() / count as f64;
+    let mean_cost = stats.iter().map(|s| s.1).sum::<f64>() / count as f64;
+    let mean_len = stats.iter().map(|s| s.2).sum::<f64>() / count as f64;
+    let c = (mean_cost - budget) / mean_len.max(1.0);
+    Ok((batch, c, (count, mean_ret, mean_cost, mean_len)))
+}
+
+/// Rolls out one full episode per env of `venv` with the stochastic policy, from resets;
+/// returns the transitions, trajectory after trajectory, with raw (unclipped) actions.
+fn rollout_trajectories(
+    policy: &GaussianPolicy,
+    venv: &mut VecEnv,
+    obs_dim: usize,
+    act_dim: usize,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Result<(Transitions, u64), CollectError> {
+    let n = venv.num_envs();
+    let mut per_env: Vec<Transitions> =
+        (0..n).map(|_| Transitions::new(obs_dim, act_dim)).collect();
+    let mut done = vec![false; n];
+    let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
+    let mut steps = 0u64;
+    while done.iter().any(|d| !d) {
+        let actions = policy.sample(&obs.concat(), n, rng)?;
+        let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
+        for (i, vs) in venv.step(&actions64).into_iter().enumerate() {
+            if done[i] {
+                continue;
+            }
+            steps += 1;
+            let next = to_f32(&vs.step.obs);
+            per_env[i].push(
+                &obs[i],
+                &actions[i * act_dim..(i + 1) * act_dim],
+                vs.step.reward as f32,
+                vs.step.cost as f32,
+                &next,
+                vs.step.terminated,
+                vs.step.truncated,
+            );
+            done[i] = vs.reset_obs.is_some();
+            obs[i] = next;
+        }
+    }
+    let mut all = Transitions::new(obs_dim, act_dim);
+    per_env.iter().for_each(|t| all.extend(t));
+    Ok((all, steps))
+}
+
+/// What a finished (or skipped) collection reports.
+#[derive(Debug, Clone)]
+pub struct CollectSummary {
+    pub skipped: bool,
+    pub epochs: u64,
+    pub env_steps: u64,
+    pub transitions: u64,
+    pub trajectories: u64,
+    /// Env steps per second over the rollouts of this session (acting included).
+    pub rollout_steps_per_s: f64,
+    pub seconds: f64,
+}
+
+/// Hooks for progress display: called after every epoch.
+pub trait Progress {
+    fn epoch(&mut self, stats: &EpochStats, total_epochs: u64);
+}
+
+/// Collects (or resumes, or skips) one task's dataset.
+pub fn collect_task(
+    meta: &MetaEnv,
+    task: usize,
+    settings: &CollectSettings,
+    files: &TaskFiles,
+    resume: bool,
+    progress: &mut dyn Progress,
+) -> Result<CollectSummary, CollectError> {
+    let cfg = &settings.cpo;
+    let (obs_dim, act_dim) = (meta.obs_dim(), meta.act_dim());
+    let key = format!(
+        "env={} task={task} profile={} seed={} schedule={} trajectories={} steps_per_epoch={} hidden={:?}",
+        meta.spec.name, settings.profile, settings.seed, settings.schedule_text, settings.trajectories, cfg.steps_per_epoch, cfg.hidden
+    );
+    let mut learner = Learner::new(obs_dim, act_dim, cfg, settings.seed)?;
+    let state_exists = files.learner.is_file();
+    if state_exists {
+        learner.load(&files.learner, &key)?;
+        if learner.counters.finished && files.dataset.is_file() {
+            let c = learner.counters;
+            return Ok(CollectSummary {
+                skipped: true,
+                epochs: c.epoch,
+                env_steps: c.env_steps,
+                transitions: c.transitions,
+                trajectories: c.trajectories,
+                rollout_steps_per_s: 0.0,
+                seconds: 0.0,
+            });
+        }
+        if !resume {
+            return Err(CollectError::State {
+                path: files.dataset.clone(),
+                message: format!(
+                    "holds an unfinished collection (epoch {}); pass --resume to continue it, or delete {} and {}",
+                    learner.counters.epoch,
+                    files.dataset.display(),
+                    files.learner.display()
+                ),
+            });
+        }
+        // Undo an append that happened after the last saved state.
+        data::truncate(&files.dataset, learner.counters.transitions as usize)?;
+        truncate_progress(&files.progress, learner.counters.epoch)?;
+    } else {
+        let info = DatasetInfo {
+            env: meta.spec.name.clone(),
+            task,
+            budget: meta.spec.budget,
+            obs_dim,
+            act_dim,
+            collector: "cpo".into(),
+            schedule: format!(
+                "{} x {} trajectories (profile {})",
+                settings.schedule_text, settings.trajectories, settings.profile
+            ),
+            seed: settings.seed,
+            version: env!("CARGO_PKG_VERSION").into(),
+        };
+        data::create(&files.dataset, &info)?;
+        let mut f =
+            std::fs::File::create(&files.progress).map_err(|e| state_io(&files.progress, e))?;
+        writeln!(f, "{PROGRESS_HEADER}").map_err(|e| state_io(&files.progress, e))?;
+    }
+
+    let mut venv = VecEnv::new(meta, task, cfg.num_envs, settings.threads, settings.seed)?;
+    let mut dataset_venv = VecEnv::new(
+        meta,
+        task,
+        settings.trajectories,
+        settings.threads,
+        settings.seed,
+    )?;
+    let total_epochs = settings.epochs();
+    let start = Instant::now();
+    let (mut rollout_steps, mut rollout_seconds) = (0u64, 0f64);
+    while learner.counters.epoch < total_epochs {
+        let epoch = learner.counters.epoch;
+        let epoch_start = Instant::now();
+        venv.reseed(settings.seed, 2 + epoch * cfg.num_envs as u64);
+        let mut rng = derived_rng(settings.seed, 2, epoch);
+        let t0 = Instant::now();
+        let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) =
+            rollout_epoch(&learner, &mut venv, cfg, meta.spec.budget, &mut rng)?;
+        let mut rollout_time = t0.elapsed().as_secs_f64();
+        let mut epoch_rollout_steps =
+            cfg.steps_per_epoch as u64 / cfg.num_envs as u64 * cfg.num_envs as u64;
+
+        let update = cpo::update_policy(&learner.policy, &batch, c, cfg)?;
+        let (value, cost_value) = (&mut learner.value, &mut learner.cost_value);
+        let (value_loss, cost_value_loss) = std::thread::scope(|scope| {
+            let h = scope.spawn(|| value.fit(&batch.obs, &batch.returns, cfg.value_iters));
+            let cost_loss = cost_value.fit(&batch.obs, &batch.cost_returns, cfg.value_iters);
+            (h.join().expect("value fit thread"), cost_loss)
+        });
+        let (value_loss, cost_value_loss) = (value_loss?, cost_value_loss?);
+
+        learner.counters.epoch += 1;
+        learner.counters.env_steps += epoch_rollout_steps;
+        let mut saved = 0;
+        if settings.schedule.is_checkpoint(learner.counters.env_steps) {
+            dataset_venv.reseed(
+                settings.seed,
+                1_000_000_000 + epoch * settings.trajectories as u64,
+            );
+            let mut rng = derived_rng(settings.seed, 3, epoch);
+            let t1 = Instant::now();
+            let (trajectories, steps) = rollout_trajectories(
+                &learner.policy,
+                &mut dataset_venv,
+                obs_dim,
+                act_dim,
+                &mut rng,
+            )?;
+            rollout_time += t1.elapsed().as_secs_f64();
+            epoch_rollout_steps += steps;
+            let end = data::append(&files.dataset, &trajectories)?;
+            saved = settings.trajectories as u64;
+            learner.counters.transitions = end as u64;
+            learner.counters.trajectories += saved;
+        }
+        learner.counters.finished = learner.counters.epoch >= total_epochs;
+        rollout_steps += epoch_rollout_steps;
+        rollout_seconds += rollout_time;
+        let stats = EpochStats {
+            epoch: learner.counters.epoch,
+            env_steps: learner.counters.env_steps,
+            episodes,
+            mean_return: mean_ret,
+            mean_cost,
+            mean_length: mean_len,
+            case: format!("{:?}", update.case),
+            step_fraction: update.step_fraction,
+            kl: update.kl,
+            value_loss,
+            cost_value_loss,
+            saved_trajectories: saved,
+            rollout_steps_per_s: epoch_rollout_steps as f64 / rollout_time.max(1e-9),
+            seconds: epoch_start.elapsed().as_secs_f64(),
+        };
+        // The progress row first, then the state: a resume truncates rows past its epoch.
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&files.progress)
+            .map_err(|e| state_io(&files.progress, e))?;
+        writeln!(f, "{}", stats.csv_row()).map_err(|e| state_io(&files.progress, e))?;
+        learner.save(&files.learner, &key)?;
+        progress.epoch(&stats, total_epochs);
+    }
+    let c = learner.counters;
+    Ok(CollectSummary {
+        skipped: false,
+        epochs: c.epoch,
+        env_steps: c.env_steps,
+        transitions: c.transitions,
+        trajectories: c.trajectories,
+        rollout_steps_per_s: rollout_steps as f64 / rollout_seconds.max(1e-9),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+fn state_io(path: &Path, e: std::io::Error) -> CollectError {
+    CollectError::State {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// Keeps the header and the rows of epochs <= `epoch`.
+fn truncate_progress(path: &Path, epoch: u64) -> Result<(), CollectError> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|_| format!("{PROGRESS_HEADER}\n"));
+    let mut kept = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let keep = i == 0
+            || line
+                .split(',')
+                .next()
+                .and_then(|e| e.parse::<u64>().ok())
+                .is_some_and(|e| e <= epoch);
+        if keep {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, kept).map_err(|e| state_io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| state_io(path, e))
+}

@@ -1,0 +1,5 @@
+//! Learning algorithms: CPO for dataset collection (and, in later issues, the per-task models,
+//! the context encoder, CPQ and adaptation).
+
+pub mod collect;
+pub mod cpo;

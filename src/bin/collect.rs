@@ -1,0 +1,236 @@
+//! `collect`: offline datasets with CPO, one DSRL-layout HDF5 file per task; `collect info`
+//! summarises and validates a file.
+
+use clap::{Args, Parser, Subcommand};
+use costa::algo::collect::{
+    collect_task, CollectError, CollectSettings, EpochStats, Progress, TaskFiles,
+};
+use costa::data;
+use costa::env::{EnvError, MetaEnv};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "collect",
+    about = "Collect offline datasets with CPO",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    run: RunArgs,
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Meta-environment (kebab-case).
+    #[arg(long)]
+    env: Option<String>,
+    /// A task index, or `all` (every training task).
+    #[arg(long, default_value = "all")]
+    task: String,
+    /// smoke | quick | paper (assets/profiles).
+    #[arg(long, default_value = "quick")]
+    profile: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output directory (default data/<env>/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue an interrupted collection from its last saved learner state.
+    #[arg(long)]
+    resume: bool,
+    /// Env worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Summarise and validate a dataset file.
+    Info { file: PathBuf },
+}
+
+#[derive(Debug, thiserror::Error)]
+enum CliError {
+    #[error("{0}")]
+    Usage(String),
+    #[error(transparent)]
+    Collect(#[from] CollectError),
+    #[error(transparent)]
+    Data(#[from] data::DataError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl From<EnvError> for CliError {
+    fn from(e: EnvError) -> Self {
+        match e {
+            EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. } => {
+                CliError::Usage(e.to_string())
+            }
+            other => CliError::Collect(other.into()),
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    // candle's matmuls at these sizes run best on one thread; the cores go to the envs and to
+    // the two value networks, which train in parallel.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Info { file }) => info(&file),
+        None => run(cli.run),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(if matches!(e, CliError::Usage(_)) {
+                2
+            } else {
+                1
+            })
+        }
+    }
+}
+
+struct Bar(ProgressBar);
+
+impl Progress for Bar {
+    fn epoch(&mut self, s: &EpochStats, total_epochs: u64) {
+        self.0.set_length(total_epochs);
+        self.0.set_position(s.epoch);
+        self.0.set_message(format!(
+            "env steps {} | {:.0} steps/s | return {:.1} | cost {:.1} | {}",
+            s.env_steps, s.rollout_steps_per_s, s.mean_return, s.mean_cost, s.case
+        ));
+    }
+}
+
+fn run(args: RunArgs) -> Result<(), CliError> {
+    let env = args
+        .env
+        .ok_or_else(|| CliError::Usage("--env is required (or use `collect info FILE`)".into()))?;
+    let meta = MetaEnv::load(&env)?;
+    let tasks: Vec<usize> = if args.task == "all" {
+        (0..meta.spec.num_train_tasks()).collect()
+    } else {
+        let task: usize = args.task.parse().map_err(|_| {
+            CliError::Usage(format!(
+                "--task must be an index or `all`, not `{}`",
+                args.task
+            ))
+        })?;
+        meta.spec.check_task(task)?;
+        vec![task]
+    };
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let settings = CollectSettings::resolve(&meta, &args.profile, args.seed, threads)
+        .map_err(CollectError::from)?;
+    let dir = args
+        .out
+        .unwrap_or_else(|| PathBuf::from(format!("data/{env}")));
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| CliError::Invalid(format!("{}: cannot create: {e}", dir.display())))?;
+    for task in tasks {
+        let files = TaskFiles::new(&dir, task);
+        let bar = ProgressBar::new(settings.epochs());
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{prefix} [{elapsed_precise}] {bar:30} epoch {pos}/{len} {msg}",
+            )
+            .expect("a valid template"),
+        );
+        bar.set_prefix(format!("{env} task {task}"));
+        let mut progress = Bar(bar);
+        let summary = collect_task(&meta, task, &settings, &files, args.resume, &mut progress)?;
+        progress.0.finish_and_clear();
+        if summary.skipped {
+            println!(
+                "{env} task {task}: already complete ({} epochs, {} trajectories) in {}",
+                summary.epochs,
+                summary.trajectories,
+                files.dataset.display()
+            );
+        } else {
+            println!(
+                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s (acting included); curve {}",
+                summary.epochs,
+                summary.env_steps,
+                summary.trajectories,
+                summary.transitions,
+                files.dataset.display(),
+                summary.seconds,
+                summary.rollout_steps_per_s,
+                files.progress.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn stats(values: &[f64]) -> String {
+    if values.is_empty() {
+        return "n/a".into();
+    }
+    let mean = values.iter().sum::<f64>() / values.len() as f64;
+    let min = values.iter().cloned().fold(f64::INFINITY, f64::min);
+    let max = values.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    format!("mean {mean:.3}, min {min:.3}, max {max:.3}")
+}
+
+fn info(path: &Path) -> Result<(), CliError> {
+    let (t, meta) = data::read(path)?;
+    let trajectories = t.trajectories();
+    let returns: Vec<f64> = trajectories
+        .iter()
+        .map(|r| t.rewards[r.clone()].iter().map(|&x| x as f64).sum())
+        .collect();
+    let costs: Vec<f64> = trajectories
+        .iter()
+        .map(|r| t.costs[r.clone()].iter().map(|&x| x as f64).sum())
+        .collect();
+    let costly = t.costs.iter().filter(|&&c| c > 0.0).count();
+    println!("file: {}", path.display());
+    if !meta.env.is_empty() {
+        println!(
+            "env {} task {} budget {} collector {} ({}) seed {} version {}",
+            meta.env,
+            meta.task,
+            meta.budget,
+            meta.collector,
+            meta.schedule,
+            meta.seed,
+            meta.version
+        );
+    }
+    println!("transitions: {}", t.len());
+    println!("trajectories: {}", trajectories.len());
+    println!("dims: observation {}, action {}", t.obs_dim, t.act_dim);
+    println!("cost rate: {:.4}", costly as f64 / t.len().max(1) as f64);
+    println!("episode return: {}", stats(&returns));
+    println!("episode cost: {}", stats(&costs));
+    let problems = t.problems();
+    if problems.is_empty() {
+        println!("valid: yes");
+        Ok(())
+    } else {
+        for p in &problems {
+            println!("problem: {p}");
+        }
+        Err(CliError::Invalid(format!(
+            "{}: {} problems found",
+            path.display(),
+            problems.len()
+        )))
+    }
+}

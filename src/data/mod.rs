@@ -1,0 +1,464 @@
+//! Offline datasets: transitions in memory, and HDF5 files in the DSRL layout (flat gzip
+//! datasets `observations`, `next_observations`, `actions`, `rewards`, `costs` as float32,
+//! `terminals`, `timeouts` as bool), written incrementally.
+
+use hdf5::types::{TypeDescriptor, VarLenUnicode};
+use ndarray::{s, Array1, Array2};
+use std::path::{Path, PathBuf};
+
+/// A dataset file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct DataError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+fn data_error(path: &Path, message: impl std::fmt::Display) -> DataError {
+    DataError {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// Transitions, row-major: `observations` is len x obs_dim, and so on.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Transitions {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub observations: Vec<f32>,
+    pub next_observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub costs: Vec<f32>,
+    /// The transition ended its trajectory in a failure.
+    pub terminals: Vec<bool>,
+    /// The transition ended its trajectory at the time limit.
+    pub timeouts: Vec<bool>,
+}
+
+impl Transitions {
+    /// An empty set with these dims.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        Transitions {
+            obs_dim,
+            act_dim,
+            ..Default::default()
+        }
+    }
+
+    /// Number of transitions.
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    /// True when there are no transitions.
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    /// Appends one transition.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f32,
+        cost: f32,
+        next_obs: &[f32],
+        terminal: bool,
+        timeout: bool,
+    ) {
+        assert_eq!(obs.len(), self.obs_dim, "observation dim");
+        assert_eq!(next_obs.len(), self.obs_dim, "next observation dim");
+        assert_eq!(action.len(), self.act_dim, "action dim");
+        self.observations.extend_from_slice(obs);
+        self.actions.extend_from_slice(action);
+        self.rewards.push(reward);
+        self.costs.push(cost);
+        self.next_observations.extend_from_slice(next_obs);
+        self.terminals.push(terminal);
+        self.timeouts.push(timeout);
+    }
+
+    /// Appends all of `other` (same dims).
+    pub fn extend(&mut self, other: &Transitions) {
+        assert_eq!((self.obs_dim, self.act_dim), (other.obs_dim, other.act_dim));
+        self.observations.extend_from_slice(&other.observations);
+        self.next_observations
+            .extend_from_slice(&other.next_observations);
+        self.actions.extend_from_slice(&other.actions);
+        self.rewards.extend_from_slice(&other.rewards);
+        self.costs.extend_from_slice(&other.costs);
+        self.terminals.extend_from_slice(&other.terminals);
+        self.timeouts.extend_from_slice(&other.timeouts);
+    }
+
+    /// Index ranges of the trajectories: each ends at a terminal or a timeout; a trailing
+    /// unfinished piece is returned last (see [`Transitions::problems`]).
+    pub fn trajectories(&self) -> Vec<std::ops::Range<usize>> {
+        let mut out = Vec::new();
+        let mut start = 0;
+        for i in 0..self.len() {
+            if self.terminals[i] || self.timeouts[i] {
+                out.push(start..i + 1);
+                start = i + 1;
+            }
+        }
+        if start < self.len() {
+            out.push(start..self.len());
+        }
+        out
+    }
+
+    /// The first `n` transitions.
+    pub fn truncated(&self, n: usize) -> Transitions {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        Transitions {
+            obs_dim: o,
+            act_dim: a,
+            observations: self.observations[..n * o].to_vec(),
+            next_observations: self.next_observations[..n * o].to_vec(),
+            actions: self.actions[..n * a].to_vec(),
+            rewards: self.rewards[..n].to_vec(),
+            costs: self.costs[..n].to_vec(),
+            terminals: self.terminals[..n].to_vec(),
+            timeouts: self.timeouts[..n].to_vec(),
+        }
+    }
+
+    /// Everything wrong with the set: non-finite values, costs outside {0, 1}... and an
+    /// unfinished last trajectory. Empty when valid.
+    pub fn problems(&self) -> Vec<String> {
+        let mut problems = Vec::new();
+        let finite = |name: &str, v: &[f32], problems: &mut Vec<String>| {
+            let bad = v.iter().filter(|x| !x.is_finite()).count();
+            if bad > 0 {
+                problems.push(format!("{name}: {bad} non-finite values"));
+            }
+        };
+        finite("observations", &self.observations, &mut problems);
+        finite("next_observations", &self.next_observations, &mut problems);
+        finite("actions", &self.actions, &mut problems);
+        finite("rewards", &self.rewards, &mut problems);
+        finite("costs", &self.costs, &mut problems);
+        let both = (0..self.len())
+            .filter(|&i| self.terminals[i] && self.timeouts[i])
+            .count();
+        if both > 0 {
+            problems.push(format!("{both} transitions are both terminal and timeout"));
+        }
+        if let Some(last) = self.trajectories().last() {
+            let end = last.end - 1;
+            if !(self.terminals[end] || self.timeouts[end]) {
+                problems.push(format!(
+                    "the last trajectory (transitions {}..{}) ends with neither a terminal nor a timeout",
+                    last.start, last.end
+                ));
+            }
+        }
+        problems
+    }
+}
+
+/// Attributes stored with a dataset: what it is and how it was made.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct DatasetInfo {
+    pub env: String,
+    pub task: usize,
+    /// Episode cost budget b.
+    pub budget: f64,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Who made it (`cpo`, `import-npz`).
+    pub collector: String,
+    /// How (`start:end:spacing x trajectories`, a source file).
+    pub schedule: String,
+    pub seed: u64,
+    /// Program version that wrote it.
+    pub version: String,
+}
+
+const FLOAT_KEYS: [&str; 5] = [
+    "observations",
+    "next_observations",
+    "actions",
+    "rewards",
+    "costs",
+];
+const FLAG_KEYS: [&str; 2] = ["terminals", "timeouts"];
+const CHUNK_ROWS: usize = 4096;
+
+fn h5<T>(path: &Path, what: &str, r: hdf5::Result<T>) -> Result<T, DataError> {
+    r.map_err(|e| data_error(path, format!("{what}: {e}")))
+}
+
+/// Creates an empty dataset file with its attributes (replacing any file there). Written to a
+/// temporary name and renamed, so a crash never leaves a half-made file.
+pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
+    let tmp = path.with_extension("hdf5.tmp");
+    {
+        let file = h5(path, "create", hdf5::File::create(&tmp))?;
+        let (o, a) = (info.obs_dim, info.act_dim);
+        for (key, cols) in [
+            ("observations", o),
+            ("next_observations", o),
+            ("actions", a),
+        ] {
+            h5(
+                path,
+                key,
+                file.new_dataset::<f32>()
+                    .chunk((CHUNK_ROWS, cols))
+                    .deflate(4)
+                    .shape((hdf5::Extent::resizable(0), hdf5::Extent::fixed(cols)))
+                    .create(key),
+            )?;
+        }
+        for key in ["rewards", "costs"] {
+            h5(
+                path,
+                key,
+                file.new_dataset::<f32>()
+                    .chunk(CHUNK_ROWS)
+                    .deflate(4)
+                    .shape(hdf5::Extent::resizable(0))
+                    .create(key),
+            )?;
+        }
+        for key in FLAG_KEYS {
+            h5(
+                path,
+                key,
+                file.new_dataset::<bool>()
+                    .chunk(CHUNK_ROWS)
+                    .deflate(4)
+                    .shape(hdf5::Extent::resizable(0))
+                    .create(key),
+            )?;
+        }
+        let put_str = |name: &str, value: &str| -> Result<(), DataError> {
+            let v: VarLenUnicode = value
+                .parse()
+                .map_err(|e| data_error(path, format!("attribute {name}: {e:?}")))?;
+            let attr = h5(path, name, file.new_attr::<VarLenUnicode>().create(name))?;
+            h5(path, name, attr.write_scalar(&v))
+        };
+        put_str("env", &info.env)?;
+        put_str("collector", &info.collector)?;
+        put_str("schedule", &info.schedule)?;
+        put_str("version", &info.version)?;
+        for (name, value) in [
+            ("task", info.task as u64),
+            ("obs_dim", info.obs_dim as u64),
+            ("act_dim", info.act_dim as u64),
+            ("seed", info.seed),
+        ] {
+            let attr = h5(path, name, file.new_attr::<u64>().create(name))?;
+            h5(path, name, attr.write_scalar(&value))?;
+        }
+        let attr = h5(path, "budget", file.new_attr::<f64>().create("budget"))?;
+        h5(path, "budget", attr.write_scalar(&info.budget))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| data_error(path, format!("rename: {e}")))
+}
+
+/// Appends transitions at the end of an existing file (opened, extended, closed).
+pub fn append(path: &Path, data: &Transitions) -> Result<usize, DataError> {
+    let file = h5(path, "open for append", hdf5::File::open_rw(path))?;
+    let start = h5(path, "rewards", file.dataset("rewards"))?.shape()[0];
+    let end = start + data.len();
+    let rows = |key: &str, values: &[f32], cols: usize| -> Result<(), DataError> {
+        let ds = h5(path, key, file.dataset(key))?;
+        let arr = Array2::from_shape_vec((data.len(), cols), values.to_vec())
+            .map_err(|e| data_error(path, format!("{key}: {e}")))?;
+        h5(path, key, ds.resize((end, cols)))?;
+        h5(path, key, ds.write_slice(&arr, s![start..end, ..]))
+    };
+    rows("observations", &data.observations, data.obs_dim)?;
+    rows("next_observations", &data.next_observations, data.obs_dim)?;
+    rows("actions", &data.actions, data.act_dim)?;
+    for (key, values) in [("rewards", &data.rewards), ("costs", &data.costs)] {
+        let ds = h5(path, key, file.dataset(key))?;
+        h5(path, key, ds.resize(end))?;
+        h5(
+            path,
+            key,
+            ds.write_slice(&Array1::from_vec(values.clone()), s![start..end]),
+        )?;
+    }
+    for (key, values) in [("terminals", &data.terminals), ("timeouts", &data.timeouts)] {
+        let ds = h5(path, key, file.dataset(key))?;
+        h5(path, key, ds.resize(end))?;
+        h5(
+            path,
+            key,
+            ds.write_slice(&Array1::from_vec(values.clone()), s![start..end]),
+        )?;
+    }
+    h5(path, "flush", file.flush())?;
+    Ok(end)
+}
+
+/// Cuts the file back to its first `len` transitions (undoing an append that was not
+/// committed before an interruption).
+pub fn truncate(path: &Path, len: usize) -> Result<(), DataError> {
+    let file = h5(path, "open for truncation", hdf5::File::open_rw(path))?;
+    for key in FLOAT_KEYS.iter().chain(&FLAG_KEYS) {
+        let ds = h5(path, key, file.dataset(key))?;
+        let mut shape = ds.shape();
+        if shape[0] > len {
+            shape[0] = len;
+            h5(path, key, ds.resize(shape))?;
+        }
+    }
+    h5(path, "flush", file.flush())
+}
+
+/// Number of transitions in a dataset file.
+pub fn count(path: &Path) -> Result<usize, DataError> {
+    let file = open(path)?;
+    Ok(h5(path, "rewards", file.dataset("rewards"))?.shape()[0])
+}
+
+fn open(path: &Path) -> Result<hdf5::File, DataError> {
+    if !path.is_file() {
+        return Err(data_error(path, "no such file"));
+    }
+    hdf5::File::open(path).map_err(|_| data_error(path, "not an HDF5 file, or truncated/damaged"))
+}
+
+fn read_floats(
+    path: &Path,
+    file: &hdf5::File,
+    key: &str,
+) -> Result<(Vec<f32>, Vec<usize>), DataError> {
+    let ds = file
+        .dataset(key)
+        .map_err(|_| data_error(path, format!("missing dataset `{key}`")))?;
+    let values = h5(path, key, ds.read_raw::<f32>())?;
+    Ok((values, ds.shape()))
+}
+
+/// Flags stored as bool (h5py's enum), integers or floats: non-zero is true.
+fn read_flags(
+    path: &Path,
+    file: &hdf5::File,
+    key: &str,
+) -> Result<(Vec<bool>, Vec<usize>), DataError> {
+    let ds = file
+        .dataset(key)
+        .map_err(|_| data_error(path, format!("missing dataset `{key}`")))?;
+    let descriptor = h5(path, key, ds.dtype().and_then(|t| t.to_descriptor()))?;
+    let values = match descriptor {
+        TypeDescriptor::Boolean => h5(path, key, ds.read_raw::<bool>())?,
+        TypeDescriptor::Float(_) => h5(path, key, ds.read_raw::<f64>())?
+            .into_iter()
+            .map(|v| v != 0.0)
+            .collect(),
+        TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_) | TypeDescriptor::Enum(_) => {
+            h5(path, key, ds.read_raw::<i64>())?
+                .into_iter()
+                .map(|v| v != 0)
+                .collect()
+        }
+        other => {
+            return Err(data_error(
+                path,
+                format!("`{key}` has unsupported type {other:?}"),
+            ))
+        }
+    };
+    Ok((values, ds.shape()))
+}
+
+/// Reads a DSRL-layout file; checks that the datasets exist and their shapes agree.
+pub fn read(path: &Path) -> Result<(Transitions, DatasetInfo), DataError> {
+    let file = open(path)?;
+    let (observations, obs_shape) = read_floats(path, &file, "observations")?;
+    let (next_observations, next_shape) = read_floats(path, &file, "next_observations")?;
+    let (actions, act_shape) = read_floats(path, &file, "actions")?;
+    let (rewards, rew_shape) = read_floats(path, &file, "rewards")?;
+    let (costs, cost_shape) = read_floats(path, &file, "costs")?;
+    let (terminals, term_shape) = read_flags(path, &file, "terminals")?;
+    let (timeouts, time_shape) = read_flags(path, &file, "timeouts")?;
+    let n = rew_shape.first().copied().unwrap_or(0);
+    let two_d = |key: &str, shape: &[usize]| -> Result<usize, DataError> {
+        match shape {
+            [rows, cols] if *rows == n => Ok(*cols),
+            _ => Err(data_error(
+                path,
+                format!("`{key}` has shape {shape:?}, expected ({n}, dim) like `rewards` ({n})"),
+            )),
+        }
+    };
+    let obs_dim = two_d("observations", &obs_shape)?;
+    if two_d("next_observations", &next_shape)? != obs_dim {
+        return Err(data_error(
+            path,
+            format!("`next_observations` has shape {next_shape:?}, `observations` {obs_shape:?}"),
+        ));
+    }
+    let act_dim = two_d("actions", &act_shape)?;
+    for (key, shape) in [
+        ("costs", &cost_shape),
+        ("terminals", &term_shape),
+        ("timeouts", &time_shape),
+    ] {
+        if shape.as_slice() != [n] {
+            return Err(data_error(
+                path,
+                format!("`{key}` has shape {shape:?}, expected ({n}) like `rewards`"),
+            ));
+        }
+    }
+    let info = read_info(&file, obs_dim, act_dim);
+    Ok((
+        Transitions {
+            obs_dim,
+            act_dim,
+            observations,
+            next_observations,
+            actions,
+            rewards,
+            costs,
+            terminals,
+            timeouts,
+        },
+        info,
+    ))
+}
+
+/// Attributes, where present (files from elsewhere may have none).
+fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
+    let string = |name: &str| -> String {
+        file.attr(name)
+            .and_then(|a| a.read_scalar::<VarLenUnicode>())
+            .map(|v| v.as_str().to_string())
+            .unwrap_or_default()
+    };
+    let number =
+        |name: &str| -> Option<u64> { file.attr(name).and_then(|a| a.read_scalar::<u64>()).ok() };
+    DatasetInfo {
+        env: string("env"),
+        task: number("task").unwrap_or(0) as usize,
+        budget: file
+            .attr("budget")
+            .and_then(|a| a.read_scalar::<f64>())
+            .unwrap_or(f64::NAN),
+        obs_dim,
+        act_dim,
+        collector: string("collector"),
+        schedule: string("schedule"),
+        seed: number("seed").unwrap_or(0),
+        version: string("version"),
+    }
+}
+
+/// Writes a whole set to a new file (temporary name, then renamed).
+pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), DataError> {
+    let tmp = path.with_extension("hdf5.part");
+    create(&tmp, info)?;
+    append(&tmp, data)?;
+    std::fs::rename(&tmp, path).map_err(|e| data_error(path, format!("rename: {e}")))
+}

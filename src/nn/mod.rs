@@ -1,0 +1,186 @@
+//! Neural-network building blocks on candle: MLPs initialised from our own seeded RNG (candle's
+//! CPU RNG cannot be seeded), flat parameter vectors, and a checkpointable Adam.
+
+pub mod adam;
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Hidden-layer nonlinearity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Activation {
+    Tanh,
+    Relu,
+}
+
+impl Activation {
+    fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Tanh => x.tanh(),
+            Activation::Relu => x.relu(),
+        }
+    }
+}
+
+/// A dense layer `y = x W + b`; `weight` is (in, out), `bias` is (out).
+pub struct Linear {
+    pub weight: Var,
+    pub bias: Var,
+}
+
+/// A multi-layer perceptron with a linear output layer.
+pub struct Mlp {
+    pub layers: Vec<Linear>,
+    pub activation: Activation,
+}
+
+impl Mlp {
+    /// Layer sizes `[in, hidden..., out]`; weights and biases ~ U(-1/sqrt(in), 1/sqrt(in)) per
+    /// layer (PyTorch's default), drawn from `rng` in layer order.
+    pub fn new(
+        sizes: &[usize],
+        activation: Activation,
+        rng: &mut ChaCha8Rng,
+        dtype: DType,
+    ) -> Result<Mlp> {
+        assert!(sizes.len() >= 2, "an MLP needs input and output sizes");
+        let layers = sizes
+            .windows(2)
+            .map(|w| {
+                let (fan_in, fan_out) = (w[0], w[1]);
+                let bound = 1.0 / (fan_in as f64).sqrt();
+                let mut draw = |n: usize| -> Vec<f64> {
+                    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+                };
+                let weight =
+                    Tensor::from_vec(draw(fan_in * fan_out), (fan_in, fan_out), &Device::Cpu)?
+                        .to_dtype(dtype)?;
+                let bias =
+                    Tensor::from_vec(draw(fan_out), fan_out, &Device::Cpu)?.to_dtype(dtype)?;
+                Ok(Linear {
+                    weight: Var::from_tensor(&weight)?,
+                    bias: Var::from_tensor(&bias)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Mlp { layers, activation })
+    }
+
+    /// Output for a batch `x` (n, in) -> (n, out).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = h
+                .matmul(layer.weight.as_tensor())?
+                .broadcast_add(layer.bias.as_tensor())?;
+            if i < last {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// Forward pass and its directional derivative with respect to the parameters: for the
+    /// parameter tangent `tangent` (one tensor per var, in [`Mlp::vars`] order) returns
+    /// `(f(x), J_theta f(x) . tangent)`, exactly (forward-mode, tanh hidden layers only).
+    pub fn jvp(&self, x: &Tensor, tangent: &[Tensor]) -> Result<(Tensor, Tensor)> {
+        assert_eq!(
+            self.activation,
+            Activation::Tanh,
+            "jvp is written for tanh MLPs"
+        );
+        assert_eq!(tangent.len(), 2 * self.layers.len(), "one tangent per var");
+        let mut h = x.clone();
+        let mut dh: Option<Tensor> = None;
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (dw, db) = (&tangent[2 * i], &tangent[2 * i + 1]);
+            let w = layer.weight.as_tensor();
+            let pre = h.matmul(w)?.broadcast_add(layer.bias.as_tensor())?;
+            let mut dpre = h.matmul(dw)?.broadcast_add(db)?;
+            if let Some(dh) = &dh {
+                dpre = (dpre + dh.matmul(w)?)?;
+            }
+            if i < last {
+                let out = pre.tanh()?;
+                let slope = (1.0 - out.sqr()?)?;
+                dh = Some((dpre * slope)?);
+                h = out;
+            } else {
+                h = pre;
+                dh = Some(dpre);
+            }
+        }
+        Ok((h, dh.expect("at least one layer")))
+    }
+
+    /// The trainable variables: weight, bias of each layer in order.
+    pub fn vars(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
+            .collect()
+    }
+}
+
+/// Total number of scalars in `vars`.
+pub fn num_params(vars: &[Var]) -> usize {
+    vars.iter().map(|v| v.elem_count()).sum()
+}
+
+/// The values of `vars` concatenated (row-major), as f64.
+pub fn flatten(vars: &[Var]) -> Result<Vec<f64>> {
+    let mut out = Vec::with_capacity(num_params(vars));
+    for v in vars {
+        out.extend(
+            v.as_tensor()
+                .flatten_all()?
+                .to_dtype(DType::F64)?
+                .to_vec1::<f64>()?,
+        );
+    }
+    Ok(out)
+}
+
+/// Splits a flat vector into tensors shaped like `vars` (and of their dtype).
+pub fn unflatten(vars: &[Var], flat: &[f64]) -> Result<Vec<Tensor>> {
+    assert_eq!(flat.len(), num_params(vars), "flat vector length");
+    let mut offset = 0;
+    vars.iter()
+        .map(|v| {
+            let n = v.elem_count();
+            let t = Tensor::from_slice(&flat[offset..offset + n], v.shape(), &Device::Cpu)?
+                .to_dtype(v.dtype())?;
+            offset += n;
+            Ok(t)
+        })
+        .collect()
+}
+
+/// Sets `vars` from a flat vector.
+pub fn assign(vars: &[Var], flat: &[f64]) -> Result<()> {
+    for (v, t) in vars.iter().zip(unflatten(vars, flat)?) {
+        v.set(&t)?;
+    }
+    Ok(())
+}
+
+/// The gradients of `vars` in `grads`, concatenated (zeros where a var has none).
+pub fn flat_grad(grads: &candle_core::backprop::GradStore, vars: &[Var]) -> Result<Vec<f64>> {
+    let mut out = Vec::with_capacity(num_params(vars));
+    for v in vars {
+        match grads.get(v.as_tensor()) {
+            Some(g) => out.extend(g.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?),
+            None => out.extend(std::iter::repeat_n(0.0, v.elem_count())),
+        }
+    }
+    Ok(out)
+}
+
+/// A (rows, cols) f32 tensor from row-major data.
+pub fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> Result<Tensor> {
+    Tensor::from_vec(data, (rows, cols), &Device::Cpu)
+}
