@@ -147,9 +147,13 @@ pub struct CpoDual {
     pub nu: f64,
 }
 
-/// Solves the CPO dual (Achiam et al. 2017, appendix; as in the reference implementations).
+/// Solves the CPO dual (Achiam et al. 2017, appendix) of: maximise `g'x` subject to
+/// `c + b'x <= 0` and `x'Hx / 2 <= delta`, where g is the gradient of the reward surrogate
+/// (to be increased) and b that of the cost surrogate; `b_norm_sq = b'b`.
 pub fn cpo_dual(q: f64, r: f64, s: f64, c: f64, delta: f64, b_norm_sq: f64) -> CpoDual {
     const EPS: f64 = 1e-8;
+    // The closed forms below are written for the gradient of the loss -g, whose r is -r.
+    let r = -r;
     let trpo = |case| CpoDual {
         case,
         lambda: (q / (2.0 * delta)).sqrt(),
@@ -175,9 +179,10 @@ pub fn cpo_dual(q: f64, r: f64, s: f64, c: f64, delta: f64, b_norm_sq: f64) -> C
     } else {
         CpoCase::InfeasibleReachable
     };
+    // f_a holds where lambda c - r > 0, f_b where lambda c - r <= 0 (lambda >= 0).
     let ratio = r / c;
     let (mut range_a, mut range_b) = ((0.0, ratio), (ratio, f64::INFINITY));
-    if c < 0.0 {
+    if c >= 0.0 {
         std::mem::swap(&mut range_a, &mut range_b);
     }
     let project = |x: f64, (lo, hi): (f64, f64)| x.min(hi).max(lo);
@@ -411,7 +416,8 @@ pub fn update_policy(
     let vars = policy.vars();
     let theta_old = nn::flatten(&vars)?;
     let old_mean = policy.mean.forward(&batch.obs)?.detach();
-    let old_log_std = policy.log_std.as_tensor().detach();
+    // A copy: `detach` would share storage with the var the line search overwrites.
+    let old_log_std = policy.log_std.as_tensor().copy()?.detach();
     let logp_old = gaussian_log_prob(&old_mean, &old_log_std, &batch.actions)?.detach();
 
     let (surr, surr_cost) = surrogates(policy, batch, &logp_old)?;

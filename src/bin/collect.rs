@@ -11,6 +11,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "collect",
@@ -52,6 +55,16 @@ struct RunArgs {
 enum Command {
     /// Summarise and validate a dataset file.
     Info { file: PathBuf },
+    /// Convert one of the authors' per-task .npz files into our HDF5 layout.
+    ImportNpz {
+        input: PathBuf,
+        #[arg(long)]
+        env: String,
+        #[arg(long)]
+        task: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -86,6 +99,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Info { file }) => info(&file),
+        Some(Command::ImportNpz {
+            input,
+            env,
+            task,
+            out,
+        }) => import_npz(&input, &env, task, &out),
         None => run(cli.run),
     };
     match result {
@@ -233,4 +252,35 @@ fn info(path: &Path) -> Result<(), CliError> {
             problems.len()
         )))
     }
+}
+
+fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), CliError> {
+    let meta = MetaEnv::load(env)?;
+    meta.spec.check_task(task)?;
+    let t = data::npz::import(
+        input,
+        meta.obs_dim(),
+        meta.act_dim(),
+        meta.spec.max_episode_steps,
+    )?;
+    let info = data::DatasetInfo {
+        env: env.to_string(),
+        task,
+        budget: meta.spec.budget,
+        obs_dim: t.obs_dim,
+        act_dim: t.act_dim,
+        collector: "import-npz".into(),
+        schedule: input.display().to_string(),
+        seed: 0,
+        version: env!("CARGO_PKG_VERSION").into(),
+    };
+    data::write(out, &t, &info)?;
+    println!(
+        "{}: {} transitions, {} trajectories from {}",
+        out.display(),
+        t.len(),
+        t.trajectories().len(),
+        input.display()
+    );
+    Ok(())
 }

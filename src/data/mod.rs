@@ -2,6 +2,8 @@
 //! datasets `observations`, `next_observations`, `actions`, `rewards`, `costs` as float32,
 //! `terminals`, `timeouts` as bool), written incrementally.
 
+pub mod npz;
+
 use hdf5::types::{TypeDescriptor, VarLenUnicode};
 use ndarray::{s, Array1, Array2};
 use std::path::{Path, PathBuf};

@@ -170,16 +170,19 @@ struct Worker {
     num_envs: usize,
 }
 
-/// `num_envs` environments of one task, split over persistent worker threads, stepped
-/// together; finished episodes reset automatically. Env i draws its resets from stream i.
+/// `num_envs` environments of one task stepped together over `threads` threads: the calling
+/// thread steps the first block itself while persistent workers step the others (one wake-up
+/// fewer per step, and the caller's core is not idle). Finished episodes reset
+/// automatically. Env i draws its resets from stream i.
 pub struct VecEnv {
+    local: Vec<Env>,
     workers: Vec<Worker>,
     num_envs: usize,
     act_dim: usize,
 }
 
 impl VecEnv {
-    /// Creates the envs (env i on worker i mod threads' block) and starts the workers.
+    /// Creates the envs in contiguous blocks per thread and starts the workers.
     pub fn new(
         meta: &MetaEnv,
         task: usize,
@@ -188,17 +191,21 @@ impl VecEnv {
         seed: u64,
     ) -> Result<VecEnv, EnvError> {
         let threads = threads.clamp(1, num_envs.max(1));
-        let mut workers = Vec::with_capacity(threads);
-        let mut first = 0;
-        for w in 0..threads {
-            let count = num_envs / threads + usize::from(w < num_envs % threads);
-            let envs = (first..first + count)
+        let block = |t: usize| num_envs / threads + usize::from(t < num_envs % threads);
+        let make = |range: std::ops::Range<usize>| {
+            range
                 .map(|i| meta.make(task, seed, i as u64))
-                .collect::<Result<Vec<_>, _>>()?;
-            first += count;
+                .collect::<Result<Vec<_>, _>>()
+        };
+        let local = make(0..block(0))?;
+        let mut workers = Vec::with_capacity(threads - 1);
+        let mut first = block(0);
+        for t in 1..threads {
+            let count = block(t);
+            let envs = make(first..first + count)?;
             let (commands, command_rx) = mpsc::channel();
             let (reply_tx, replies) = mpsc::channel();
-            let offset = first - count;
+            let offset = first;
             let handle = thread::spawn(move || worker_loop(envs, offset, command_rx, reply_tx));
             workers.push(Worker {
                 commands,
@@ -206,8 +213,10 @@ impl VecEnv {
                 handle: Some(handle),
                 num_envs: count,
             });
+            first += count;
         }
         Ok(VecEnv {
+            local,
             workers,
             num_envs,
             act_dim: meta.act_dim(),
@@ -226,6 +235,7 @@ impl VecEnv {
                 .send(Command::Reseed(seed, first_stream))
                 .expect("worker alive");
         }
+        handle(&mut self.local, 0, Command::Reseed(seed, first_stream));
     }
 
     /// Resets every env; returns their observations in env order.
@@ -233,33 +243,83 @@ impl VecEnv {
         for w in &self.workers {
             w.commands.send(Command::Reset).expect("worker alive");
         }
-        self.workers
-            .iter()
-            .flat_map(|w| match w.replies.recv().expect("worker alive") {
-                Reply::Reset(obs) => obs,
+        let mut obs = match handle(&mut self.local, 0, Command::Reset) {
+            Some(Reply::Reset(obs)) => obs,
+            _ => unreachable!("a reset replies with observations"),
+        };
+        for w in &self.workers {
+            match w.replies.recv().expect("worker alive") {
+                Reply::Reset(more) => obs.extend(more),
                 Reply::Step(_) => unreachable!("reply to a reset"),
-            })
-            .collect()
+            }
+        }
+        obs
     }
 
     /// Steps every env with its row of `actions` (num_envs x act_dim, row-major).
     pub fn step(&mut self, actions: &[f64]) -> Vec<VecStep> {
         assert_eq!(actions.len(), self.num_envs * self.act_dim, "actions shape");
-        let mut offset = 0;
+        let mut offset = self.local.len() * self.act_dim;
         for w in &self.workers {
             let len = w.num_envs * self.act_dim;
             let chunk = actions[offset..offset + len].to_vec();
             offset += len;
             w.commands.send(Command::Step(chunk)).expect("worker alive");
         }
-        self.workers
-            .iter()
-            .flat_map(|w| match w.replies.recv().expect("worker alive") {
-                Reply::Step(steps) => steps,
+        let local_actions = actions[..self.local.len() * self.act_dim].to_vec();
+        let mut steps = match handle(&mut self.local, 0, Command::Step(local_actions)) {
+            Some(Reply::Step(steps)) => steps,
+            _ => unreachable!("a step replies with steps"),
+        };
+        for w in &self.workers {
+            match recv_spinning(&w.replies).expect("worker alive") {
+                Reply::Step(more) => steps.extend(more),
                 Reply::Reset(_) => unreachable!("reply to a step"),
-            })
-            .collect()
+            }
+        }
+        steps
     }
+}
+
+/// Runs one command on a block of envs whose first env has index `first_index`; a re-seed
+/// has no reply.
+fn handle(envs: &mut [Env], first_index: usize, command: Command) -> Option<Reply> {
+    match command {
+        Command::Reseed(seed, first_stream) => {
+            for (i, env) in envs.iter_mut().enumerate() {
+                env.reseed(seed, first_stream + (first_index + i) as u64);
+            }
+            None
+        }
+        Command::Reset => Some(Reply::Reset(envs.iter_mut().map(Env::reset).collect())),
+        Command::Step(actions) => {
+            let act_dim = actions.len() / envs.len().max(1);
+            Some(Reply::Step(
+                envs.iter_mut()
+                    .zip(actions.chunks_exact(act_dim.max(1)))
+                    .map(|(env, action)| {
+                        let step = env.step(action);
+                        let reset_obs = (step.terminated || step.truncated).then(|| env.reset());
+                        VecStep { step, reset_obs }
+                    })
+                    .collect(),
+            ))
+        }
+    }
+}
+
+/// Receives with a short busy wait first: the next command (or reply) usually arrives within
+/// a fraction of a millisecond, and a futex wake-up costs tens of microseconds each way.
+fn recv_spinning<T>(rx: &mpsc::Receiver<T>) -> Result<T, mpsc::RecvError> {
+    let start = std::time::Instant::now();
+    while start.elapsed() < std::time::Duration::from_micros(300) {
+        match rx.try_recv() {
+            Ok(v) => return Ok(v),
+            Err(mpsc::TryRecvError::Disconnected) => return Err(mpsc::RecvError),
+            Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+        }
+    }
+    rx.recv()
 }
 
 fn worker_loop(
@@ -268,32 +328,11 @@ fn worker_loop(
     commands: mpsc::Receiver<Command>,
     replies: mpsc::Sender<Reply>,
 ) {
-    while let Ok(command) = commands.recv() {
-        let reply = match command {
-            Command::Reseed(seed, first_stream) => {
-                for (i, env) in envs.iter_mut().enumerate() {
-                    env.reseed(seed, first_stream + (first_index + i) as u64);
-                }
-                continue;
+    while let Ok(command) = recv_spinning(&commands) {
+        if let Some(reply) = handle(&mut envs, first_index, command) {
+            if replies.send(reply).is_err() {
+                return;
             }
-            Command::Reset => Reply::Reset(envs.iter_mut().map(Env::reset).collect()),
-            Command::Step(actions) => {
-                let act_dim = actions.len() / envs.len().max(1);
-                Reply::Step(
-                    envs.iter_mut()
-                        .zip(actions.chunks_exact(act_dim.max(1)))
-                        .map(|(env, action)| {
-                            let step = env.step(action);
-                            let reset_obs =
-                                (step.terminated || step.truncated).then(|| env.reset());
-                            VecStep { step, reset_obs }
-                        })
-                        .collect(),
-                )
-            }
-        };
-        if replies.send(reply).is_err() {
-            return;
         }
     }
 }

@@ -2,6 +2,7 @@
 //! CPU RNG cannot be seeded), flat parameter vectors, and a checkpointable Adam.
 
 pub mod adam;
+pub mod ops;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use rand::Rng;
@@ -18,7 +19,7 @@ pub enum Activation {
 impl Activation {
     fn apply(self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Activation::Tanh => x.tanh(),
+            Activation::Tanh => ops::tanh(x),
             Activation::Relu => x.relu(),
         }
     }
@@ -105,7 +106,7 @@ impl Mlp {
                 dpre = (dpre + dh.matmul(w)?)?;
             }
             if i < last {
-                let out = pre.tanh()?;
+                let out = ops::tanh(&pre)?;
                 let slope = (1.0 - out.sqr()?)?;
                 dh = Some((dpre * slope)?);
                 h = out;
