@@ -125,7 +125,7 @@ fn write_with_flags<T: hdf5::H5Type + Clone>(
 fn integer_and_float_flags_are_accepted() {
     let t = sample(3, 2);
     let path = temp("int-flags.hdf5");
-    write_with_flags(&path, &t, |b| i32::from(b));
+    write_with_flags(&path, &t, i32::from);
     assert_eq!(data::read(&path).unwrap().0, t);
     let path = temp("float-flags.hdf5");
     write_with_flags(&path, &t, |b| if b { 1.0f32 } else { 0.0 });

@@ -53,7 +53,7 @@ impl Schedule {
 
     /// Whether trajectories are saved after the epoch that brings the step count to `steps`.
     pub fn is_checkpoint(&self, steps: u64) -> bool {
-        steps >= self.start && steps < self.end && (steps - self.start) % self.spacing == 0
+        steps >= self.start && steps < self.end && (steps - self.start).is_multiple_of(self.spacing)
     }
 
     /// The step count of the last checkpoint (training stops there).
@@ -427,6 +427,42 @@ impl EpochStats {
     }
 }
 
+/// Time spent choosing actions and stepping the envs (the rollout's own cost).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RolloutClock {
+    pub acting: f64,
+    pub stepping: f64,
+    pub steps: u64,
+}
+
+impl RolloutClock {
+    fn act<T>(&mut self, f: impl FnOnce() -> T) -> T {
+        let t = Instant::now();
+        let out = f();
+        self.acting += t.elapsed().as_secs_f64();
+        out
+    }
+    fn step<T>(&mut self, f: impl FnOnce() -> T) -> T {
+        let t = Instant::now();
+        let out = f();
+        self.stepping += t.elapsed().as_secs_f64();
+        out
+    }
+    /// Env steps per second, acting included.
+    pub fn steps_per_s(&self) -> f64 {
+        self.steps as f64 / (self.acting + self.stepping).max(1e-9)
+    }
+    /// Share of the rollout time spent choosing actions.
+    pub fn acting_share(&self) -> f64 {
+        self.acting / (self.acting + self.stepping).max(1e-9)
+    }
+    fn add(&mut self, other: &RolloutClock) {
+        self.acting += other.acting;
+        self.stepping += other.stepping;
+        self.steps += other.steps;
+    }
+}
+
 /// One env's stream of steps in an epoch, cut into segments at episode ends.
 #[derive(Default)]
 struct Segment {
@@ -442,15 +478,19 @@ fn to_f32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
 
+/// Episode statistics of an epoch: count, mean return, mean cost, mean length.
+type EpisodeStats = (usize, f64, f64, f64);
+
 /// Rolls out one epoch and turns it into a CPO batch; returns the batch, the constraint value
-/// c and the episode statistics `(episodes, mean return, mean cost, mean length)`.
+/// c and the episode statistics.
 fn rollout_epoch(
     learner: &Learner,
     venv: &mut VecEnv,
     cfg: &CpoConfig,
     budget: f64,
     rng: &mut rand_chacha::ChaCha8Rng,
-) -> Result<(Batch, f64, (usize, f64, f64, f64)), CollectError> {
+    clock: &mut RolloutClock,
+) -> Result<(Batch, f64, EpisodeStats), CollectError> {
     let n_envs = venv.num_envs();
     let steps_per_env = cfg.steps_per_epoch / n_envs;
     let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
@@ -464,10 +504,11 @@ fn rollout_epoch(
     let mut episodes: Vec<(f64, f64, f64)> = Vec::new();
     for _ in 0..steps_per_env {
         let flat: Vec<f32> = obs.concat();
-        let actions = learner.policy.sample(&flat, n_envs, rng)?;
+        let actions = clock.act(|| learner.policy.sample(&flat, n_envs, rng))?;
         let act_dim = actions.len() / n_envs;
         let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
-        let steps = venv.step(&actions64);
+        let steps = clock.step(|| venv.step(&actions64));
+        clock.steps += n_envs as u64;
         for (i, vs) in steps.into_iter().enumerate() {
             let row = table_obs.len() / obs_dim;
             table_obs.extend_from_slice(&obs[i]);
@@ -576,21 +617,24 @@ fn rollout_trajectories(
     obs_dim: usize,
     act_dim: usize,
     rng: &mut rand_chacha::ChaCha8Rng,
-) -> Result<(Transitions, u64), CollectError> {
+    clock: &mut RolloutClock,
+) -> Result<Transitions, CollectError> {
     let n = venv.num_envs();
     let mut per_env: Vec<Transitions> =
         (0..n).map(|_| Transitions::new(obs_dim, act_dim)).collect();
     let mut done = vec![false; n];
     let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
-    let mut steps = 0u64;
     while done.iter().any(|d| !d) {
-        let actions = policy.sample(&obs.concat(), n, rng)?;
+        let actions = clock.act(|| policy.sample(&obs.concat(), n, rng))?;
         let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
-        for (i, vs) in venv.step(&actions64).into_iter().enumerate() {
+        // Envs whose trajectory is complete still step (the batch is stepped together); only
+        // the useful steps count towards the throughput.
+        let results = clock.step(|| venv.step(&actions64));
+        for (i, vs) in results.into_iter().enumerate() {
             if done[i] {
                 continue;
             }
-            steps += 1;
+            clock.steps += 1;
             let next = to_f32(&vs.step.obs);
             per_env[i].push(
                 &obs[i],
@@ -607,7 +651,7 @@ fn rollout_trajectories(
     }
     let mut all = Transitions::new(obs_dim, act_dim);
     per_env.iter().for_each(|t| all.extend(t));
-    Ok((all, steps))
+    Ok(all)
 }
 
 /// What a finished (or skipped) collection reports.
@@ -618,8 +662,8 @@ pub struct CollectSummary {
     pub env_steps: u64,
     pub transitions: u64,
     pub trajectories: u64,
-    /// Env steps per second over the rollouts of this session (acting included).
-    pub rollout_steps_per_s: f64,
+    /// Rollout time and steps of this session.
+    pub clock: RolloutClock,
     pub seconds: f64,
 }
 
@@ -655,7 +699,7 @@ pub fn collect_task(
                 env_steps: c.env_steps,
                 transitions: c.transitions,
                 trajectories: c.trajectories,
-                rollout_steps_per_s: 0.0,
+                clock: RolloutClock::default(),
                 seconds: 0.0,
             });
         }
@@ -704,18 +748,22 @@ pub fn collect_task(
     )?;
     let total_epochs = settings.epochs();
     let start = Instant::now();
-    let (mut rollout_steps, mut rollout_seconds) = (0u64, 0f64);
+    let mut session_clock = RolloutClock::default();
     while learner.counters.epoch < total_epochs {
         let epoch = learner.counters.epoch;
         let epoch_start = Instant::now();
+        let mut clock = RolloutClock::default();
         venv.reseed(settings.seed, 2 + epoch * cfg.num_envs as u64);
         let mut rng = derived_rng(settings.seed, 2, epoch);
-        let t0 = Instant::now();
-        let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) =
-            rollout_epoch(&learner, &mut venv, cfg, meta.spec.budget, &mut rng)?;
-        let mut rollout_time = t0.elapsed().as_secs_f64();
-        let mut epoch_rollout_steps =
-            cfg.steps_per_epoch as u64 / cfg.num_envs as u64 * cfg.num_envs as u64;
+        let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) = rollout_epoch(
+            &learner,
+            &mut venv,
+            cfg,
+            meta.spec.budget,
+            &mut rng,
+            &mut clock,
+        )?;
+        let training_steps = clock.steps;
 
         let update = cpo::update_policy(&learner.policy, &batch, c, cfg)?;
         let (value, cost_value) = (&mut learner.value, &mut learner.cost_value);
@@ -727,7 +775,7 @@ pub fn collect_task(
         let (value_loss, cost_value_loss) = (value_loss?, cost_value_loss?);
 
         learner.counters.epoch += 1;
-        learner.counters.env_steps += epoch_rollout_steps;
+        learner.counters.env_steps += training_steps;
         let mut saved = 0;
         if settings.schedule.is_checkpoint(learner.counters.env_steps) {
             dataset_venv.reseed(
@@ -735,24 +783,21 @@ pub fn collect_task(
                 1_000_000_000 + epoch * settings.trajectories as u64,
             );
             let mut rng = derived_rng(settings.seed, 3, epoch);
-            let t1 = Instant::now();
-            let (trajectories, steps) = rollout_trajectories(
+            let trajectories = rollout_trajectories(
                 &learner.policy,
                 &mut dataset_venv,
                 obs_dim,
                 act_dim,
                 &mut rng,
+                &mut clock,
             )?;
-            rollout_time += t1.elapsed().as_secs_f64();
-            epoch_rollout_steps += steps;
             let end = data::append(&files.dataset, &trajectories)?;
             saved = settings.trajectories as u64;
             learner.counters.transitions = end as u64;
             learner.counters.trajectories += saved;
         }
         learner.counters.finished = learner.counters.epoch >= total_epochs;
-        rollout_steps += epoch_rollout_steps;
-        rollout_seconds += rollout_time;
+        session_clock.add(&clock);
         let stats = EpochStats {
             epoch: learner.counters.epoch,
             env_steps: learner.counters.env_steps,
@@ -766,7 +811,7 @@ pub fn collect_task(
             value_loss,
             cost_value_loss,
             saved_trajectories: saved,
-            rollout_steps_per_s: epoch_rollout_steps as f64 / rollout_time.max(1e-9),
+            rollout_steps_per_s: clock.steps_per_s(),
             seconds: epoch_start.elapsed().as_secs_f64(),
         };
         // The progress row first, then the state: a resume truncates rows past its epoch.
@@ -785,7 +830,7 @@ pub fn collect_task(
         env_steps: c.env_steps,
         transitions: c.transitions,
         trajectories: c.trajectories,
-        rollout_steps_per_s: rollout_steps as f64 / rollout_seconds.max(1e-9),
+        clock: session_clock,
         seconds: start.elapsed().as_secs_f64(),
     })
 }

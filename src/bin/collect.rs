@@ -182,14 +182,16 @@ fn run(args: RunArgs) -> Result<(), CliError> {
             );
         } else {
             println!(
-                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s (acting included); curve {}",
+                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads (acting included, {:.0} % of rollout time); curve {}",
                 summary.epochs,
                 summary.env_steps,
                 summary.trajectories,
                 summary.transitions,
                 files.dataset.display(),
                 summary.seconds,
-                summary.rollout_steps_per_s,
+                summary.clock.steps_per_s(),
+                settings.threads,
+                100.0 * summary.clock.acting_share(),
                 files.progress.display()
             );
         }

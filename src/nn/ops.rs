@@ -6,6 +6,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 /// tanh for f32 as a rational function (the odd 13/even 6 minimax form used by Eigen and XLA),
 /// clamped where it saturates; within 2e-7 of libm's tanh (tested).
 #[inline(always)]
+// The coefficients are the published ones, digit for digit.
+#[allow(clippy::excessive_precision)]
 pub fn tanh_f32(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;
     let x = x.clamp(-CLAMP, CLAMP);
