@@ -452,10 +452,6 @@ impl RolloutClock {
     pub fn steps_per_s(&self) -> f64 {
         self.steps as f64 / (self.acting + self.stepping).max(1e-9)
     }
-    /// Share of the rollout time spent choosing actions.
-    pub fn acting_share(&self) -> f64 {
-        self.acting / (self.acting + self.stepping).max(1e-9)
-    }
     fn add(&mut self, other: &RolloutClock) {
         self.acting += other.acting;
         self.stepping += other.stepping;

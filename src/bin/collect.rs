@@ -182,7 +182,7 @@ fn run(args: RunArgs) -> Result<(), CliError> {
             );
         } else {
             println!(
-                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads (acting included, {:.0} % of rollout time); curve {}",
+                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads, acting included (per env step: {:.1} us stepping, {:.1} us acting); curve {}",
                 summary.epochs,
                 summary.env_steps,
                 summary.trajectories,
@@ -191,7 +191,8 @@ fn run(args: RunArgs) -> Result<(), CliError> {
                 summary.seconds,
                 summary.clock.steps_per_s(),
                 settings.threads,
-                100.0 * summary.clock.acting_share(),
+                1e6 * summary.clock.stepping / summary.clock.steps.max(1) as f64,
+                1e6 * summary.clock.acting / summary.clock.steps.max(1) as f64,
                 files.progress.display()
             );
         }
