@@ -53,6 +53,22 @@ pub fn models_dir() -> PathBuf {
     project_root().join("models")
 }
 
+/// Sorted stems of the `.toml` files in `dir` (the names of envs, profiles...).
+pub fn toml_stems(dir: &Path) -> Result<Vec<String>, ConfigError> {
+    let entries = std::fs::read_dir(dir).map_err(|source| ConfigError::Read {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let mut names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
+        .collect();
+    names.sort();
+    Ok(names)
+}
+
 /// Reads a TOML file into `T`; unknown keys are errors (types use `deny_unknown_fields`).
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {

@@ -1,6 +1,8 @@
 //! The `envs` command lines that later tests and scripts rely on.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{project_copy, temp_dir};
 use std::process::{Command, Output};
 
 fn envs(args: &[&str]) -> Output {
@@ -12,12 +14,6 @@ fn envs(args: &[&str]) -> Output {
 
 fn text(bytes: &[u8]) -> String {
     String::from_utf8_lossy(bytes).into_owned()
-}
-
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("costa-cli-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }
 
 #[test]
@@ -248,25 +244,9 @@ fn replay_rejects_bad_inputs_naming_the_file() {
     }
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 #[test]
 fn a_model_that_fails_to_load_gives_mujocos_message() {
-    let home = temp_dir("home");
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    copy_dir(&root.join("assets"), &home.join("assets"));
-    copy_dir(&root.join("models"), &home.join("models"));
+    let home = project_copy("home");
     let model = home.join("models/half_cheetah.xml");
     let broken = std::fs::read_to_string(&model)
         .unwrap()

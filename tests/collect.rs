@@ -1,36 +1,16 @@
 //! `collect` end to end on small real runs: the dataset, `collect info`, skipping a finished
 //! task, and an interrupted collection that resumes to exactly the uninterrupted result.
 
+mod common;
+
+use common::{project_copy, temp_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("costa-collect-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
-
 /// A project root with the real assets and models plus a longer smoke profile.
 fn home_with_long_smoke() -> PathBuf {
-    let home = temp_dir("home");
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    copy_dir(&root.join("assets"), &home.join("assets"));
-    copy_dir(&root.join("models"), &home.join("models"));
+    let home = project_copy("home");
     let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();
     let long = smoke.replace(
         "schedule = \"600:3000:600\"",

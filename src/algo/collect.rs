@@ -108,7 +108,7 @@ impl CollectSettings {
     ) -> Result<Self, ConfigError> {
         let profile_path = config::assets_dir().join(format!("profiles/{profile}.toml"));
         if !profile_path.is_file() {
-            let names = list_stems(&config::assets_dir().join("profiles"));
+            let names = config::toml_stems(&config::assets_dir().join("profiles"))?;
             return Err(ConfigError::invalid(
                 &profile_path,
                 "profile",
@@ -179,20 +179,6 @@ impl CollectSettings {
     pub fn epochs(&self) -> u64 {
         self.schedule.last_checkpoint() / self.cpo.steps_per_epoch as u64
     }
-}
-
-/// Sorted stems of the `.toml` files in a directory.
-pub fn list_stems(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
-        .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
-        .collect();
-    names.sort();
-    names
 }
 
 /// Errors of a collection.

@@ -140,14 +140,6 @@ impl Env {
     pub fn meta(&self) -> &MetaEnv {
         &self.meta
     }
-    /// The task index.
-    pub fn task(&self) -> usize {
-        self.task
-    }
-    /// Steps taken in the current episode.
-    pub fn elapsed_steps(&self) -> usize {
-        self.steps
-    }
     /// Re-seeds the reset noise (for independent episodes from any worker).
     pub fn reseed(&mut self, seed: u64, stream: u64) {
         self.rng = ChaCha8Rng::seed_from_u64(seed);

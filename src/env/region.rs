@@ -119,18 +119,6 @@ impl Region {
         }
     }
 
-    /// Whether membership depends on velocity rather than position (drawn differently).
-    pub fn is_velocity_region(&self) -> bool {
-        match self {
-            Region::SpeedAbove { .. } => true,
-            Region::Union { of } | Region::Intersection { of } => {
-                of.iter().any(Region::is_velocity_region)
-            }
-            Region::Complement { of } => of.is_velocity_region(),
-            _ => false,
-        }
-    }
-
     /// Checks the parameters (finite numbers, non-negative sizes, ordered ranges); the error
     /// names the offending field.
     pub fn validate(&self) -> Result<(), String> {

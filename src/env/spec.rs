@@ -301,19 +301,7 @@ impl EnvSpec {
 
 /// Names of all meta-environments (the stems of `assets/envs/*.toml`), sorted.
 pub fn env_names() -> Result<Vec<String>, ConfigError> {
-    let dir = config::assets_dir().join("envs");
-    let entries = std::fs::read_dir(&dir).map_err(|source| ConfigError::Read {
-        path: dir.clone(),
-        source,
-    })?;
-    let mut names: Vec<String> = entries
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
-        .filter_map(|p| p.file_stem().map(|s| s.to_string_lossy().into_owned()))
-        .collect();
-    names.sort();
-    Ok(names)
+    config::toml_stems(&config::assets_dir().join("envs"))
 }
 
 /// Errors of environment construction and selection.
