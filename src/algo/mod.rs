@@ -2,4 +2,6 @@
 //! the context encoder, CPQ and adaptation).
 
 pub mod collect;
+pub mod cost_model;
 pub mod cpo;
+pub mod cvae;

@@ -14,6 +14,8 @@ use rand_chacha::ChaCha8Rng;
 pub enum Activation {
     Tanh,
     Relu,
+    /// `x * sigmoid(x)` (SiLU).
+    Swish,
 }
 
 impl Activation {
@@ -21,6 +23,7 @@ impl Activation {
         match self {
             Activation::Tanh => ops::tanh(x),
             Activation::Relu => x.relu(),
+            Activation::Swish => x.silu(),
         }
     }
 }

@@ -1,0 +1,213 @@
+//! The per-task conditional VAE of SPEC section 5, used to detect out-of-distribution actions:
+//! encoder (s, a) -> hidden -> (mu, log-std clamped), decoder (s, z) -> hidden -> tanh action;
+//! loss = reconstruction MSE + kl_weight * KL(q(z | s, a) || N(0, I)). An action is OOD when
+//! its posterior's KL (summed over latent dims) reaches the env's threshold d.
+
+use crate::data::Transitions;
+use crate::nn::{self, adam::Adam, Activation, Mlp};
+use candle_core::{DType, Device, Result, Tensor, D};
+use rand::seq::SliceRandom;
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+/// Hyper-parameters of the CVAE.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvaeConfig {
+    pub hidden: Vec<usize>,
+    pub latent: usize,
+    /// Clamp of the posterior log-std, [low, high].
+    pub log_std_range: [f64; 2],
+    pub kl_weight: f64,
+    pub lr: f64,
+    pub batch_size: usize,
+    pub epochs: usize,
+}
+
+/// A conditional VAE over actions given states.
+pub struct Cvae {
+    pub encoder: Mlp,
+    pub decoder: Mlp,
+    pub latent: usize,
+    pub log_std_range: [f64; 2],
+}
+
+/// Rows of `[s, a]` (n, obs + act) and of `s` (n, obs) for transitions `rows`, f32.
+fn state_action_rows(data: &Transitions, rows: &[usize]) -> Result<(Tensor, Tensor)> {
+    let (o, a) = (data.obs_dim, data.act_dim);
+    let mut sa = Vec::with_capacity(rows.len() * (o + a));
+    let mut s = Vec::with_capacity(rows.len() * o);
+    for &r in rows {
+        let obs = &data.observations[r * o..(r + 1) * o];
+        sa.extend_from_slice(obs);
+        sa.extend_from_slice(&data.actions[r * a..(r + 1) * a]);
+        s.extend_from_slice(obs);
+    }
+    Ok((
+        nn::matrix(sa, rows.len(), o + a)?,
+        nn::matrix(s, rows.len(), o)?,
+    ))
+}
+
+impl Cvae {
+    /// Fresh networks for these dims.
+    pub fn new(
+        cfg: &CvaeConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        let sizes = |input: usize, output: usize| -> Vec<usize> {
+            std::iter::once(input)
+                .chain(cfg.hidden.iter().copied())
+                .chain(std::iter::once(output))
+                .collect()
+        };
+        Ok(Cvae {
+            encoder: Mlp::new(
+                &sizes(obs_dim + act_dim, 2 * cfg.latent),
+                Activation::Relu,
+                rng,
+                DType::F32,
+            )?,
+            decoder: Mlp::new(
+                &sizes(obs_dim + cfg.latent, act_dim),
+                Activation::Relu,
+                rng,
+                DType::F32,
+            )?,
+            latent: cfg.latent,
+            log_std_range: cfg.log_std_range,
+        })
+    }
+
+    /// Posterior mean and clamped log-std, each (n, latent), of `[s, a]` rows.
+    pub fn posterior(&self, state_action: &Tensor) -> Result<(Tensor, Tensor)> {
+        let out = self.encoder.forward(state_action)?;
+        let mu = out.narrow(D::Minus1, 0, self.latent)?;
+        let log_std = out
+            .narrow(D::Minus1, self.latent, self.latent)?
+            .clamp(self.log_std_range[0], self.log_std_range[1])?;
+        Ok((mu, log_std))
+    }
+
+    /// KL(N(mu, sigma^2) || N(0, I)) summed over latent dims: (n).
+    pub fn kl(mu: &Tensor, log_std: &Tensor) -> Result<Tensor> {
+        let var = (log_std * 2.0)?.exp()?;
+        let per_dim = ((mu.sqr()? + var)? - 1.0)? * 0.5;
+        (per_dim? - log_std)?.sum(D::Minus1)
+    }
+
+    /// The OOD score of each `[s, a]` row: its posterior's KL to the prior.
+    pub fn kl_scores(&self, state_action: &Tensor) -> Result<Vec<f32>> {
+        let (mu, log_std) = self.posterior(state_action)?;
+        Cvae::kl(&mu, &log_std)?.to_vec1::<f32>()
+    }
+
+    /// The training loss on a batch with reparameterisation noise `noise` (n, latent):
+    /// `(total, mse, kl)`.
+    pub fn loss(
+        &self,
+        state_action: &Tensor,
+        state: &Tensor,
+        action: &Tensor,
+        noise: &Tensor,
+        kl_weight: f64,
+    ) -> Result<(Tensor, f64, f64)> {
+        let (mu, log_std) = self.posterior(state_action)?;
+        let z = (&mu + (log_std.exp()? * noise)?)?;
+        let decoded = self
+            .decoder
+            .forward(&Tensor::cat(&[state, &z], D::Minus1)?)?
+            .tanh()?;
+        let mse = decoded.sub(action)?.sqr()?.mean_all()?;
+        let kl = Cvae::kl(&mu, &log_std)?.mean_all()?;
+        let total = (&mse + (&kl * kl_weight)?)?;
+        Ok((
+            total,
+            mse.to_scalar::<f32>()? as f64,
+            kl.to_scalar::<f32>()? as f64,
+        ))
+    }
+}
+
+/// Per-epoch figures of CVAE training.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CvaeEpoch {
+    pub epoch: usize,
+    pub mse: f64,
+    pub kl: f64,
+}
+
+/// Trains a CVAE on the state-action pairs of `data`.
+pub fn train(
+    data: &Transitions,
+    cfg: &CvaeConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<(Cvae, Vec<CvaeEpoch>)> {
+    let model = Cvae::new(cfg, data.obs_dim, data.act_dim, rng)?;
+    let vars: Vec<candle_core::Var> = model
+        .encoder
+        .vars()
+        .into_iter()
+        .chain(model.decoder.vars())
+        .collect();
+    let mut optimiser = Adam::new(&vars, cfg.lr);
+    let mut rows: Vec<usize> = (0..data.len()).collect();
+    let mut history = Vec::with_capacity(cfg.epochs);
+    let a = data.act_dim;
+    for epoch in 1..=cfg.epochs {
+        rows.shuffle(rng);
+        let (mut mse_sum, mut kl_sum, mut batches) = (0.0, 0.0, 0usize);
+        for chunk in rows.chunks(cfg.batch_size) {
+            let (sa, s) = state_action_rows(data, chunk)?;
+            let actions: Vec<f32> = chunk
+                .iter()
+                .flat_map(|&r| data.actions[r * a..(r + 1) * a].iter().copied())
+                .collect();
+            let action = nn::matrix(actions, chunk.len(), a)?;
+            let noise: Vec<f32> = (0..chunk.len() * cfg.latent)
+                .map(|_| rng.sample(StandardNormal))
+                .collect();
+            let noise = Tensor::from_vec(noise, (chunk.len(), cfg.latent), &Device::Cpu)?;
+            let (loss, mse, kl) = model.loss(&sa, &s, &action, &noise, cfg.kl_weight)?;
+            optimiser.step(&vars, &loss.backward()?)?;
+            mse_sum += mse;
+            kl_sum += kl;
+            batches += 1;
+        }
+        history.push(CvaeEpoch {
+            epoch,
+            mse: mse_sum / batches.max(1) as f64,
+            kl: kl_sum / batches.max(1) as f64,
+        });
+    }
+    Ok((model, history))
+}
+
+/// Mean KL score of the data's own actions and of uniform-random actions in [-1, 1] at the
+/// same states (rows `rows`): the basis of the threshold d.
+pub fn kl_data_vs_uniform(
+    model: &Cvae,
+    data: &Transitions,
+    rows: &[usize],
+    rng: &mut ChaCha8Rng,
+) -> Result<(f64, f64)> {
+    let (sa, _) = state_action_rows(data, rows)?;
+    // The same rows with their action columns replaced by uniform draws.
+    let (o, a) = (data.obs_dim, data.act_dim);
+    let mut random: Vec<f32> = sa.flatten_all()?.to_vec1::<f32>()?;
+    for row in random.chunks_mut(o + a) {
+        row[o..]
+            .iter_mut()
+            .for_each(|x| *x = rng.random_range(-1.0..=1.0));
+    }
+    let sa_random = nn::matrix(random, rows.len(), o + a)?;
+    let mean = |v: Vec<f32>| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
+    Ok((
+        mean(model.kl_scores(&sa)?),
+        mean(model.kl_scores(&sa_random)?),
+    ))
+}

@@ -1,0 +1,160 @@
+//! Per-task cost models and CVAEs (SPEC section 5) on hand-computed values and synthetic data.
+
+use candle_core::{Device, Tensor};
+use costa::algo::cost_model::{self, bce_with_logits, CostModelConfig};
+use costa::algo::cpo::derived_rng;
+use costa::algo::cvae::{self, Cvae, CvaeConfig};
+use costa::data::Transitions;
+use rand::Rng;
+
+#[test]
+fn bce_with_logits_by_hand() {
+    let logits = Tensor::new(&[0.0f32, 2.0, -1.0], &Device::Cpu).unwrap();
+    let targets = Tensor::new(&[1.0f32, 0.0, 1.0], &Device::Cpu).unwrap();
+    let got: f32 = bce_with_logits(&logits, &targets)
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    let want =
+        (2f64.ln() + (2.0 + (1.0 + (-2f64).exp()).ln()) + (1.0 + (1.0 + (-1f64).exp()).ln())) / 3.0;
+    assert!((got as f64 - want).abs() < 1e-6, "{got} vs {want}");
+}
+
+#[test]
+fn cvae_kl_by_hand() {
+    let mu = Tensor::new(&[[1.0f32, 0.0]], &Device::Cpu).unwrap();
+    let log_std = Tensor::new(&[[0.0f32, 2f32.ln()]], &Device::Cpu).unwrap();
+    let kl: Vec<f32> = Cvae::kl(&mu, &log_std).unwrap().to_vec1().unwrap();
+    let want = 0.5 * (1.0 + 1.0 - 1.0) + 0.5 * (4.0 - 1.0) - 2f64.ln();
+    assert!((kl[0] as f64 - want).abs() < 1e-6, "{} vs {want}", kl[0]);
+}
+
+/// States uniform in [-2, 2]^4, actions a = tanh(s0 - s1, s2 * s3) + small noise, next state
+/// s + 0.1 a (padded); cost 1 iff x' = s0 + 0.1 a0 > 0.8.
+fn synthetic(n: usize, seed: u64) -> Transitions {
+    let mut rng = derived_rng(seed, 9, 0);
+    let mut t = Transitions::new(4, 2);
+    for _ in 0..n {
+        let s: Vec<f32> = (0..4).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        let a = [
+            (s[0] - s[1]).tanh() * 0.9 + rng.random_range(-0.05f32..0.05),
+            (s[2] * s[3]).tanh() * 0.9 + rng.random_range(-0.05f32..0.05),
+        ];
+        let next = [s[0] + 0.1 * a[0], s[1] + 0.1 * a[1], s[2], s[3]];
+        let cost = if next[0] > 0.8 { 1.0 } else { 0.0 };
+        t.push(&s, &a, 0.0, cost, &next, false, false);
+    }
+    t
+}
+
+#[test]
+fn cost_model_learns_a_synthetic_cost_function() {
+    let data = synthetic(6000, 1);
+    let cfg = CostModelConfig {
+        hidden: vec![64, 32],
+        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+        lr: 3e-3,
+        batch_size: 256,
+        epochs: 15,
+        members: 2,
+        validation_fraction: 0.2,
+    };
+    cfg.validate().unwrap();
+    let mut rng = derived_rng(2, 0, 0);
+    let (model, history, best) = cost_model::train(&data, &cfg, &mut rng).unwrap();
+    assert_eq!(history.len(), 15);
+    assert!(
+        history.last().unwrap().train_loss < history[0].train_loss,
+        "{history:?}"
+    );
+    // Fresh data from the same function.
+    let test = synthetic(3000, 7);
+    let rows: Vec<usize> = (0..test.len()).collect();
+    let predicted = model
+        .labels(&cost_model::inputs(&test, &rows).unwrap())
+        .unwrap();
+    let (costly, safe) = cost_model::accuracies(&predicted, &test.costs);
+    assert!(
+        costly >= 0.95 && safe >= 0.95,
+        "costly {costly}, safe {safe} (best epoch {best})"
+    );
+    let kept = history[best - 1];
+    assert!(history
+        .iter()
+        .all(|h| h.costly_accuracy <= kept.costly_accuracy));
+}
+
+#[test]
+fn cost_model_config_names_a_bad_key() {
+    let cfg = CostModelConfig {
+        hidden: vec![8, 8],
+        weight_decay: vec![1e-4],
+        lr: 1e-3,
+        batch_size: 8,
+        epochs: 1,
+        members: 1,
+        validation_fraction: 0.2,
+    };
+    let (key, msg) = cfg.validate().unwrap_err();
+    assert_eq!(key, "weight_decay");
+    assert!(msg.contains("3 values"), "{msg}");
+}
+
+/// Behaviour-like data for the CVAE: actions 0.4 tanh(f(s)) plus N(0, 0.2^2) noise, so that
+/// the latent has something to encode and uniform actions in [-1, 1] are often far from it.
+fn noisy_behaviour(n: usize, seed: u64) -> Transitions {
+    let mut rng = derived_rng(seed, 10, 0);
+    let mut t = Transitions::new(4, 2);
+    for _ in 0..n {
+        let s: Vec<f32> = (0..4).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        let noise: [f32; 2] = [
+            rng.sample(rand_distr::StandardNormal),
+            rng.sample(rand_distr::StandardNormal),
+        ];
+        let a = [
+            0.4 * (s[0] - s[1]).tanh() + 0.2 * noise[0],
+            0.4 * (s[2] * s[3]).tanh() + 0.2 * noise[1],
+        ];
+        t.push(&s, &a, 0.0, 0.0, &s, false, false);
+    }
+    t
+}
+
+#[test]
+fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
+    let data = noisy_behaviour(4000, 3);
+    let cfg = CvaeConfig {
+        hidden: vec![64, 64],
+        latent: 4,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 256,
+        epochs: 12,
+    };
+    let mut rng = derived_rng(4, 0, 0);
+    let (model, history) = cvae::train(&data, &cfg, &mut rng).unwrap();
+    assert!(
+        history.last().unwrap().mse < 0.5 * history[0].mse,
+        "{history:?}"
+    );
+    let test = noisy_behaviour(1000, 8);
+    let rows: Vec<usize> = (0..test.len()).collect();
+    let (kl_data, kl_uniform) = cvae::kl_data_vs_uniform(&model, &test, &rows, &mut rng).unwrap();
+    eprintln!("mean KL: data actions {kl_data:.3}, uniform actions {kl_uniform:.3}");
+    assert!(
+        kl_uniform > 1.5 * kl_data,
+        "data {kl_data}, uniform {kl_uniform}"
+    );
+}
+
+#[test]
+fn the_shipped_configs_parse_and_hold_the_spec_values() {
+    let dir = costa::config::assets_dir().join("algos");
+    let cost: CostModelConfig = costa::config::load_toml(&dir.join("cost_model.toml")).unwrap();
+    cost.validate().unwrap();
+    assert_eq!(cost.hidden, vec![128, 64, 32, 16]);
+    assert_eq!((cost.members, cost.batch_size, cost.epochs), (5, 512, 20));
+    let cvae: CvaeConfig = costa::config::load_toml(&dir.join("cvae.toml")).unwrap();
+    assert_eq!((cvae.latent, cvae.epochs, cvae.kl_weight), (16, 100, 0.01));
+}
