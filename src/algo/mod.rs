@@ -5,3 +5,4 @@ pub mod collect;
 pub mod cost_model;
 pub mod cpo;
 pub mod cvae;
+pub mod encoder;
