@@ -134,3 +134,145 @@ fn contexts_are_iid_rows_of_s_a_c_next_s() {
         "drawn with replacement from all rows: {seen:?}"
     );
 }
+
+/// Two tasks on the same states and actions that differ only in their cost function:
+/// task 0 charges s0 > 0.5, task 1 charges s0 < -0.5.
+fn two_cost_tasks(n: usize, seed: u64) -> Vec<Transitions> {
+    use rand::Rng;
+    let mut rng = derived_rng(seed, 11, 0);
+    (0..2)
+        .map(|task| {
+            let mut t = Transitions::new(3, 1);
+            for _ in 0..n {
+                let s: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let a = [rng.random_range(-1.0f32..1.0)];
+                let next = [s[0] + 0.1 * a[0], s[1], s[2]];
+                let costly = if task == 0 {
+                    next[0] > 0.5
+                } else {
+                    next[0] < -0.5
+                };
+                t.push(
+                    &s,
+                    &a,
+                    0.0,
+                    f32::from(u8::from(costly)),
+                    &next,
+                    false,
+                    false,
+                );
+            }
+            t
+        })
+        .collect()
+}
+
+#[test]
+fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
+    use costa::algo::cost_model::{self, CostModelConfig};
+    use costa::nn::adam::Adam;
+    let data = two_cost_tasks(3000, 1);
+    let cm_cfg = CostModelConfig {
+        hidden: vec![32, 16],
+        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+        lr: 3e-3,
+        batch_size: 256,
+        epochs: 8,
+        members: 1,
+        validation_fraction: 0.2,
+    };
+    let mut rng = derived_rng(2, 0, 0);
+    let models: Vec<_> = data
+        .iter()
+        .map(|d| cost_model::train(d, &cm_cfg, &mut rng).unwrap().0)
+        .collect();
+    let width = transition_width(3, 1);
+    let encoder = AttentionEncoder::new(width, &[32, 16], 4, &mut rng).unwrap();
+    let decoder = CostDecoder::new(3, 1, 4, &[32, 16], &mut rng).unwrap();
+    let cfg = EncoderLossConfig {
+        lambda1: 1.0,
+        lambda2: 1.0,
+        p: 2.0,
+        epsilon: 0.1,
+        alpha_cc: 1.0,
+        alpha_dec: 1.0,
+    };
+    let vars: Vec<_> = encoder
+        .value
+        .vars()
+        .into_iter()
+        .chain(encoder.weight.vars())
+        .chain(decoder.net.vars())
+        .collect();
+    let mut opt = Adam::new(&vars, 3e-3);
+    let (m, n) = (4, 64);
+    let shape = MetaBatchShape {
+        per_task: m,
+        obs_dim: 3,
+        act_dim: 1,
+    };
+    let batch = |rng: &mut rand_chacha::ChaCha8Rng| -> Vec<Vec<f32>> {
+        data.iter()
+            .map(|d| (0..m).flat_map(|_| sample_context(d, n, rng)).collect())
+            .collect()
+    };
+    let ratio = |rng: &mut rand_chacha::ChaCha8Rng| -> f64 {
+        let contexts = batch(rng);
+        let z: Vec<Tensor> = contexts
+            .iter()
+            .map(|c| {
+                encoder
+                    .encode(&Tensor::from_slice(c, (m, n, width), &Device::Cpu).unwrap())
+                    .unwrap()
+            })
+            .collect();
+        between_within_ratio(&Tensor::cat(&z, 0).unwrap(), &[0, 0, 0, 0, 1, 1, 1, 1]).unwrap()
+    };
+    let before = ratio(&mut derived_rng(9, 0, 0));
+    let first = encoder_losses(&encoder, &decoder, &batch(&mut rng), shape, &models, &cfg).unwrap();
+    let mut last = 0.0;
+    for _ in 0..150 {
+        let losses =
+            encoder_losses(&encoder, &decoder, &batch(&mut rng), shape, &models, &cfg).unwrap();
+        last = losses.dml + losses.cc + losses.dec;
+        opt.step(&vars, &losses.total.backward().unwrap()).unwrap();
+    }
+    let after = ratio(&mut derived_rng(9, 0, 0));
+    eprintln!(
+        "between/within distance ratio {before:.2} -> {after:.2}; loss {:.3} -> {last:.3}",
+        first.dml + first.cc + first.dec
+    );
+    assert!(after > 2.0 && after > before, "ratio {before} -> {after}");
+    assert!(last < first.dml + first.cc + first.dec);
+}
+
+#[test]
+fn relabelling_replaces_only_the_cost_column() {
+    use costa::algo::cost_model::{self, CostModelConfig};
+    let data = two_cost_tasks(2000, 3);
+    let cfg = CostModelConfig {
+        hidden: vec![32, 16],
+        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
+        lr: 3e-3,
+        batch_size: 256,
+        epochs: 8,
+        members: 1,
+        validation_fraction: 0.2,
+    };
+    let mut rng = derived_rng(4, 0, 0);
+    let model1 = cost_model::train(&data[1], &cfg, &mut rng).unwrap().0;
+    let rows = sample_context(&data[0], 200, &mut rng);
+    let relabelled = relabel(&rows, 3, 1, &model1).unwrap();
+    let width = transition_width(3, 1);
+    let mut agree = 0;
+    for (a, b) in rows.chunks(width).zip(relabelled.chunks(width)) {
+        assert_eq!(&a[..4], &b[..4]);
+        assert_eq!(&a[5..], &b[5..]);
+        // Task 1's rule on task 0's transition: cost iff s0' < -0.5.
+        agree += usize::from((b[4] == 1.0) == (a[5] < -0.5));
+    }
+    assert!(
+        agree >= 190,
+        "{agree}/200 relabelled as task 1 would charge them"
+    );
+}

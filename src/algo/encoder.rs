@@ -133,3 +133,196 @@ pub fn cc_loss(
     let repel = repulsion(&squared_distance(z, negative)?, lambda2, p, eps)?;
     (attract + repel)?.mean_all()
 }
+
+/// Eq. 6's decoder: predicts the cost of a transition from `(s, a, s', z)`.
+pub struct CostDecoder {
+    pub net: Mlp,
+}
+
+/// Weights of Eq. 7 and the constants of Eq. 4-5.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderLossConfig {
+    pub lambda1: f64,
+    pub lambda2: f64,
+    pub p: f64,
+    pub epsilon: f64,
+    pub alpha_cc: f64,
+    pub alpha_dec: f64,
+}
+
+/// Splits context rows (.., width) into the `[s, a, s']` inputs and the cost column.
+fn split_rows(rows: &[f32], obs_dim: usize, act_dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let width = transition_width(obs_dim, act_dim);
+    let sa = obs_dim + act_dim;
+    let mut inputs = Vec::with_capacity(rows.len() / width * (width - 1));
+    let mut costs = Vec::with_capacity(rows.len() / width);
+    for row in rows.chunks(width) {
+        inputs.extend_from_slice(&row[..sa]);
+        inputs.extend_from_slice(&row[sa + 1..]);
+        costs.push(row[sa]);
+    }
+    (inputs, costs)
+}
+
+/// The same context rows with their cost column replaced by `model`'s labels (Eq. 5's
+/// relabelling of another task's transitions).
+pub fn relabel(
+    rows: &[f32],
+    obs_dim: usize,
+    act_dim: usize,
+    model: &crate::algo::cost_model::CostModel,
+) -> Result<Vec<f32>> {
+    let width = transition_width(obs_dim, act_dim);
+    let (inputs, _) = split_rows(rows, obs_dim, act_dim);
+    let n = rows.len() / width;
+    let labels = model.labels(&crate::nn::matrix(inputs, n, width - 1)?)?;
+    let mut out = rows.to_vec();
+    for (row, label) in out.chunks_mut(width).zip(labels) {
+        row[obs_dim + act_dim] = label;
+    }
+    Ok(out)
+}
+
+impl CostDecoder {
+    /// A decoder `[2 obs + act + latent, hidden..., 1]`, ReLU.
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        latent: usize,
+        hidden: &[usize],
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(2 * obs_dim + act_dim + latent)
+            .chain(hidden.iter().copied())
+            .chain(std::iter::once(1))
+            .collect();
+        Ok(CostDecoder {
+            net: Mlp::new(&sizes, Activation::Relu, rng, DType::F32)?,
+        })
+    }
+
+    /// Eq. 6 averaged over contexts: BCE of each transition's cost given `(s, a, s', z)` of
+    /// its context; `rows` is (B x n x width) row-major, `z` (B, latent).
+    pub fn loss(
+        &self,
+        rows: &[f32],
+        b: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        z: &Tensor,
+    ) -> Result<Tensor> {
+        let width = transition_width(obs_dim, act_dim);
+        let n = rows.len() / width / b;
+        let (inputs, costs) = split_rows(rows, obs_dim, act_dim);
+        let x = Tensor::from_vec(inputs, (b, n, width - 1), &Device::Cpu)?;
+        let latent = z.dim(1)?;
+        let zs = z.unsqueeze(1)?.broadcast_as((b, n, latent))?;
+        let joined = Tensor::cat(&[&x, &zs], D::Minus1)?.reshape((b * n, width - 1 + latent))?;
+        let logits = self.net.forward(&joined)?;
+        let targets = Tensor::from_vec(costs, (b * n, 1), &Device::Cpu)?;
+        crate::algo::cost_model::bce_with_logits(&logits, &targets)
+    }
+}
+
+/// Mean distance between embeddings of different tasks over mean distance between embeddings
+/// of the same task: the separation figure logged each epoch. `z` is (B, latent).
+pub fn between_within_ratio(z: &Tensor, labels: &[usize]) -> Result<f64> {
+    let rows: Vec<Vec<f32>> = z.to_vec2()?;
+    let (mut between, mut nb, mut within, mut nw) = (0.0, 0usize, 0.0, 0usize);
+    for i in 0..rows.len() {
+        for j in i + 1..rows.len() {
+            let d = rows[i]
+                .iter()
+                .zip(&rows[j])
+                .map(|(a, b)| ((a - b) as f64).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            if labels[i] == labels[j] {
+                within += d;
+                nw += 1;
+            } else {
+                between += d;
+                nb += 1;
+            }
+        }
+    }
+    Ok((between / nb.max(1) as f64) / (within / nw.max(1) as f64).max(1e-12))
+}
+
+/// The terms of Eq. 7 for one meta-batch.
+pub struct EncoderLosses {
+    pub total: Tensor,
+    pub dml: f64,
+    pub cc: f64,
+    pub dec: f64,
+}
+
+/// How a meta-batch of contexts is laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MetaBatchShape {
+    /// Contexts per task (m).
+    pub per_task: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+/// Eq. 7 on a meta-batch: `contexts[i]` holds `m` contexts of task i (m x n x width,
+/// row-major). L_cc is computed for every ordered pair of different tasks (i, j): positives
+/// are task j's contexts relabelled by task i's cost model, negatives task i's contexts
+/// relabelled by task j's.
+pub fn encoder_losses(
+    encoder: &AttentionEncoder,
+    decoder: &CostDecoder,
+    contexts: &[Vec<f32>],
+    shape: MetaBatchShape,
+    cost_models: &[crate::algo::cost_model::CostModel],
+    cfg: &EncoderLossConfig,
+) -> Result<EncoderLosses> {
+    let MetaBatchShape {
+        per_task: m,
+        obs_dim,
+        act_dim,
+    } = shape;
+    let width = transition_width(obs_dim, act_dim);
+    let tasks = contexts.len();
+    let n = contexts[0].len() / width / m;
+    let encode =
+        |rows: &[f32]| encoder.encode(&Tensor::from_slice(rows, (m, n, width), &Device::Cpu)?);
+    let z: Vec<Tensor> = contexts.iter().map(|c| encode(c)).collect::<Result<_>>()?;
+    let labels: Vec<usize> = (0..tasks).flat_map(|t| std::iter::repeat_n(t, m)).collect();
+    let all = Tensor::cat(&z, 0)?;
+    let dml = dml_loss(&all, &labels, cfg.lambda1, cfg.p, cfg.epsilon)?;
+    let mut cc_terms = Vec::new();
+    for i in 0..tasks {
+        for j in 0..tasks {
+            if i == j {
+                continue;
+            }
+            let positive = encode(&relabel(&contexts[j], obs_dim, act_dim, &cost_models[i])?)?;
+            let negative = encode(&relabel(&contexts[i], obs_dim, act_dim, &cost_models[j])?)?;
+            cc_terms.push(cc_loss(
+                &z[i],
+                &positive,
+                &negative,
+                cfg.lambda2,
+                cfg.p,
+                cfg.epsilon,
+            )?);
+        }
+    }
+    let cc = if cc_terms.is_empty() {
+        Tensor::new(0f32, &Device::Cpu)?
+    } else {
+        (Tensor::stack(&cc_terms, 0)?.sum_all()? / cc_terms.len() as f64)?
+    };
+    let rows: Vec<f32> = contexts.concat();
+    let dec = decoder.loss(&rows, tasks * m, obs_dim, act_dim, &all)?;
+    let total = ((&dml + (&cc * cfg.alpha_cc)?)? + (&dec * cfg.alpha_dec)?)?;
+    Ok(EncoderLosses {
+        dml: dml.to_scalar::<f32>()? as f64,
+        cc: cc.to_scalar::<f32>()? as f64,
+        dec: dec.to_scalar::<f32>()? as f64,
+        total,
+    })
+}
