@@ -4,5 +4,6 @@
 pub mod collect;
 pub mod cost_model;
 pub mod cpo;
+pub mod cpq;
 pub mod cvae;
 pub mod encoder;

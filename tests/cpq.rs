@@ -1,0 +1,161 @@
+//! CPQ's pieces (SPEC section 7) against hand computations, and the OOD penalty moving Q_c.
+
+use candle_core::{DType, Device, Tensor, Var};
+use costa::algo::cpo::derived_rng;
+use costa::algo::cpq::*;
+use costa::nn::{adam::Adam, Activation, Mlp};
+
+fn col(v: &[f32]) -> Tensor {
+    Tensor::from_slice(v, (v.len(), 1), &Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn soft_update_arithmetic() {
+    let target = Var::from_tensor(&Tensor::new(&[0.0f32, 10.0], &Device::Cpu).unwrap()).unwrap();
+    let source = Var::from_tensor(&Tensor::new(&[1.0f32, 20.0], &Device::Cpu).unwrap()).unwrap();
+    soft_update(
+        std::slice::from_ref(&target),
+        std::slice::from_ref(&source),
+        0.1,
+    )
+    .unwrap();
+    let got = values(target.as_tensor());
+    assert!(
+        (got[0] - 0.1).abs() < 1e-6 && (got[1] - 11.0).abs() < 1e-5,
+        "{got:?}"
+    );
+    assert_eq!(values(source.as_tensor()), vec![1.0, 20.0]);
+}
+
+#[test]
+fn the_gate_zeroes_the_bootstrap_where_the_cost_value_exceeds_the_budget() {
+    let y = gated_reward_target(
+        &col(&[1.0, 1.0, 1.0, 1.0]),
+        &col(&[0.0, 0.0, 1.0, 0.0]),
+        &col(&[5.0, 15.0, 5.0, 10.0]),
+        &col(&[10.0, 10.0, 10.0, 10.0]),
+        0.9,
+        10.0,
+    )
+    .unwrap();
+    // Safe: 1 + 9; unsafe: 1; terminal: 1; exactly at the budget counts as safe: 1 + 9.
+    assert_eq!(values(&y), vec![10.0, 1.0, 1.0, 10.0]);
+    let yc = cost_target(&col(&[1.0, 0.0]), &col(&[0.0, 1.0]), &col(&[7.0, 7.0]), 1.0).unwrap();
+    assert_eq!(values(&yc), vec![8.0, 0.0]);
+}
+
+#[test]
+fn tanh_gaussian_log_prob_by_hand() {
+    let noise = Tensor::new(&[[0.5f32]], &Device::Cpu).unwrap();
+    let log_std = Tensor::new(&[[0.5f32.ln()]], &Device::Cpu).unwrap();
+    let a = (0.2f64 + 0.5 * 0.5).tanh();
+    let action = Tensor::new(&[[a as f32]], &Device::Cpu).unwrap();
+    let got = values(&tanh_gaussian_log_prob(&noise, &log_std, &action).unwrap())[0] as f64;
+    let want =
+        -0.125 - 0.5f64.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() - (1.0 - a * a + 1e-6).ln();
+    assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+}
+
+#[test]
+fn actor_and_temperature_losses_by_hand() {
+    // Q_c = [5, 20] against b = 10: only the first Q_r counts.
+    let loss = actor_loss(
+        &col(&[5.0, 20.0]),
+        &col(&[3.0, 100.0]),
+        &Tensor::new(&[-1.0f32, -2.0], &Device::Cpu).unwrap(),
+        0.5,
+        10.0,
+    )
+    .unwrap();
+    let want = ((0.5 * -1.0 - 3.0) + (0.5 * -2.0 - 0.0)) / 2.0;
+    assert!((loss.to_scalar::<f32>().unwrap() - want).abs() < 1e-6);
+    // Entropy below target (log pi + target > 0): descending the loss raises log alpha.
+    let log_alpha = Var::from_tensor(&Tensor::new(&[0.0f32], &Device::Cpu).unwrap()).unwrap();
+    let l = temperature_loss(
+        &log_alpha,
+        &Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap(),
+        -1.0,
+    )
+    .unwrap();
+    let g = values(l.backward().unwrap().get(log_alpha.as_tensor()).unwrap());
+    assert!(
+        (g[0] - -0.5).abs() < 1e-6,
+        "d/dlog_alpha = -mean(log pi + target) = -0.5, got {g:?}"
+    );
+}
+
+#[test]
+fn the_ood_penalty_moves_the_cost_critic() {
+    // Two identical cost critics, trained on the same Bellman data, one with the OOD penalty.
+    let make = || {
+        Mlp::new(
+            &[3, 16, 1],
+            Activation::Relu,
+            &mut derived_rng(5, 0, 0),
+            DType::F32,
+        )
+        .unwrap()
+    };
+    let (plain, penalised) = (make(), make());
+    let data = Tensor::new(
+        &[[0.1f32, 0.2, 0.3], [0.5, -0.2, 0.1], [-0.3, 0.4, 0.9]],
+        &Device::Cpu,
+    )
+    .unwrap();
+    let ood = Tensor::new(
+        &[[0.1f32, 0.2, -0.9], [0.5, -0.2, 0.95], [-0.3, 0.4, -0.8]],
+        &Device::Cpu,
+    )
+    .unwrap();
+    let target = col(&[1.0, 0.0, 2.0]);
+    let mask = ood_mask(
+        &Tensor::new(&[[3.0f32], [0.5], [2.0]], &Device::Cpu).unwrap(),
+        1.0,
+    )
+    .unwrap();
+    assert_eq!(values(&mask), vec![1.0, 0.0, 1.0]);
+    let train = |net: &Mlp, alpha: f64| {
+        let vars = net.vars();
+        let mut opt = Adam::new(&vars, 1e-2);
+        for _ in 0..20 {
+            let loss = cost_critic_loss(
+                &net.forward(&data).unwrap(),
+                &target,
+                &net.forward(&ood).unwrap(),
+                &mask,
+                alpha,
+            )
+            .unwrap();
+            opt.step(&vars, &loss.backward().unwrap()).unwrap();
+        }
+    };
+    train(&plain, 0.0);
+    train(&penalised, 5.0);
+    let q_plain = values(&plain.forward(&ood).unwrap());
+    let q_pen = values(&penalised.forward(&ood).unwrap());
+    // The penalty raises Q_c at the OOD actions (the masked rows 0 and 2).
+    assert!(
+        q_pen[0] > q_plain[0] + 0.1 && q_pen[2] > q_plain[2] + 0.1,
+        "plain {q_plain:?}, penalised {q_pen:?}"
+    );
+}
+
+#[test]
+fn actor_samples_are_squashed_and_reproducible() {
+    let mut rng = derived_rng(1, 0, 0);
+    let actor = TanhGaussianActor::new(5, 2, &[16, 16], [-5.0, 2.0], &mut rng).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (7, 5), &Device::Cpu).unwrap();
+    let noise = Tensor::randn(0f32, 1.0, (7, 2), &Device::Cpu).unwrap();
+    let (a1, lp1) = actor.sample(&x, &noise).unwrap();
+    let (a2, lp2) = actor.sample(&x, &noise).unwrap();
+    assert_eq!(values(&a1), values(&a2));
+    assert_eq!(values(&lp1), values(&lp2));
+    assert!(values(&a1).iter().all(|a| a.abs() < 1.0));
+    assert_eq!(lp1.dims(), &[7]);
+    let det = values(&actor.deterministic(&x).unwrap());
+    assert!(det.iter().all(|a| a.abs() < 1.0));
+}
