@@ -142,5 +142,5 @@ pub fn actor_loss(
 /// SAC's temperature loss `-mean(log_alpha * (log pi + target_entropy))`, log pi detached.
 pub fn temperature_loss(log_alpha: &Var, log_prob: &Tensor, target_entropy: f64) -> Result<Tensor> {
     let drive = (log_prob.detach() + target_entropy)?;
-    (drive.broadcast_mul(log_alpha.as_tensor())?.mean_all()? * -1.0)
+    drive.broadcast_mul(log_alpha.as_tensor())?.mean_all()? * -1.0
 }
