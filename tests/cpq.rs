@@ -71,7 +71,8 @@ fn actor_and_temperature_losses_by_hand() {
         10.0,
     )
     .unwrap();
-    let want = ((0.5 * -1.0 - 3.0) + (0.5 * -2.0 - 0.0)) / 2.0;
+    // alpha log pi - gate * Q_r per row: (0.5 * -1 - 3) and (0.5 * -2 - 0).
+    let want = ((-0.5 - 3.0) + (-1.0 - 0.0)) / 2.0;
     assert!((loss.to_scalar::<f32>().unwrap() - want).abs() < 1e-6);
     // Entropy below target (log pi + target > 0): descending the loss raises log alpha.
     let log_alpha = Var::from_tensor(&Tensor::new(&[0.0f32], &Device::Cpu).unwrap()).unwrap();
