@@ -160,3 +160,84 @@ fn actor_samples_are_squashed_and_reproducible() {
     let det = values(&actor.deterministic(&x).unwrap());
     assert!(det.iter().all(|a| a.abs() < 1.0));
 }
+
+fn small_learner(seed: u64) -> CpqLearner {
+    use costa::algo::cvae::{Cvae, CvaeConfig};
+    let mut rng = derived_rng(seed, 0, 0);
+    let cvae_cfg = CvaeConfig {
+        hidden: vec![16],
+        latent: 4,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 8,
+        epochs: 1,
+    };
+    let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
+    let mut config: CpqConfig =
+        costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
+    config.hidden = vec![32, 32];
+    config.ood_samples = 4;
+    CpqLearner::new(3 + 2, 2, config, cvae, 0.5, 10.0, &mut rng).unwrap()
+}
+
+fn small_batch(seed: u64) -> CpqBatch {
+    let mut rng = derived_rng(seed, 1, 0);
+    use rand::Rng;
+    let mut m = |r: usize, c: usize| -> Tensor {
+        let v: Vec<f32> = (0..r * c).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        Tensor::from_vec(v, (r, c), &Device::Cpu).unwrap()
+    };
+    let n = 16;
+    CpqBatch {
+        x: m(n, 5),
+        x_next: m(n, 5),
+        obs: m(n, 3),
+        actions: m(n, 2),
+        rewards: m(n, 1),
+        costs: m(n, 1).ge(0.6).unwrap().to_dtype(DType::F32).unwrap(),
+        dones: m(n, 1).ge(0.9).unwrap().to_dtype(DType::F32).unwrap(),
+    }
+}
+
+#[test]
+fn a_cpq_update_is_deterministic_and_moves_every_network() {
+    let (mut a, mut b) = (small_learner(3), small_learner(3));
+    let before_actor = costa::nn::flatten(&a.actor.net.vars()).unwrap();
+    let before_critics: Vec<Vec<f64>> = a
+        .critics
+        .iter()
+        .map(|c| costa::nn::flatten(&c.vars()).unwrap())
+        .collect();
+    let before_targets: Vec<Vec<f64>> = a
+        .targets
+        .iter()
+        .map(|c| costa::nn::flatten(&c.vars()).unwrap())
+        .collect();
+    let batch = small_batch(1);
+    let ma = a.update(&batch, &mut derived_rng(7, 0, 0)).unwrap();
+    let mb = b.update(&batch, &mut derived_rng(7, 0, 0)).unwrap();
+    assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
+    assert_eq!(
+        costa::nn::flatten(&a.critics[2].vars()).unwrap(),
+        costa::nn::flatten(&b.critics[2].vars()).unwrap()
+    );
+    assert!(
+        ma.actor_loss.is_finite()
+            && ma.cost_critic_loss.is_finite()
+            && (0.0..=1.0).contains(&ma.ood_share)
+    );
+    assert_ne!(
+        costa::nn::flatten(&a.actor.net.vars()).unwrap(),
+        before_actor
+    );
+    for (i, c) in a.critics.iter().enumerate() {
+        let after = costa::nn::flatten(&c.vars()).unwrap();
+        assert_ne!(after, before_critics[i], "critic {i} updated");
+        // Targets moved by tau = 0.005 of the way towards the updated critic.
+        let target = costa::nn::flatten(&a.targets[i].vars()).unwrap();
+        for ((t, t0), c) in target.iter().zip(&before_targets[i]).zip(&after) {
+            assert!((t - (0.995 * t0 + 0.005 * c)).abs() < 1e-5);
+        }
+    }
+}

@@ -144,3 +144,266 @@ pub fn temperature_loss(log_alpha: &Var, log_prob: &Tensor, target_entropy: f64)
     let drive = (log_prob.detach() + target_entropy)?;
     drive.broadcast_mul(log_alpha.as_tensor())?.mean_all()? * -1.0
 }
+
+/// CPQ hyper-parameters (SPEC section 7).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct CpqConfig {
+    pub hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub alpha_lr: f64,
+    pub gamma: f64,
+    /// Discount of the cost critic's backup (1: undiscounted).
+    pub cost_gamma: f64,
+    pub tau: f64,
+    pub log_std_range: [f64; 2],
+    /// Weight of the OOD penalty of Eq. 10.
+    pub alpha_cpq: f64,
+    /// Policy samples per state checked for OOD (and CQL's repeated actions).
+    pub ood_samples: usize,
+    /// CQL regulariser weight on the reward critics; 0 disables it.
+    pub cql_weight: f64,
+}
+
+/// One batch of transitions with their context embedding; rows (n, ·).
+pub struct CpqBatch {
+    /// `[s, z]` and `[s', z]` (n, obs + latent).
+    pub x: Tensor,
+    pub x_next: Tensor,
+    /// s alone (n, obs), for the CVAE.
+    pub obs: Tensor,
+    pub actions: Tensor,
+    /// (n, 1) each.
+    pub rewards: Tensor,
+    pub costs: Tensor,
+    pub dones: Tensor,
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct CpqMetrics {
+    pub actor_loss: f64,
+    pub reward_critic_loss: f64,
+    pub cost_critic_loss: f64,
+    pub alpha: f64,
+    /// Share of sampled policy actions the CVAE flagged as OOD.
+    pub ood_share: f64,
+}
+
+/// The CPQ learner: actor, two reward critics, a cost critic, their targets, optimisers, the
+/// entropy temperature, and the frozen CVAE with its KL threshold d.
+pub struct CpqLearner {
+    pub actor: TanhGaussianActor,
+    pub critics: [Mlp; 3],
+    pub targets: [Mlp; 3],
+    pub log_alpha: Var,
+    pub cvae: crate::algo::cvae::Cvae,
+    pub kl_threshold: f64,
+    pub budget: f64,
+    pub config: CpqConfig,
+    actor_opt: crate::nn::adam::Adam,
+    reward_opt: crate::nn::adam::Adam,
+    cost_opt: crate::nn::adam::Adam,
+    alpha_opt: crate::nn::adam::Adam,
+}
+
+fn critic_input(x: &Tensor, a: &Tensor) -> Result<Tensor> {
+    Tensor::cat(&[x, a], D::Minus1)
+}
+
+/// A (rows, cols) f32 matrix of N(0, 1) draws, or of U(-1, 1) draws when `uniform`.
+fn random_matrix(rng: &mut ChaCha8Rng, rows: usize, cols: usize, uniform: bool) -> Result<Tensor> {
+    let v: Vec<f32> = (0..rows * cols)
+        .map(|_| {
+            if uniform {
+                rand::Rng::random_range(rng, -1.0f32..1.0)
+            } else {
+                rand::Rng::sample(rng, rand_distr::StandardNormal)
+            }
+        })
+        .collect();
+    Tensor::from_vec(v, (rows, cols), &candle_core::Device::Cpu)
+}
+
+/// `x` repeated `k` times row by row: (n, w) -> (n k, w).
+fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (n, w) = x.dims2()?;
+    x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
+}
+
+impl CpqLearner {
+    /// Fresh networks for inputs `[s, z]` of `input` values and `act_dim` actions.
+    pub fn new(
+        input: usize,
+        act_dim: usize,
+        config: CpqConfig,
+        cvae: crate::algo::cvae::Cvae,
+        kl_threshold: f64,
+        budget: f64,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        let actor =
+            TanhGaussianActor::new(input, act_dim, &config.hidden, config.log_std_range, rng)?;
+        let sizes: Vec<usize> = std::iter::once(input + act_dim)
+            .chain(config.hidden.iter().copied())
+            .chain(std::iter::once(1))
+            .collect();
+        let critic = |rng: &mut ChaCha8Rng| Mlp::new(&sizes, Activation::Relu, rng, DType::F32);
+        let critics = [critic(rng)?, critic(rng)?, critic(rng)?];
+        let targets = [critic(rng)?, critic(rng)?, critic(rng)?];
+        for (t, c) in targets.iter().zip(&critics) {
+            soft_update(&t.vars(), &c.vars(), 1.0)?;
+        }
+        let log_alpha =
+            Var::from_tensor(&Tensor::zeros(1, DType::F32, &candle_core::Device::Cpu)?)?;
+        let reward_vars: Vec<Var> = critics[0]
+            .vars()
+            .into_iter()
+            .chain(critics[1].vars())
+            .collect();
+        Ok(CpqLearner {
+            actor_opt: crate::nn::adam::Adam::new(&actor.net.vars(), config.actor_lr),
+            reward_opt: crate::nn::adam::Adam::new(&reward_vars, config.critic_lr),
+            cost_opt: crate::nn::adam::Adam::new(&critics[2].vars(), config.critic_lr),
+            alpha_opt: crate::nn::adam::Adam::new(
+                std::slice::from_ref(&log_alpha),
+                config.alpha_lr,
+            ),
+            actor,
+            critics,
+            targets,
+            log_alpha,
+            cvae,
+            kl_threshold,
+            budget,
+            config,
+        })
+    }
+
+    /// One update of actor, temperature, reward critics and cost critic, then the targets.
+    /// Noise for every sample comes from `rng`.
+    pub fn update(&mut self, b: &CpqBatch, rng: &mut ChaCha8Rng) -> Result<CpqMetrics> {
+        let cfg = self.config.clone();
+        let (n, _) = b.x.dims2()?;
+        let act_dim = self.actor.act_dim;
+        let alpha = self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64;
+
+        // Actor and temperature (Eq. 13 with entropy).
+        let (a_pi, logp) = self
+            .actor
+            .sample(&b.x, &random_matrix(rng, n, act_dim, false)?)?;
+        let xa = critic_input(&b.x, &a_pi)?;
+        let q_pi = self.critics[0]
+            .forward(&xa)?
+            .minimum(&self.critics[1].forward(&xa)?)?;
+        let qc_pi = self.critics[2].forward(&xa)?;
+        let loss_actor = actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)?;
+        self.actor_opt
+            .step(&self.actor.net.vars(), &loss_actor.backward()?)?;
+        let target_entropy = -(act_dim as f64);
+        let loss_alpha = temperature_loss(&self.log_alpha, &logp, target_entropy)?;
+        self.alpha_opt.step(
+            std::slice::from_ref(&self.log_alpha),
+            &loss_alpha.backward()?,
+        )?;
+
+        // Reward critics: the gated target (Eq. 11-12) and CQL.
+        let (a_next, _) = self
+            .actor
+            .sample(&b.x_next, &random_matrix(rng, n, act_dim, false)?)?;
+        let xa_next = critic_input(&b.x_next, &a_next.detach())?;
+        let q_next = self.targets[0]
+            .forward(&xa_next)?
+            .minimum(&self.targets[1].forward(&xa_next)?)?;
+        let qc_next = self.targets[2].forward(&xa_next)?;
+        let y = gated_reward_target(
+            &b.rewards,
+            &b.dones,
+            &qc_next,
+            &q_next,
+            cfg.gamma,
+            self.budget,
+        )?;
+        let k = cfg.ood_samples;
+        let xr = repeat_rows(&b.x, k)?;
+        let (a_cur, _) = self
+            .actor
+            .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
+        let a_cur = a_cur.detach();
+        let xa_data = critic_input(&b.x, &b.actions)?;
+        // CQL's sampled actions, shared by both critics: uniform, current-policy and
+        // next-state-policy actions at the current states.
+        let cql_actions = if cfg.cql_weight > 0.0 {
+            let a_rand = random_matrix(rng, n * k, act_dim, true)?;
+            let x_next_rep = repeat_rows(&b.x_next, k)?;
+            let (a_nxt, _) = self
+                .actor
+                .sample(&x_next_rep, &random_matrix(rng, n * k, act_dim, false)?)?;
+            Some([a_rand, a_cur.clone(), a_nxt.detach()])
+        } else {
+            None
+        };
+        let mut loss_q: Option<Tensor> = None;
+        for q in &self.critics[..2] {
+            let q_data = q.forward(&xa_data)?;
+            let mut loss = q_data.sub(&y)?.sqr()?.mean_all()?;
+            if let Some(actions) = &cql_actions {
+                let qs = actions
+                    .iter()
+                    .map(|a| q.forward(&critic_input(&xr, a)?)?.reshape((n, k)))
+                    .collect::<Result<Vec<_>>>()?;
+                let lse = Tensor::cat(&qs, 1)?.log_sum_exp(D::Minus1)?.mean_all()?;
+                loss = (loss + ((lse - q_data.mean_all()?)? * cfg.cql_weight)?)?;
+            }
+            loss_q = Some(match loss_q {
+                Some(l) => (l + loss)?,
+                None => loss,
+            });
+        }
+        let loss_q = loss_q.expect("two reward critics");
+        let reward_vars: Vec<Var> = self.critics[0]
+            .vars()
+            .into_iter()
+            .chain(self.critics[1].vars())
+            .collect();
+        self.reward_opt.step(&reward_vars, &loss_q.backward()?)?;
+
+        // Cost critic (Eq. 10): undiscounted backup, OOD penalty with gradient.
+        let (a_next_c, _) = self
+            .actor
+            .sample(&b.x_next, &random_matrix(rng, n, act_dim, false)?)?;
+        let qc_next_c = self.targets[2].forward(&critic_input(&b.x_next, &a_next_c.detach())?)?;
+        let yc = cost_target(&b.costs, &b.dones, &qc_next_c, cfg.cost_gamma)?;
+        let (a_ood, _) = self
+            .actor
+            .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
+        let a_ood = a_ood.detach();
+        let kl = self
+            .cvae
+            .posterior(&Tensor::cat(
+                &[&repeat_rows(&b.obs, k)?, &a_ood],
+                D::Minus1,
+            )?)
+            .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
+            .detach()
+            .unsqueeze(D::Minus1)?;
+        let mask = ood_mask(&kl, self.kl_threshold)?;
+        let qc_ood = self.critics[2].forward(&critic_input(&xr, &a_ood)?)?;
+        let qc_data = self.critics[2].forward(&xa_data)?;
+        let loss_qc = cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq)?;
+        self.cost_opt
+            .step(&self.critics[2].vars(), &loss_qc.backward()?)?;
+
+        for (t, c) in self.targets.iter().zip(&self.critics) {
+            soft_update(&t.vars(), &c.vars(), cfg.tau)?;
+        }
+        Ok(CpqMetrics {
+            actor_loss: loss_actor.to_scalar::<f32>()? as f64,
+            reward_critic_loss: loss_q.to_scalar::<f32>()? as f64,
+            cost_critic_loss: loss_qc.to_scalar::<f32>()? as f64,
+            alpha,
+            ood_share: mask.mean_all()?.to_scalar::<f32>()? as f64,
+        })
+    }
+}

@@ -1,0 +1,159 @@
+//! `bench`: training-workload benchmarks that print their own figures.
+//! `bench cpq` measures one context-conditioned CPQ update at the workload of
+//! `../shared/bench/cpq_torch.py` (AntDir sizes: state 29 + latent 16, action 8, batch 1024,
+//! CQL with 10 repeated actions, 10 OOD samples per state).
+
+use candle_core::{Device, Tensor};
+use clap::{Parser, Subcommand, ValueEnum};
+use costa::algo::cpo::derived_rng;
+use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
+use costa::algo::cvae::{Cvae, CvaeConfig};
+use rand::Rng;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "bench", about = "Benchmarks of the training workloads")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Updates per second of one CPQ update (actor, temperature, 2 reward critics with the gate
+    /// and CQL, cost critic with the OOD penalty, Polyak targets).
+    Cpq {
+        /// Compute threads (candle's RAYON_NUM_THREADS).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 100)]
+        updates: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
+        sizes: Sizes,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Sizes {
+    /// state 29, action 8, CQL on, d 26, b 25
+    AntDir,
+    /// state 21, action 6, CQL off, d 12, b 10
+    CheetahWalk,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let Command::Cpq {
+        threads,
+        updates,
+        sizes,
+    } = cli.command;
+    // Read by candle once, before its first operation.
+    std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
+    match bench_cpq(threads, updates, sizes) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Result<()> {
+    let (s_dim, a_dim, kl_d, budget, cql) = match sizes {
+        Sizes::AntDir => (29, 8, 26.0, 25.0, true),
+        Sizes::CheetahWalk => (21, 6, 12.0, 10.0, false),
+    };
+    let latent = 16;
+    let path = costa::config::assets_dir().join("algos/cpq.toml");
+    let mut config: CpqConfig =
+        costa::config::load_toml(&path).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+    if !cql {
+        config.cql_weight = 0.0;
+    }
+    let mut rng = derived_rng(0, 0, 0);
+    let cvae_cfg = CvaeConfig {
+        hidden: vec![128, 128],
+        latent: 16,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 512,
+        epochs: 1,
+    };
+    let cvae = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
+    let mut learner = CpqLearner::new(s_dim + latent, a_dim, config, cvae, kl_d, budget, &mut rng)?;
+    // A synthetic buffer like the PyTorch script's.
+    let buf = 100_000;
+    let normal = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| rng.sample(rand_distr::StandardNormal))
+            .collect()
+    };
+    let states = normal(&mut rng, buf * s_dim);
+    let next_states = normal(&mut rng, buf * s_dim);
+    let actions: Vec<f32> = (0..buf * a_dim)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let rewards = normal(&mut rng, buf);
+    let costs: Vec<f32> = (0..buf)
+        .map(|_| f32::from(u8::from(rng.random_bool(0.1))))
+        .collect();
+    let dones: Vec<f32> = (0..buf)
+        .map(|_| f32::from(u8::from(rng.random_bool(0.01))))
+        .collect();
+    let batch_size = 1024;
+    let make_batch = |rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<CpqBatch> {
+        let z: Vec<f32> = (0..latent)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        let rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..buf)).collect();
+        let gather = |src: &[f32], w: usize| -> Vec<f32> {
+            rows.iter()
+                .flat_map(|&r| src[r * w..(r + 1) * w].iter().copied())
+                .collect()
+        };
+        let with_z = |s: Vec<f32>| -> Vec<f32> {
+            s.chunks(s_dim)
+                .flat_map(|row| row.iter().chain(&z).copied().collect::<Vec<_>>())
+                .collect()
+        };
+        let obs = gather(&states, s_dim);
+        let x = with_z(obs.clone());
+        let x_next = with_z(gather(&next_states, s_dim));
+        let column = |src: &[f32]| Tensor::from_vec(gather(src, 1), (batch_size, 1), &Device::Cpu);
+        Ok(CpqBatch {
+            x: Tensor::from_vec(x, (batch_size, s_dim + latent), &Device::Cpu)?,
+            x_next: Tensor::from_vec(x_next, (batch_size, s_dim + latent), &Device::Cpu)?,
+            obs: Tensor::from_vec(obs, (batch_size, s_dim), &Device::Cpu)?,
+            actions: Tensor::from_vec(gather(&actions, a_dim), (batch_size, a_dim), &Device::Cpu)?,
+            rewards: column(&rewards)?,
+            costs: column(&costs)?,
+            dones: column(&dones)?,
+        })
+    };
+    for _ in 0..3 {
+        let b = make_batch(&mut rng)?;
+        learner.update(&b, &mut rng)?;
+    }
+    let mut seconds = 0.0;
+    for _ in 0..updates {
+        let b = make_batch(&mut rng)?;
+        let t = Instant::now();
+        learner.update(&b, &mut rng)?;
+        seconds += t.elapsed().as_secs_f64();
+    }
+    let name = match sizes {
+        Sizes::AntDir => "ant-dir",
+        Sizes::CheetahWalk => "cheetah-walk",
+    };
+    println!(
+        "cpq sizes={name} threads={threads} {:.2} updates/s",
+        updates as f64 / seconds
+    );
+    Ok(())
+}
