@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the built-in default: for now, a rollout summary of every meta-environment
-# (random policy, every task) and the environment benchmark of both robots.
+# (random policy, every task), a smoke-size CPO dataset collection for CheetahWalk with its
+# `collect info` report, and the environment benchmark of both robots.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -13,5 +14,7 @@ for env in $($envs list | awk 'NR > 1 { print $1 }'); do
     $envs rollout --env "$env" --task "$task" --episodes 4 --seed 0 | tail -n 1
   done
 done
+target/release/collect --env cheetah-walk --task all --profile smoke --out data/demo-smoke
+for f in data/demo-smoke/task*.hdf5; do target/release/collect info "$f"; done
 $envs bench --robot ant --threads 2
 $envs bench --robot half-cheetah --threads 2
