@@ -167,12 +167,9 @@ fn two_cost_tasks(n: usize, seed: u64) -> Vec<Transitions> {
         .collect()
 }
 
-#[test]
-fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
-    use costa::algo::cost_model::{self, CostModelConfig};
-    use costa::nn::adam::Adam;
-    let data = two_cost_tasks(3000, 1);
-    let cm_cfg = CostModelConfig {
+/// A small, fast cost-model configuration for the synthetic tasks.
+fn small_cost_models() -> costa::algo::cost_model::CostModelConfig {
+    costa::algo::cost_model::CostModelConfig {
         hidden: vec![32, 16],
         weight_decay: vec![2.5e-5, 5e-5, 1e-4],
         lr: 3e-3,
@@ -180,7 +177,15 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
         epochs: 8,
         members: 1,
         validation_fraction: 0.2,
-    };
+    }
+}
+
+#[test]
+fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
+    use costa::algo::cost_model;
+    use costa::nn::adam::Adam;
+    let data = two_cost_tasks(3000, 1);
+    let cm_cfg = small_cost_models();
     let mut rng = derived_rng(2, 0, 0);
     let models: Vec<_> = data
         .iter()
@@ -248,17 +253,9 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
 
 #[test]
 fn relabelling_replaces_only_the_cost_column() {
-    use costa::algo::cost_model::{self, CostModelConfig};
+    use costa::algo::cost_model;
     let data = two_cost_tasks(2000, 3);
-    let cfg = CostModelConfig {
-        hidden: vec![32, 16],
-        weight_decay: vec![2.5e-5, 5e-5, 1e-4],
-        lr: 3e-3,
-        batch_size: 256,
-        epochs: 8,
-        members: 1,
-        validation_fraction: 0.2,
-    };
+    let cfg = small_cost_models();
     let mut rng = derived_rng(4, 0, 0);
     let model1 = cost_model::train(&data[1], &cfg, &mut rng).unwrap().0;
     let rows = sample_context(&data[0], 200, &mut rng);

@@ -195,6 +195,15 @@ fn h5<T>(path: &Path, what: &str, r: hdf5::Result<T>) -> Result<T, DataError> {
     r.map_err(|e| data_error(path, format!("{what}: {e}")))
 }
 
+/// An empty, resizable, gzip-compressed 1-D dataset.
+fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::Dataset> {
+    file.new_dataset::<T>()
+        .chunk(CHUNK_ROWS)
+        .deflate(4)
+        .shape(hdf5::Extent::resizable(0))
+        .create(key)
+}
+
 /// Creates an empty dataset file with its attributes (replacing any file there). Written to a
 /// temporary name and renamed, so a crash never leaves a half-made file.
 pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
@@ -218,26 +227,10 @@ pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
             )?;
         }
         for key in ["rewards", "costs"] {
-            h5(
-                path,
-                key,
-                file.new_dataset::<f32>()
-                    .chunk(CHUNK_ROWS)
-                    .deflate(4)
-                    .shape(hdf5::Extent::resizable(0))
-                    .create(key),
-            )?;
+            h5(path, key, column::<f32>(&file, key))?;
         }
         for key in FLAG_KEYS {
-            h5(
-                path,
-                key,
-                file.new_dataset::<bool>()
-                    .chunk(CHUNK_ROWS)
-                    .deflate(4)
-                    .shape(hdf5::Extent::resizable(0))
-                    .create(key),
-            )?;
+            h5(path, key, column::<bool>(&file, key))?;
         }
         let put_str = |name: &str, value: &str| -> Result<(), DataError> {
             let v: VarLenUnicode = value
