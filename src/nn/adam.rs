@@ -1,5 +1,6 @@
-//! Adam (Kingma & Ba) whose moments can be saved and restored: candle's AdamW keeps its state
-//! private, and an interrupted run must resume with the optimiser it had.
+//! Adam (Kingma & Ba), with optional decoupled weight decay (AdamW, Loshchilov & Hutter), whose
+//! moments can be saved and restored: candle's AdamW keeps its state private, and an
+//! interrupted run must resume with the optimiser it had.
 
 use candle_core::{backprop::GradStore, DType, Device, Result, Tensor, Var};
 use std::collections::HashMap;
@@ -11,6 +12,8 @@ pub struct Adam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
+    /// Decoupled weight decay: each step also does `p -= lr * weight_decay * p` (0: Adam).
+    pub weight_decay: f64,
     first: Vec<Vec<f64>>,
     second: Vec<Vec<f64>>,
     steps: u64,
@@ -24,9 +27,18 @@ impl Adam {
             beta1: 0.9,
             beta2: 0.999,
             eps: 1e-8,
+            weight_decay: 0.0,
             first: vars.iter().map(|v| vec![0.0; v.elem_count()]).collect(),
             second: vars.iter().map(|v| vec![0.0; v.elem_count()]).collect(),
             steps: 0,
+        }
+    }
+
+    /// AdamW: `new` with decoupled weight decay.
+    pub fn with_weight_decay(vars: &[Var], lr: f64, weight_decay: f64) -> Adam {
+        Adam {
+            weight_decay,
+            ..Adam::new(vars, lr)
         }
     }
 
@@ -57,6 +69,7 @@ impl Adam {
                 .to_dtype(DType::F64)?
                 .to_vec1::<f64>()?;
             for i in 0..p.len() {
+                p[i] -= self.lr * self.weight_decay * p[i];
                 m[i] = self.beta1 * m[i] + (1.0 - self.beta1) * g[i];
                 v[i] = self.beta2 * v[i] + (1.0 - self.beta2) * g[i] * g[i];
                 p[i] -= self.lr * (m[i] / c1) / ((v[i] / c2).sqrt() + self.eps);
@@ -101,5 +114,20 @@ impl Adam {
         }
         self.steps = read(format!("{prefix}.steps"), 1)?[0] as u64;
         Some(())
+    }
+}
+
+/// Step decay of a learning rate: `base * factor^(step / every)` (integer division).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+pub struct StepDecay {
+    pub base: f64,
+    pub every: u64,
+    pub factor: f64,
+}
+
+impl StepDecay {
+    /// The learning rate after `step` optimiser steps.
+    pub fn at(&self, step: u64) -> f64 {
+        self.base * self.factor.powi((step / self.every.max(1)) as i32)
     }
 }
