@@ -113,22 +113,6 @@ impl Transitions {
         out
     }
 
-    /// The first `n` transitions.
-    pub fn truncated(&self, n: usize) -> Transitions {
-        let (o, a) = (self.obs_dim, self.act_dim);
-        Transitions {
-            obs_dim: o,
-            act_dim: a,
-            observations: self.observations[..n * o].to_vec(),
-            next_observations: self.next_observations[..n * o].to_vec(),
-            actions: self.actions[..n * a].to_vec(),
-            rewards: self.rewards[..n].to_vec(),
-            costs: self.costs[..n].to_vec(),
-            terminals: self.terminals[..n].to_vec(),
-            timeouts: self.timeouts[..n].to_vec(),
-        }
-    }
-
     /// Everything wrong with the set: non-finite values, costs outside {0, 1}... and an
     /// unfinished last trajectory. Empty when valid.
     pub fn problems(&self) -> Vec<String> {
@@ -274,25 +258,31 @@ pub fn append(path: &Path, data: &Transitions) -> Result<usize, DataError> {
     rows("next_observations", &data.next_observations, data.obs_dim)?;
     rows("actions", &data.actions, data.act_dim)?;
     for (key, values) in [("rewards", &data.rewards), ("costs", &data.costs)] {
-        let ds = h5(path, key, file.dataset(key))?;
-        h5(path, key, ds.resize(end))?;
-        h5(
-            path,
-            key,
-            ds.write_slice(&Array1::from_vec(values.clone()), s![start..end]),
-        )?;
+        append_column(path, &file, key, values, start)?;
     }
     for (key, values) in [("terminals", &data.terminals), ("timeouts", &data.timeouts)] {
-        let ds = h5(path, key, file.dataset(key))?;
-        h5(path, key, ds.resize(end))?;
-        h5(
-            path,
-            key,
-            ds.write_slice(&Array1::from_vec(values.clone()), s![start..end]),
-        )?;
+        append_column(path, &file, key, values, start)?;
     }
     h5(path, "flush", file.flush())?;
     Ok(end)
+}
+
+/// Writes `values` at rows `start..` of a 1-D dataset, extending it.
+fn append_column<T: hdf5::H5Type + Clone>(
+    path: &Path,
+    file: &hdf5::File,
+    key: &str,
+    values: &[T],
+    start: usize,
+) -> Result<(), DataError> {
+    let ds = h5(path, key, file.dataset(key))?;
+    let end = start + values.len();
+    h5(path, key, ds.resize(end))?;
+    h5(
+        path,
+        key,
+        ds.write_slice(&Array1::from_vec(values.to_vec()), s![start..end]),
+    )
 }
 
 /// Cuts the file back to its first `len` transitions (undoing an append that was not
