@@ -103,3 +103,103 @@ pub fn parse_toml<T: DeserializeOwned>(path: &Path, text: &str) -> Result<T, Con
         }
     })
 }
+
+/// One layer of overrides for an algorithm's keys: the file they come from and its table.
+pub type OverrideLayer<'a> = (&'a Path, Option<&'a toml::Table>);
+
+/// Loads `assets/algos/<algo>.toml` and applies `layers` in order (later layers win); returns
+/// the parsed value and the merged table. An override of a key the algorithm file does not
+/// have, or a value of the wrong type, is an error naming the layer's file and `<algo>.<key>`.
+pub fn layered<T: DeserializeOwned>(
+    algo: &str,
+    layers: &[OverrideLayer<'_>],
+) -> Result<(T, toml::Table), ConfigError> {
+    let base_path = assets_dir().join(format!("algos/{algo}.toml"));
+    let mut table: toml::Table = load_toml(&base_path)?;
+    let mut source_of: std::collections::HashMap<String, PathBuf> = Default::default();
+    for (path, overrides) in layers {
+        for (key, value) in overrides.iter().flat_map(|t| t.iter()) {
+            if !table.contains_key(key) {
+                return Err(ConfigError::invalid(
+                    path,
+                    format!("{algo}.{key}"),
+                    format!(
+                        "unknown key (the keys of {} are valid)",
+                        base_path.display()
+                    ),
+                ));
+            }
+            table.insert(key.clone(), value.clone());
+            source_of.insert(key.clone(), path.to_path_buf());
+        }
+    }
+    let value = serde_path_to_error::deserialize(toml::Value::Table(table.clone())).map_err(
+        |err: serde_path_to_error::Error<toml::de::Error>| {
+            let key = err.path().to_string();
+            let top = key.split(['.', '[']).next().unwrap_or_default().to_string();
+            let path = source_of.get(&top).unwrap_or(&base_path);
+            ConfigError::invalid(
+                path,
+                format!("{algo}.{key}"),
+                err.into_inner().message().trim().to_string(),
+            )
+        },
+    )?;
+    Ok((value, table))
+}
+
+/// The sections a profile or an env file may override.
+pub const OVERRIDE_SECTIONS: [&str; 5] = ["cpo", "cost_model", "cvae", "encoder", "cpq"];
+
+/// A run profile, `assets/profiles/<name>.toml`: one table of overrides per section
+/// (`collect` and the algorithm files of [`OVERRIDE_SECTIONS`]).
+#[derive(Debug, Clone)]
+pub struct Profile {
+    pub name: String,
+    pub path: PathBuf,
+    sections: toml::Table,
+}
+
+impl Profile {
+    /// Loads a profile; an unknown name lists the valid ones, an unknown section is an error.
+    pub fn load(name: &str) -> Result<Profile, ConfigError> {
+        let dir = assets_dir().join("profiles");
+        let path = dir.join(format!("{name}.toml"));
+        if !path.is_file() {
+            return Err(ConfigError::invalid(
+                &path,
+                "profile",
+                format!(
+                    "unknown profile `{name}`; valid profiles: {}",
+                    toml_stems(&dir)?.join(", ")
+                ),
+            ));
+        }
+        let sections: toml::Table = load_toml(&path)?;
+        for (key, value) in &sections {
+            if key != "collect" && !OVERRIDE_SECTIONS.contains(&key.as_str()) {
+                return Err(ConfigError::invalid(
+                    &path,
+                    key,
+                    format!(
+                        "unknown section; valid: collect, {}",
+                        OVERRIDE_SECTIONS.join(", ")
+                    ),
+                ));
+            }
+            if !value.is_table() {
+                return Err(ConfigError::invalid(&path, key, "must be a table"));
+            }
+        }
+        Ok(Profile {
+            name: name.to_string(),
+            path,
+            sections,
+        })
+    }
+
+    /// The overrides of one section, if the profile has it.
+    pub fn section(&self, key: &str) -> Option<&toml::Table> {
+        self.sections.get(key).and_then(|v| v.as_table())
+    }
+}

@@ -161,7 +161,7 @@ fn actor_samples_are_squashed_and_reproducible() {
     assert!(det.iter().all(|a| a.abs() < 1.0));
 }
 
-fn small_learner(seed: u64) -> CpqLearner {
+fn small_learner(seed: u64) -> (CpqLearner, costa::algo::cvae::Cvae) {
     use costa::algo::cvae::{Cvae, CvaeConfig};
     let mut rng = derived_rng(seed, 0, 0);
     let cvae_cfg = CvaeConfig {
@@ -178,7 +178,11 @@ fn small_learner(seed: u64) -> CpqLearner {
         costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
     config.hidden = vec![32, 32];
     config.ood_samples = 4;
-    CpqLearner::new(3 + 2, 2, config, cvae, 0.5, 10.0, &mut rng).unwrap()
+    config.kl_threshold = 0.5;
+    (
+        CpqLearner::new(3 + 2, 2, config, 10.0, &mut rng).unwrap(),
+        cvae,
+    )
 }
 
 fn small_batch(seed: u64) -> CpqBatch {
@@ -202,7 +206,7 @@ fn small_batch(seed: u64) -> CpqBatch {
 
 #[test]
 fn a_cpq_update_is_deterministic_and_moves_every_network() {
-    let (mut a, mut b) = (small_learner(3), small_learner(3));
+    let ((mut a, cvae), (mut b, _)) = (small_learner(3), small_learner(3));
     let before_actor = costa::nn::flatten(&a.actor.net.vars()).unwrap();
     let before_critics: Vec<Vec<f64>> = a
         .critics
@@ -215,8 +219,8 @@ fn a_cpq_update_is_deterministic_and_moves_every_network() {
         .map(|c| costa::nn::flatten(&c.vars()).unwrap())
         .collect();
     let batch = small_batch(1);
-    let ma = a.update(&batch, &mut derived_rng(7, 0, 0)).unwrap();
-    let mb = b.update(&batch, &mut derived_rng(7, 0, 0)).unwrap();
+    let ma = a.update(&batch, &cvae, &mut derived_rng(7, 0, 0)).unwrap();
+    let mb = b.update(&batch, &cvae, &mut derived_rng(7, 0, 0)).unwrap();
     assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
     assert_eq!(
         costa::nn::flatten(&a.critics[2].vars()).unwrap(),

@@ -203,10 +203,8 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
         alpha_dec: 1.0,
     };
     let vars: Vec<_> = encoder
-        .value
         .vars()
         .into_iter()
-        .chain(encoder.weight.vars())
         .chain(decoder.net.vars())
         .collect();
     let mut opt = Adam::new(&vars, 3e-3);

@@ -84,62 +84,37 @@ pub struct CollectSettings {
 
 #[derive(serde::Deserialize, Default)]
 #[serde(deny_unknown_fields)]
-struct ProfileFile {
-    #[serde(default)]
-    collect: Option<ProfileCollect>,
-    #[serde(default)]
-    cpo: Option<toml::Table>,
-}
-
-#[derive(serde::Deserialize, Default)]
-#[serde(deny_unknown_fields)]
 struct ProfileCollect {
     schedule: Option<String>,
     trajectories: Option<usize>,
 }
 
 impl CollectSettings {
-    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` < `assets/profiles/<profile>.toml`.
+    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` and `[cpo]` < the profile.
     pub fn resolve(
         meta: &MetaEnv,
         profile: &str,
         seed: u64,
         threads: usize,
     ) -> Result<Self, ConfigError> {
-        let profile_path = config::assets_dir().join(format!("profiles/{profile}.toml"));
-        if !profile_path.is_file() {
-            let names = config::toml_stems(&config::assets_dir().join("profiles"))?;
-            return Err(ConfigError::invalid(
-                &profile_path,
-                "profile",
-                format!(
-                    "unknown profile `{profile}`; valid profiles: {}",
-                    names.join(", ")
-                ),
-            ));
-        }
-        let profile_file: ProfileFile = config::load_toml(&profile_path)?;
-        let cpo_path = config::assets_dir().join("algos/cpo.toml");
-        let mut table: toml::Table = config::load_toml(&cpo_path)?;
-        if let Some(overrides) = profile_file.cpo {
-            for (key, value) in overrides {
-                if !table.contains_key(&key) {
-                    return Err(ConfigError::invalid(
-                        &profile_path,
-                        format!("cpo.{key}"),
-                        format!("unknown key (the keys of {} are valid)", cpo_path.display()),
-                    ));
-                }
-                table.insert(key, value);
-            }
-        }
-        let cpo: CpoConfig = config::parse_toml(
-            &profile_path,
-            &toml::to_string(&table).expect("a table serialises"),
+        let profile = config::Profile::load(profile)?;
+        let profile_path = profile.path.clone();
+        let (cpo, _): (CpoConfig, _) = config::layered(
+            "cpo",
+            &[
+                (&meta.spec.path, meta.spec.overrides("cpo")),
+                (&profile_path, profile.section("cpo")),
+            ],
         )?;
         cpo.validate()
             .map_err(|(key, msg)| ConfigError::invalid(&profile_path, format!("cpo.{key}"), msg))?;
-        let collect = profile_file.collect.unwrap_or_default();
+        let collect: ProfileCollect = match profile.section("collect") {
+            Some(t) => config::parse_toml(
+                &profile_path,
+                &toml::to_string(t).expect("a table serialises"),
+            )?,
+            None => ProfileCollect::default(),
+        };
         let (schedule_text, schedule_source) = match collect.schedule {
             Some(s) => (s, profile_path.clone()),
             None => (meta.spec.collect.schedule.clone(), meta.spec.path.clone()),
@@ -165,7 +140,7 @@ impl CollectSettings {
             ));
         }
         Ok(CollectSettings {
-            profile: profile.to_string(),
+            profile: profile.name,
             cpo,
             schedule,
             schedule_text,

@@ -164,6 +164,64 @@ pub struct CpqConfig {
     pub ood_samples: usize,
     /// CQL regulariser weight on the reward critics; 0 disables it.
     pub cql_weight: f64,
+    /// KL threshold d (nats, summed over the CVAE's latent dims) at which an action is OOD.
+    pub kl_threshold: f64,
+    /// Transitions per update batch.
+    pub batch_size: usize,
+    pub epochs: usize,
+    /// Steps per epoch; each step updates every training task once.
+    pub steps_per_epoch: usize,
+    /// Deterministic evaluation episodes per task after each epoch.
+    pub eval_episodes: usize,
+}
+
+impl CpqConfig {
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return bad("hidden", "needs one or more non-zero sizes");
+        }
+        for (key, lr) in [
+            ("actor_lr", self.actor_lr),
+            ("critic_lr", self.critic_lr),
+            ("alpha_lr", self.alpha_lr),
+        ] {
+            if lr.is_nan() || lr <= 0.0 {
+                return bad(key, "must be > 0");
+            }
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad("gamma", "must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.cost_gamma) {
+            return bad("cost_gamma", "must be in [0, 1]");
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad("tau", "must be in (0, 1]");
+        }
+        if self.log_std_range[0] >= self.log_std_range[1] {
+            return bad("log_std_range", "must be [low, high] with low < high");
+        }
+        if self.alpha_cpq < 0.0 || self.cql_weight < 0.0 || self.kl_threshold < 0.0 {
+            return bad(
+                "alpha_cpq",
+                "alpha_cpq, cql_weight and kl_threshold must be >= 0",
+            );
+        }
+        for (key, n) in [
+            ("ood_samples", self.ood_samples),
+            ("batch_size", self.batch_size),
+            ("epochs", self.epochs),
+            ("steps_per_epoch", self.steps_per_epoch),
+            ("eval_episodes", self.eval_episodes),
+        ] {
+            if n == 0 {
+                return bad(key, "must be >= 1");
+            }
+        }
+        Ok(())
+    }
 }
 
 /// One batch of transitions with their context embedding; rows (n, ·).
@@ -191,15 +249,14 @@ pub struct CpqMetrics {
     pub ood_share: f64,
 }
 
-/// The CPQ learner: actor, two reward critics, a cost critic, their targets, optimisers, the
-/// entropy temperature, and the frozen CVAE with its KL threshold d.
+/// The CPQ learner: actor, two reward critics, a cost critic, their targets, optimisers and
+/// the entropy temperature. The frozen CVAE of the batch's task comes with each update.
 pub struct CpqLearner {
     pub actor: TanhGaussianActor,
     pub critics: [Mlp; 3],
     pub targets: [Mlp; 3],
     pub log_alpha: Var,
-    pub cvae: crate::algo::cvae::Cvae,
-    pub kl_threshold: f64,
+    /// Episode cost budget b that the cost critic's values are compared with.
     pub budget: f64,
     pub config: CpqConfig,
     actor_opt: crate::nn::adam::Adam,
@@ -238,8 +295,6 @@ impl CpqLearner {
         input: usize,
         act_dim: usize,
         config: CpqConfig,
-        cvae: crate::algo::cvae::Cvae,
-        kl_threshold: f64,
         budget: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
@@ -274,16 +329,19 @@ impl CpqLearner {
             critics,
             targets,
             log_alpha,
-            cvae,
-            kl_threshold,
             budget,
             config,
         })
     }
 
-    /// One update of actor, temperature, reward critics and cost critic, then the targets.
-    /// Noise for every sample comes from `rng`.
-    pub fn update(&mut self, b: &CpqBatch, rng: &mut ChaCha8Rng) -> Result<CpqMetrics> {
+    /// One update of actor, temperature, reward critics and cost critic, then the targets;
+    /// `cvae` is the batch's task's OOD detector. Noise for every sample comes from `rng`.
+    pub fn update(
+        &mut self,
+        b: &CpqBatch,
+        cvae: &crate::algo::cvae::Cvae,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<CpqMetrics> {
         let cfg = self.config.clone();
         let (n, _) = b.x.dims2()?;
         let act_dim = self.actor.act_dim;
@@ -379,8 +437,7 @@ impl CpqLearner {
             .actor
             .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
         let a_ood = a_ood.detach();
-        let kl = self
-            .cvae
+        let kl = cvae
             .posterior(&Tensor::cat(
                 &[&repeat_rows(&b.obs, k)?, &a_ood],
                 D::Minus1,
@@ -388,7 +445,7 @@ impl CpqLearner {
             .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
             .detach()
             .unsqueeze(D::Minus1)?;
-        let mask = ood_mask(&kl, self.kl_threshold)?;
+        let mask = ood_mask(&kl, cfg.kl_threshold)?;
         let qc_ood = self.critics[2].forward(&critic_input(&xr, &a_ood)?)?;
         let qc_data = self.critics[2].forward(&xa_data)?;
         let loss_qc = cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq)?;

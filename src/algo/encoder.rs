@@ -4,7 +4,7 @@
 
 use crate::data::Transitions;
 use crate::nn::{Activation, Mlp};
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor, Var, D};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -28,55 +28,127 @@ pub fn sample_context(data: &Transitions, n: usize, rng: &mut ChaCha8Rng) -> Vec
     rows
 }
 
-/// Eq. 3: `z = sum_j softmax(m(e))_j v(e_j)` with separate MLPs v (value) and m (logit).
+/// What the policy and the trainer need of a context encoder, so that other encoders (the
+/// baselines' mean pooling, probabilistic or per-transition encoders) plug into the same
+/// trainer: contexts (B, n, width) -> embeddings (B, latent).
+pub trait ContextEncoder {
+    /// Embeddings of contexts (B, n, width) -> (B, latent).
+    fn encode(&self, contexts: &Tensor) -> Result<Tensor>;
+    /// The trainable variables, in a fixed order (checkpoints use it).
+    fn vars(&self) -> Vec<Var>;
+    /// Size of an embedding.
+    fn latent(&self) -> usize;
+}
+
+/// Eq. 3: `z = sum_j softmax(m(e))_j v(e_j)` with separate MLPs v (value) and m (logit), or,
+/// in the authors' variant, one MLP whose last output is the logit and `tanh` on z.
 pub struct AttentionEncoder {
+    /// v: `[width, hidden..., latent]`, or `[width, hidden..., latent + 1]` when shared.
     pub value: Mlp,
-    pub weight: Mlp,
+    /// m: `[width, hidden..., 1]`; `None` when the value network's last output is the logit.
+    pub weight: Option<Mlp>,
     pub latent: usize,
 }
 
 impl AttentionEncoder {
-    /// Networks `[width, hidden..., latent]` and `[width, hidden..., 1]`, ReLU.
+    /// Separate networks `[width, hidden..., latent]` and `[width, hidden..., 1]`, ReLU.
     pub fn new(
         width: usize,
         hidden: &[usize],
         latent: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
-        let sizes = |out: usize| -> Vec<usize> {
-            std::iter::once(width)
-                .chain(hidden.iter().copied())
-                .chain(std::iter::once(out))
-                .collect()
-        };
         Ok(AttentionEncoder {
-            value: Mlp::new(&sizes(latent), Activation::Relu, rng, DType::F32)?,
-            weight: Mlp::new(&sizes(1), Activation::Relu, rng, DType::F32)?,
+            value: Mlp::new(
+                &layer_sizes(width, hidden, latent),
+                Activation::Relu,
+                rng,
+                DType::F32,
+            )?,
+            weight: Some(Mlp::new(
+                &layer_sizes(width, hidden, 1),
+                Activation::Relu,
+                rng,
+                DType::F32,
+            )?),
             latent,
         })
+    }
+
+    /// The authors' variant: one trunk `[width, hidden..., latent + 1]`, tanh on z.
+    pub fn shared_trunk(
+        width: usize,
+        hidden: &[usize],
+        latent: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        Ok(AttentionEncoder {
+            value: Mlp::new(
+                &layer_sizes(width, hidden, latent + 1),
+                Activation::Relu,
+                rng,
+                DType::F32,
+            )?,
+            weight: None,
+            latent,
+        })
+    }
+
+    /// Per-transition values (B, n, latent) and attention logits (B, n).
+    fn values_and_logits(&self, contexts: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, n, width) = contexts.dims3()?;
+        let flat = contexts.reshape((b * n, width))?;
+        let out = self.value.forward(&flat)?;
+        let (values, logits) = match &self.weight {
+            Some(weight) => (out, weight.forward(&flat)?),
+            None => (
+                out.narrow(D::Minus1, 0, self.latent)?,
+                out.narrow(D::Minus1, self.latent, 1)?,
+            ),
+        };
+        Ok((
+            values.reshape((b, n, self.latent))?,
+            logits.reshape((b, n))?,
+        ))
     }
 
     /// Attention weights of each context's transitions: contexts (B, n, width) -> (B, n),
     /// each row summing to 1.
     pub fn attention(&self, contexts: &Tensor) -> Result<Tensor> {
-        let (b, n, width) = contexts.dims3()?;
-        let logits = self
-            .weight
-            .forward(&contexts.reshape((b * n, width))?)?
-            .reshape((b, n))?;
-        candle_nn::ops::softmax(&logits, D::Minus1)
+        candle_nn::ops::softmax(&self.values_and_logits(contexts)?.1, D::Minus1)
+    }
+}
+
+impl ContextEncoder for AttentionEncoder {
+    fn encode(&self, contexts: &Tensor) -> Result<Tensor> {
+        let (values, logits) = self.values_and_logits(contexts)?;
+        let weights = candle_nn::ops::softmax(&logits, D::Minus1)?.unsqueeze(D::Minus1)?;
+        let z = values.broadcast_mul(&weights)?.sum(1)?;
+        match self.weight {
+            Some(_) => Ok(z),
+            None => z.tanh(),
+        }
     }
 
-    /// Embeddings of contexts (B, n, width) -> (B, latent).
-    pub fn encode(&self, contexts: &Tensor) -> Result<Tensor> {
-        let (b, n, width) = contexts.dims3()?;
-        let values = self
-            .value
-            .forward(&contexts.reshape((b * n, width))?)?
-            .reshape((b, n, self.latent))?;
-        let weights = self.attention(contexts)?.unsqueeze(D::Minus1)?;
-        values.broadcast_mul(&weights)?.sum(1)
+    fn vars(&self) -> Vec<Var> {
+        let mut vars = self.value.vars();
+        if let Some(weight) = &self.weight {
+            vars.extend(weight.vars());
+        }
+        vars
     }
+
+    fn latent(&self) -> usize {
+        self.latent
+    }
+}
+
+/// `[input, hidden..., output]`.
+fn layer_sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
+    std::iter::once(input)
+        .chain(hidden.iter().copied())
+        .chain(std::iter::once(output))
+        .collect()
 }
 
 /// Squared distances `||z_i - z_j||^2` of two batches of embeddings (B, latent) -> (B).
@@ -193,10 +265,7 @@ impl CostDecoder {
         hidden: &[usize],
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
-        let sizes: Vec<usize> = std::iter::once(2 * obs_dim + act_dim + latent)
-            .chain(hidden.iter().copied())
-            .chain(std::iter::once(1))
-            .collect();
+        let sizes = layer_sizes(2 * obs_dim + act_dim + latent, hidden, 1);
         Ok(CostDecoder {
             net: Mlp::new(&sizes, Activation::Relu, rng, DType::F32)?,
         })
@@ -271,8 +340,8 @@ pub struct MetaBatchShape {
 /// row-major). L_cc is computed for every ordered pair of different tasks (i, j): positives
 /// are task j's contexts relabelled by task i's cost model, negatives task i's contexts
 /// relabelled by task j's.
-pub fn encoder_losses(
-    encoder: &AttentionEncoder,
+pub fn encoder_losses<E: ContextEncoder + ?Sized>(
+    encoder: &E,
     decoder: &CostDecoder,
     contexts: &[Vec<f32>],
     shape: MetaBatchShape,
@@ -325,4 +394,109 @@ pub fn encoder_losses(
         dec: dec.to_scalar::<f32>()? as f64,
         total,
     })
+}
+
+/// Hyper-parameters of the context encoder and its training (SPEC section 6, paper Tables 5
+/// and 6), from `assets/algos/encoder.toml`.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// Hidden sizes of the value and weight networks.
+    pub hidden: Vec<usize>,
+    /// Embedding size.
+    pub latent: usize,
+    /// Hidden sizes of the cost decoder of Eq. 6.
+    pub decoder_hidden: Vec<usize>,
+    /// The authors' variant: one trunk for value and weight, tanh on z.
+    pub shared_trunk: bool,
+    /// Transitions per context (n).
+    pub context_size: usize,
+    /// Contexts per task in a meta-batch.
+    pub meta_batch: usize,
+    pub epochs: usize,
+    pub steps_per_epoch: usize,
+    /// AdamW learning rate and decoupled weight decay.
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// The learning rate is multiplied by `lr_decay_factor` every `lr_decay_every` steps.
+    pub lr_decay_every: u64,
+    pub lr_decay_factor: f64,
+    pub lambda1: f64,
+    pub lambda2: f64,
+    pub p: f64,
+    pub epsilon: f64,
+    pub alpha_cc: f64,
+    pub alpha_dec: f64,
+}
+
+impl EncoderConfig {
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
+        if self.hidden.contains(&0) || self.decoder_hidden.contains(&0) {
+            return bad("hidden", "layer sizes must be >= 1");
+        }
+        for (key, n) in [
+            ("latent", self.latent),
+            ("context_size", self.context_size),
+            ("epochs", self.epochs),
+            ("steps_per_epoch", self.steps_per_epoch),
+        ] {
+            if n == 0 {
+                return bad(key, "must be >= 1");
+            }
+        }
+        if self.meta_batch < 2 {
+            return bad(
+                "meta_batch",
+                "must be >= 2 (L_dml needs pairs of the same task)",
+            );
+        }
+        if self.lr.is_nan() || self.lr <= 0.0 {
+            return bad("lr", "must be > 0");
+        }
+        if !(0.0..=1.0).contains(&self.lr_decay_factor) || self.lr_decay_factor == 0.0 {
+            return bad("lr_decay_factor", "must be in (0, 1]");
+        }
+        if self.epsilon.is_nan() || self.epsilon <= 0.0 {
+            return bad("epsilon", "must be > 0 (it keeps the repulsion finite)");
+        }
+        if self.alpha_cc < 0.0 || self.alpha_dec < 0.0 || self.weight_decay < 0.0 {
+            return bad(
+                "alpha_cc",
+                "alpha_cc, alpha_dec and weight_decay must be >= 0",
+            );
+        }
+        Ok(())
+    }
+
+    /// The weights and constants of Eq. 4-7.
+    pub fn losses(&self) -> EncoderLossConfig {
+        EncoderLossConfig {
+            lambda1: self.lambda1,
+            lambda2: self.lambda2,
+            p: self.p,
+            epsilon: self.epsilon,
+            alpha_cc: self.alpha_cc,
+            alpha_dec: self.alpha_dec,
+        }
+    }
+
+    /// The learning-rate schedule.
+    pub fn schedule(&self) -> crate::nn::adam::StepDecay {
+        crate::nn::adam::StepDecay {
+            base: self.lr,
+            every: self.lr_decay_every,
+            factor: self.lr_decay_factor,
+        }
+    }
+
+    /// A fresh encoder of this configuration for context rows of `width` values.
+    pub fn build(&self, width: usize, rng: &mut ChaCha8Rng) -> Result<AttentionEncoder> {
+        if self.shared_trunk {
+            AttentionEncoder::shared_trunk(width, &self.hidden, self.latent, rng)
+        } else {
+            AttentionEncoder::new(width, &self.hidden, self.latent, rng)
+        }
+    }
 }

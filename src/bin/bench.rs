@@ -39,9 +39,9 @@ enum Command {
 
 #[derive(Clone, Copy, ValueEnum)]
 enum Sizes {
-    /// state 29, action 8, CQL on, d 26, b 25
+    /// AntDir's config (assets/envs/ant-dir.toml): state 29, action 8, CQL on, d 26, b 25
     AntDir,
-    /// state 21, action 6, CQL off, d 12, b 10
+    /// CheetahWalk's config: state 21, action 6, CQL off, d 12, b 10
     CheetahWalk,
 }
 
@@ -64,29 +64,25 @@ fn main() -> ExitCode {
 }
 
 fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Result<()> {
-    let (s_dim, a_dim, kl_d, budget, cql) = match sizes {
-        Sizes::AntDir => (29, 8, 26.0, 25.0, true),
-        Sizes::CheetahWalk => (21, 6, 12.0, 10.0, false),
+    let name = match sizes {
+        Sizes::AntDir => "ant-dir",
+        Sizes::CheetahWalk => "cheetah-walk",
     };
+    let msg = |e: String| candle_core::Error::Msg(e);
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
+    let (config, _): (CpqConfig, _) =
+        costa::config::layered("cpq", &[(&spec.path, spec.overrides("cpq"))])
+            .map_err(|e| msg(e.to_string()))?;
+    let (cvae_cfg, _): (CvaeConfig, _) =
+        costa::config::layered("cvae", &[(&spec.path, spec.overrides("cvae"))])
+            .map_err(|e| msg(e.to_string()))?;
     let latent = 16;
-    let path = costa::config::assets_dir().join("algos/cpq.toml");
-    let mut config: CpqConfig =
-        costa::config::load_toml(&path).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-    if !cql {
-        config.cql_weight = 0.0;
-    }
+    let batch_size = config.batch_size;
     let mut rng = derived_rng(0, 0, 0);
-    let cvae_cfg = CvaeConfig {
-        hidden: vec![128, 128],
-        latent: 16,
-        log_std_range: [-4.0, 15.0],
-        kl_weight: 0.01,
-        lr: 1e-3,
-        batch_size: 512,
-        epochs: 1,
-    };
     let cvae = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
-    let mut learner = CpqLearner::new(s_dim + latent, a_dim, config, cvae, kl_d, budget, &mut rng)?;
+    let mut learner = CpqLearner::new(s_dim + latent, a_dim, config, budget, &mut rng)?;
     // A synthetic buffer like the PyTorch script's.
     let buf = 100_000;
     let normal = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> Vec<f32> {
@@ -106,7 +102,6 @@ fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Resul
     let dones: Vec<f32> = (0..buf)
         .map(|_| f32::from(u8::from(rng.random_bool(0.01))))
         .collect();
-    let batch_size = 1024;
     let make_batch = |rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<CpqBatch> {
         let z: Vec<f32> = (0..latent)
             .map(|_| rng.random_range(-1.0f32..1.0))
@@ -138,19 +133,15 @@ fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Resul
     };
     for _ in 0..3 {
         let b = make_batch(&mut rng)?;
-        learner.update(&b, &mut rng)?;
+        learner.update(&b, &cvae, &mut rng)?;
     }
     let mut seconds = 0.0;
     for _ in 0..updates {
         let b = make_batch(&mut rng)?;
         let t = Instant::now();
-        learner.update(&b, &mut rng)?;
+        learner.update(&b, &cvae, &mut rng)?;
         seconds += t.elapsed().as_secs_f64();
     }
-    let name = match sizes {
-        Sizes::AntDir => "ant-dir",
-        Sizes::CheetahWalk => "cheetah-walk",
-    };
     println!(
         "cpq sizes={name} threads={threads} {:.2} updates/s",
         updates as f64 / seconds

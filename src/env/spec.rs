@@ -129,6 +129,17 @@ struct EnvFile {
     observation: Vec<ObsPart>,
     collect: CollectSpec,
     tasks: Vec<TaskSpec>,
+    /// Env-specific values of algorithm keys (paper Table 6), by section.
+    #[serde(default)]
+    cpo: Option<toml::Table>,
+    #[serde(default)]
+    cost_model: Option<toml::Table>,
+    #[serde(default)]
+    cvae: Option<toml::Table>,
+    #[serde(default)]
+    encoder: Option<toml::Table>,
+    #[serde(default)]
+    cpq: Option<toml::Table>,
 }
 
 /// A meta-environment: a robot and its set of tasks.
@@ -150,6 +161,8 @@ pub struct EnvSpec {
     pub collect: CollectSpec,
     /// Training tasks first, then unseen ones.
     pub tasks: Vec<TaskSpec>,
+    /// Env-specific overrides of algorithm keys, by section (`cpq`, `encoder`, ...).
+    pub algo_overrides: std::collections::BTreeMap<String, toml::Table>,
     /// The env file this came from.
     pub path: PathBuf,
 }
@@ -194,6 +207,16 @@ impl EnvSpec {
             observation: file.observation,
             collect: file.collect,
             tasks: file.tasks,
+            algo_overrides: [
+                ("cpo", file.cpo),
+                ("cost_model", file.cost_model),
+                ("cvae", file.cvae),
+                ("encoder", file.encoder),
+                ("cpq", file.cpq),
+            ]
+            .into_iter()
+            .filter_map(|(k, t)| t.map(|t| (k.to_string(), t)))
+            .collect(),
             path: path.to_path_buf(),
         };
         spec.validate()?;
@@ -245,6 +268,11 @@ impl EnvSpec {
             return bad("robot.reset_*_noise".into(), "must be >= 0".into());
         }
         Ok(())
+    }
+
+    /// The env's overrides of an algorithm section, if any.
+    pub fn overrides(&self, section: &str) -> Option<&toml::Table> {
+        self.algo_overrides.get(section)
     }
 
     /// Number of training tasks.
