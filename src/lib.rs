@@ -9,3 +9,4 @@ pub mod data;
 pub mod env;
 pub mod mujoco;
 pub mod nn;
+pub mod train;

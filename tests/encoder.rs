@@ -232,6 +232,7 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
         between_within_ratio(&Tensor::cat(&z, 0).unwrap(), &[0, 0, 0, 0, 1, 1, 1, 1]).unwrap()
     };
     let before = ratio(&mut derived_rng(9, 0, 0));
+    let models: Vec<&cost_model::CostModel> = models.iter().collect();
     let first = encoder_losses(&encoder, &decoder, &batch(&mut rng), shape, &models, &cfg).unwrap();
     let mut last = 0.0;
     for _ in 0..150 {

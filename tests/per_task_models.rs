@@ -140,12 +140,16 @@ fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
     );
     let test = noisy_behaviour(1000, 8);
     let rows: Vec<usize> = (0..test.len()).collect();
-    let (kl_data, kl_uniform) = cvae::kl_data_vs_uniform(&model, &test, &rows, &mut rng).unwrap();
-    eprintln!("mean KL: data actions {kl_data:.3}, uniform actions {kl_uniform:.3}");
+    let threshold = 1.0;
+    let kl = cvae::kl_data_vs_uniform(&model, &test, &rows, threshold, &mut rng).unwrap();
+    let (kl_data, kl_uniform) = (kl.data_mean, kl.uniform_mean);
+    eprintln!("mean KL: data actions {kl_data:.3}, uniform actions {kl_uniform:.3}; {kl:?}");
     assert!(
         kl_uniform > 1.5 * kl_data,
         "data {kl_data}, uniform {kl_uniform}"
     );
+    // The shares flagged OOD at the threshold order the same way.
+    assert!(kl.uniform_ood_share > kl.data_ood_share, "{kl:?}");
 }
 
 #[test]

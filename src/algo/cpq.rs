@@ -464,3 +464,53 @@ impl CpqLearner {
         })
     }
 }
+
+impl CpqLearner {
+    /// Every variable with a stable name: actor, critics, targets, temperature.
+    fn named_vars(&self) -> Vec<(String, Var)> {
+        use crate::nn::checkpoint::named;
+        let mut out = named("actor", &self.actor.net.vars());
+        for (i, (c, t)) in self.critics.iter().zip(&self.targets).enumerate() {
+            out.extend(named(&format!("critic{i}"), &c.vars()));
+            out.extend(named(&format!("target{i}"), &t.vars()));
+        }
+        out.push(("log_alpha".into(), self.log_alpha.clone()));
+        out
+    }
+
+    /// The full training state (variables and optimiser moments) as named tensors.
+    pub fn state(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out: Vec<(String, Tensor)> = self
+            .named_vars()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        out.extend(self.actor_opt.state("actor.adam")?);
+        out.extend(self.reward_opt.state("reward.adam")?);
+        out.extend(self.cost_opt.state("cost.adam")?);
+        out.extend(self.alpha_opt.state("alpha.adam")?);
+        Ok(out)
+    }
+
+    /// Restores a state saved from [`CpqLearner::state`]; errors name `path` and the tensor.
+    pub fn restore(
+        &mut self,
+        path: &std::path::Path,
+        tensors: &std::collections::HashMap<String, Tensor>,
+    ) -> std::result::Result<(), crate::nn::checkpoint::CheckpointError> {
+        crate::nn::checkpoint::restore(path, tensors, &self.named_vars())?;
+        for (name, opt) in [
+            ("actor.adam", &mut self.actor_opt),
+            ("reward.adam", &mut self.reward_opt),
+            ("cost.adam", &mut self.cost_opt),
+            ("alpha.adam", &mut self.alpha_opt),
+        ] {
+            opt.restore(name, tensors)
+                .ok_or_else(|| crate::nn::checkpoint::CheckpointError {
+                    path: path.to_path_buf(),
+                    message: format!("optimiser state `{name}` missing or of another size"),
+                })?;
+        }
+        Ok(())
+    }
+}

@@ -187,14 +187,26 @@ pub fn train(
     Ok((model, history))
 }
 
-/// Mean KL score of the data's own actions and of uniform-random actions in [-1, 1] at the
-/// same states (rows `rows`): the basis of the threshold d.
+/// The CVAE's KL scores of the data's own actions and of uniform-random actions at the same
+/// states: the basis of the threshold d.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct KlFigures {
+    /// Mean KL (nats) of data actions and of uniform-random actions.
+    pub data_mean: f64,
+    pub uniform_mean: f64,
+    /// Share of data actions and of uniform actions with KL >= d (flagged OOD).
+    pub data_ood_share: f64,
+    pub uniform_ood_share: f64,
+}
+
+/// [`KlFigures`] on transitions `rows`, uniform actions drawn in [-1, 1], threshold `d`.
 pub fn kl_data_vs_uniform(
     model: &Cvae,
     data: &Transitions,
     rows: &[usize],
+    d: f64,
     rng: &mut ChaCha8Rng,
-) -> Result<(f64, f64)> {
+) -> Result<KlFigures> {
     let (sa, _) = state_action_rows(data, rows)?;
     // The same rows with their action columns replaced by uniform draws.
     let (o, a) = (data.obs_dim, data.act_dim);
@@ -205,9 +217,40 @@ pub fn kl_data_vs_uniform(
             .for_each(|x| *x = rng.random_range(-1.0..=1.0));
     }
     let sa_random = nn::matrix(random, rows.len(), o + a)?;
-    let mean = |v: Vec<f32>| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
-    Ok((
-        mean(model.kl_scores(&sa)?),
-        mean(model.kl_scores(&sa_random)?),
-    ))
+    let n = rows.len().max(1) as f64;
+    let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / n;
+    let share = |v: &[f32]| v.iter().filter(|&&x| x as f64 >= d).count() as f64 / n;
+    let (data_kl, uniform_kl) = (model.kl_scores(&sa)?, model.kl_scores(&sa_random)?);
+    Ok(KlFigures {
+        data_mean: mean(&data_kl),
+        uniform_mean: mean(&uniform_kl),
+        data_ood_share: share(&data_kl),
+        uniform_ood_share: share(&uniform_kl),
+    })
+}
+
+impl CvaeConfig {
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
+        for (key, n) in [
+            ("latent", self.latent),
+            ("batch_size", self.batch_size),
+            ("epochs", self.epochs),
+        ] {
+            if n == 0 {
+                return bad(key, "must be >= 1");
+            }
+        }
+        if self.hidden.is_empty() || self.hidden.contains(&0) {
+            return bad("hidden", "needs one or more non-zero sizes");
+        }
+        if self.log_std_range[0] >= self.log_std_range[1] {
+            return bad("log_std_range", "must be [low, high] with low < high");
+        }
+        if self.lr.is_nan() || self.lr <= 0.0 {
+            return bad("lr", "must be > 0");
+        }
+        Ok(())
+    }
 }

@@ -345,7 +345,7 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     decoder: &CostDecoder,
     contexts: &[Vec<f32>],
     shape: MetaBatchShape,
-    cost_models: &[crate::algo::cost_model::CostModel],
+    cost_models: &[&crate::algo::cost_model::CostModel],
     cfg: &EncoderLossConfig,
 ) -> Result<EncoderLosses> {
     let MetaBatchShape {
@@ -368,8 +368,8 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
             if i == j {
                 continue;
             }
-            let positive = encode(&relabel(&contexts[j], obs_dim, act_dim, &cost_models[i])?)?;
-            let negative = encode(&relabel(&contexts[i], obs_dim, act_dim, &cost_models[j])?)?;
+            let positive = encode(&relabel(&contexts[j], obs_dim, act_dim, cost_models[i])?)?;
+            let negative = encode(&relabel(&contexts[i], obs_dim, act_dim, cost_models[j])?)?;
             cc_terms.push(cc_loss(
                 &z[i],
                 &positive,

@@ -2,6 +2,7 @@
 //! CPU RNG cannot be seeded), flat parameter vectors, and a checkpointable Adam.
 
 pub mod adam;
+pub mod checkpoint;
 pub mod ops;
 
 use candle_core::{DType, Device, Result, Tensor, Var};

@@ -1,0 +1,157 @@
+//! `train`: the offline COSTA pipeline on one env's datasets (per-task cost models and CVAEs,
+//! the cost-aware context encoder, context-conditioned CPQ), into a resumable run directory.
+
+use clap::Parser;
+use costa::env::{EnvError, MetaEnv};
+use costa::train::{self, RunPaths, TrainError, TrainReport, TrainSettings};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "train", about = "Train COSTA offline on an env's datasets")]
+struct Cli {
+    /// Meta-environment (kebab-case).
+    #[arg(long)]
+    env: String,
+    /// Directory of the datasets task<i>.hdf5 (default data/<env>/).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// smoke | quick | paper (assets/profiles).
+    #[arg(long, default_value = "quick")]
+    profile: String,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run directory (default runs/<env>/costa/seed<S>/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Compute threads (candle's matmuls and the evaluation episodes; default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Debug, thiserror::Error)]
+enum CliError {
+    #[error("{0}")]
+    Usage(String),
+    #[error(transparent)]
+    Train(#[from] TrainError),
+}
+
+impl From<EnvError> for CliError {
+    fn from(e: EnvError) -> Self {
+        match e {
+            EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. } => {
+                CliError::Usage(e.to_string())
+            }
+            other => CliError::Train(other.into()),
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let threads = cli
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    // Read by candle once, before its first operation.
+    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    match run(cli, threads) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(if matches!(e, CliError::Usage(_)) {
+                2
+            } else {
+                1
+            })
+        }
+    }
+}
+
+fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
+    let meta = MetaEnv::load(&cli.env)?;
+    let data = cli
+        .data
+        .unwrap_or_else(|| PathBuf::from("data").join(&cli.env));
+    let out = cli
+        .out
+        .unwrap_or_else(|| RunPaths::default_for(&cli.env, "costa", cli.seed));
+    let report = train::train(&meta, &data, &cli.profile, cli.seed, &out, threads)?;
+    print_report(&meta, &report, &out);
+    Ok(())
+}
+
+fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
+    let s = &report.settings;
+    println!(
+        "train {} profile {} seed {} -> {}",
+        s.run.env,
+        s.run.profile,
+        s.run.seed,
+        out.display()
+    );
+    for stage in &report.stages {
+        if stage.ran {
+            println!("  stage {:<16} {:>8.1} s", stage.name, stage.seconds);
+        } else {
+            println!("  stage {:<16} already done, skipped", stage.name);
+        }
+    }
+    for f in &report.per_task {
+        println!(
+            "  task {}: cost model epoch {} accuracy costly {:.3} safe {:.3}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3})",
+            f.task,
+            f.cost_model_best_epoch,
+            f.costly_accuracy,
+            f.safe_accuracy,
+            f.kl.data_mean,
+            f.kl.uniform_mean,
+            f.kl.threshold,
+            f.kl.data_ood_share,
+            f.kl.uniform_ood_share
+        );
+    }
+    println!(
+        "  encoder between/within distance ratio: offline contexts {:.2}, relabelled contexts {:.2}",
+        report.separation.0, report.separation.1
+    );
+    let cpq = &report.cpq;
+    for (label, e) in [("latest", &cpq.eval.latest), ("best", &cpq.eval.best)] {
+        println!(
+            "  eval {label} (epoch {}): mean reward {:.1}, mean normalised cost {:.3}",
+            e.epoch, e.mean_reward, e.mean_normalised_cost
+        );
+        for t in &e.tasks {
+            println!(
+                "    task {}: reward {:.1}, cost {:.2}, normalised cost {:.3}",
+                t.task, t.reward, t.cost, t.normalised_cost
+            );
+        }
+    }
+    if cpq.updates > 0 {
+        let rate = cpq.updates as f64 / cpq.update_seconds.max(1e-9);
+        print!(
+            "  cpq: {} updates in {:.1} s, {:.2} updates/s (batch {})",
+            cpq.updates, cpq.update_seconds, rate, s.cpq.batch_size
+        );
+        if let Ok(paper) = TrainSettings::resolve(meta, "paper", s.run.seed) {
+            let total = paper.cpq.epochs * paper.cpq.steps_per_epoch * s.run.dataset_sizes.len();
+            if paper.cpq.batch_size == s.cpq.batch_size {
+                print!(
+                    "; the paper profile's {total} updates would take {:.1} h at this rate",
+                    total as f64 / rate / 3600.0
+                );
+            } else {
+                print!(
+                    "; the paper profile has {total} updates of batch {}",
+                    paper.cpq.batch_size
+                );
+            }
+        }
+        println!();
+    }
+}

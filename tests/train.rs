@@ -1,0 +1,317 @@
+//! `train` end to end on smoke-size real runs: the run directory, bit-identical determinism,
+//! skipping finished stages, a killed run that resumes to the uninterrupted result, and
+//! one-line errors for bad inputs.
+
+mod common;
+
+use common::{project_copy, temp_dir};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// Smoke datasets of both CheetahWalk tasks, collected once per test process.
+fn smoke_data() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = temp_dir("train-data");
+        let out = Command::new(env!("CARGO_BIN_EXE_collect"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        dir
+    })
+}
+
+fn train(home: Option<&Path>, data: &Path, out: &Path, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_train"));
+    cmd.args([
+        "--env",
+        "cheetah-walk",
+        "--profile",
+        "smoke",
+        "--threads",
+        "2",
+        "--data",
+    ])
+    .arg(data)
+    .arg("--out")
+    .arg(out)
+    .args(extra);
+    if let Some(home) = home {
+        cmd.env("COSTA_HOME", home);
+    }
+    cmd
+}
+
+fn run(cmd: &mut Command) -> Output {
+    cmd.output().expect("train runs")
+}
+
+/// Every file of a run directory that must not depend on timing, with its bytes.
+fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for sub in [dir.to_path_buf(), dir.join("models")] {
+        let mut names: Vec<PathBuf> = std::fs::read_dir(&sub)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| {
+                p.extension()
+                    .is_some_and(|x| x == "safetensors" || x == "json")
+            })
+            .collect();
+        names.sort();
+        for p in names {
+            out.push((
+                p.strip_prefix(dir).unwrap().display().to_string(),
+                std::fs::read(&p).unwrap(),
+            ));
+        }
+    }
+    out
+}
+
+fn csv_rows(path: &Path) -> usize {
+    std::fs::read_to_string(path)
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0)
+}
+
+#[test]
+fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
+    let out = temp_dir("train-smoke").join("run");
+    let clock = Instant::now();
+    let first = run(&mut train(None, smoke_data(), &out, &["--seed", "3"]));
+    let seconds = clock.elapsed().as_secs_f64();
+    assert!(first.status.success(), "{}", text(&first.stderr));
+    eprintln!("smoke train: {seconds:.1} s\n{}", text(&first.stdout));
+    assert!(seconds < 60.0, "smoke train took {seconds:.1} s");
+    for name in [
+        "config.toml",
+        "per_task.json",
+        "cost_model.progress.csv",
+        "cvae.progress.csv",
+        "encoder.progress.csv",
+        "encoder.safetensors",
+        "cpq.progress.csv",
+        "cpq.checkpoint.safetensors",
+        "policy.latest.safetensors",
+        "policy.best.safetensors",
+        "eval.json",
+        "models/task0.cost_model.safetensors",
+        "models/task1.cvae.safetensors",
+    ] {
+        assert!(out.join(name).is_file(), "{name} missing");
+    }
+    // The smoke profile: 2 encoder epochs, 2 CPQ epochs, 2 tasks x 2 cost-model epochs.
+    assert_eq!(csv_rows(&out.join("encoder.progress.csv")), 2);
+    assert_eq!(csv_rows(&out.join("cpq.progress.csv")), 2);
+    assert_eq!(csv_rows(&out.join("cost_model.progress.csv")), 4);
+    let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    let settings: costa::train::TrainSettings = toml::from_str(&config).unwrap();
+    assert_eq!(settings.run.seed, 3);
+    assert_eq!(settings.cpq.batch_size, 64);
+    assert_eq!(settings.cpq.kl_threshold, 12.0, "CheetahWalk's d (Table 6)");
+    assert_eq!(settings.encoder.alpha_cc, 0.1, "CheetahWalk's alpha_cc");
+    let eval: costa::train::EvalFile =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval.latest.epoch, 2);
+    assert_eq!(eval.latest.tasks.len(), 2);
+    for t in &eval.latest.tasks {
+        assert_eq!(t.returns.len(), 2, "2 evaluation episodes");
+        assert!((t.normalised_cost - t.cost / 10.0).abs() < 1e-12);
+    }
+
+    // A second invocation finds every stage done and changes nothing.
+    let before = deterministic_files(&out);
+    let second = run(&mut train(None, smoke_data(), &out, &["--seed", "3"]));
+    assert!(second.status.success(), "{}", text(&second.stderr));
+    let report = text(&second.stdout);
+    assert_eq!(
+        report.matches("already done, skipped").count(),
+        3,
+        "{report}"
+    );
+    assert!(before == deterministic_files(&out));
+
+    // The same directory with other settings is refused.
+    let other = run(&mut train(None, smoke_data(), &out, &["--seed", "4"]));
+    assert_eq!(other.status.code(), Some(1));
+    let err = text(&other.stderr);
+    assert!(
+        err.contains("config.toml") && err.contains("other settings"),
+        "{err}"
+    );
+}
+
+#[test]
+fn one_seed_gives_bit_identical_runs_and_another_seed_does_not() {
+    let root = temp_dir("train-determinism");
+    let (a, b, c) = (root.join("a"), root.join("b"), root.join("c"));
+    for (dir, seed) in [(&a, "7"), (&b, "7"), (&c, "8")] {
+        let out = run(&mut train(None, smoke_data(), dir, &["--seed", seed]));
+        assert!(out.status.success(), "{}", text(&out.stderr));
+    }
+    let (fa, fb, fc) = (
+        deterministic_files(&a),
+        deterministic_files(&b),
+        deterministic_files(&c),
+    );
+    assert!(fa.len() >= 12, "{} files", fa.len());
+    for ((name, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{name} differs between two runs of seed 7");
+    }
+    let policy = |f: &[(String, Vec<u8>)]| {
+        f.iter()
+            .find(|(n, _)| n == "policy.latest.safetensors")
+            .unwrap()
+            .1
+            .clone()
+    };
+    assert_ne!(policy(&fa), policy(&fc), "seed 8 trains another policy");
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_uninterrupted_result() {
+    let home = project_copy("train-home");
+    let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();
+    let long = smoke.replace(
+        "epochs = 2\nsteps_per_epoch = 5",
+        "epochs = 10\nsteps_per_epoch = 20",
+    );
+    assert_ne!(smoke, long);
+    std::fs::write(home.join("assets/profiles/smoke.toml"), long).unwrap();
+    let root = temp_dir("train-kill");
+    let (killed, whole) = (root.join("killed"), root.join("whole"));
+
+    let mut child = train(Some(&home), smoke_data(), &killed, &[])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let csv = killed.join("cpq.progress.csv");
+    let start = Instant::now();
+    while csv_rows(&csv) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "training did not progress"
+        );
+        if child.try_wait().unwrap().is_some() {
+            panic!("the run finished before it could be interrupted");
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let done_before = csv_rows(&csv);
+    assert!(done_before < 10, "killed after {done_before} epochs");
+
+    let resumed = run(&mut train(Some(&home), smoke_data(), &killed, &[]));
+    assert!(resumed.status.success(), "{}", text(&resumed.stderr));
+    let report = text(&resumed.stdout);
+    assert_eq!(
+        report.matches("already done, skipped").count(),
+        2,
+        "{report}"
+    );
+    let uninterrupted = run(&mut train(Some(&home), smoke_data(), &whole, &[]));
+    assert!(
+        uninterrupted.status.success(),
+        "{}",
+        text(&uninterrupted.stderr)
+    );
+
+    let (fk, fw) = (deterministic_files(&killed), deterministic_files(&whole));
+    assert_eq!(fk.len(), fw.len());
+    for ((name, x), (_, y)) in fk.iter().zip(&fw) {
+        assert!(x == y, "{name}: resumed and uninterrupted runs differ");
+    }
+    // Every epoch once, with the same learning figures (the timing column aside).
+    let strip = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| {
+                l.split(',')
+                    .enumerate()
+                    .filter(|(i, _)| *i != 2)
+                    .map(|(_, f)| f)
+                    .collect::<Vec<_>>()
+                    .join(",")
+            })
+            .collect()
+    };
+    let (a, b) = (strip(&csv), strip(&whole.join("cpq.progress.csv")));
+    assert_eq!(a.len(), 11);
+    assert_eq!(a, b);
+}
+
+#[test]
+fn bad_inputs_give_one_line_errors() {
+    let one_line = |out: &Output, needles: &[&str]| {
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(!err.contains("panicked"), "{err}");
+        for n in needles {
+            assert!(err.contains(n), "`{n}` not in: {err}");
+        }
+    };
+    let root = temp_dir("train-bad");
+
+    // A missing task file.
+    let partial = root.join("partial");
+    std::fs::create_dir_all(&partial).unwrap();
+    std::fs::copy(smoke_data().join("task0.hdf5"), partial.join("task0.hdf5")).unwrap();
+    let out = run(&mut train(None, &partial, &root.join("r1"), &[]));
+    one_line(&out, &["task1.hdf5", "missing dataset of task 1"]);
+
+    // Dataset dims that do not match the env: an AntDir-sized file in a CheetahWalk dir.
+    let wrong = root.join("wrong");
+    std::fs::create_dir_all(&wrong).unwrap();
+    std::fs::copy(smoke_data().join("task0.hdf5"), wrong.join("task0.hdf5")).unwrap();
+    let mut t = costa::data::Transitions::new(29, 8);
+    for i in 0..4 {
+        t.push(&[0.0; 29], &[0.0; 8], 1.0, 0.0, &[0.0; 29], false, i == 3);
+    }
+    let info = costa::data::DatasetInfo {
+        obs_dim: 29,
+        act_dim: 8,
+        ..Default::default()
+    };
+    costa::data::write(&wrong.join("task1.hdf5"), &t, &info).unwrap();
+    let out = run(&mut train(None, &wrong, &root.join("r2"), &[]));
+    one_line(&out, &["task1.hdf5", "29", "21"]);
+
+    // A config value out of range, named with its file and key.
+    let home = project_copy("train-bad-home");
+    let profile = home.join("assets/profiles/smoke.toml");
+    let text_in = std::fs::read_to_string(&profile).unwrap();
+    std::fs::write(
+        &profile,
+        text_in.replace("batch_size = 64", "batch_size = 0"),
+    )
+    .unwrap();
+    let out = run(&mut train(Some(&home), smoke_data(), &root.join("r3"), &[]));
+    one_line(&out, &["smoke.toml", "cpq.batch_size", ">= 1"]);
+
+    // An unknown key in a profile.
+    std::fs::write(
+        &profile,
+        text_in.replace("batch_size = 64", "batch_sise = 64"),
+    )
+    .unwrap();
+    let out = run(&mut train(Some(&home), smoke_data(), &root.join("r4"), &[]));
+    one_line(&out, &["smoke.toml", "cpq.batch_sise", "unknown key"]);
+
+    // An unknown env is a usage error (exit 2).
+    let out = run(Command::new(env!("CARGO_BIN_EXE_train")).args(["--env", "nope"]));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(text(&out.stderr).contains("valid envs"));
+}
