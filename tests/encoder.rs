@@ -233,11 +233,14 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
     };
     let before = ratio(&mut derived_rng(9, 0, 0));
     let models: Vec<&cost_model::CostModel> = models.iter().collect();
-    let first = encoder_losses(&encoder, &decoder, &batch(&mut rng), shape, &models, &cfg).unwrap();
+    let losses = |contexts: &[Vec<f32>]| {
+        let relabelled = model_relabelling(contexts, shape, &models);
+        encoder_losses(&encoder, &decoder, contexts, shape, &relabelled, &cfg).unwrap()
+    };
+    let first = losses(&batch(&mut rng));
     let mut last = 0.0;
     for _ in 0..150 {
-        let losses =
-            encoder_losses(&encoder, &decoder, &batch(&mut rng), shape, &models, &cfg).unwrap();
+        let losses = losses(&batch(&mut rng));
         last = losses.dml + losses.cc + losses.dec;
         opt.step(&vars, &losses.total.backward().unwrap()).unwrap();
     }

@@ -13,19 +13,29 @@ pub fn transition_width(obs_dim: usize, act_dim: usize) -> usize {
     2 * obs_dim + act_dim + 1
 }
 
-/// A context of `n` transitions drawn i.i.d. (with replacement) from `data`, as rows
-/// `[s, a, c, s']` (n x width, row-major). The reward is not part of a context.
-pub fn sample_context(data: &Transitions, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+/// Indices of a context of `n` transitions drawn i.i.d. (with replacement) from `len` rows.
+pub fn sample_indices(len: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    (0..n).map(|_| rng.random_range(0..len)).collect()
+}
+
+/// Context rows `[s, a, c, s']` (n x width, row-major) of transitions `indices`, their cost
+/// column taken from `costs` (the data's own costs, or another task's model's labels).
+pub fn context_rows(data: &Transitions, indices: &[usize], costs: &[f32]) -> Vec<f32> {
     let (o, a) = (data.obs_dim, data.act_dim);
-    let mut rows = Vec::with_capacity(n * transition_width(o, a));
-    for _ in 0..n {
-        let r = rng.random_range(0..data.len());
+    let mut rows = Vec::with_capacity(indices.len() * transition_width(o, a));
+    for &r in indices {
         rows.extend_from_slice(&data.observations[r * o..(r + 1) * o]);
         rows.extend_from_slice(&data.actions[r * a..(r + 1) * a]);
-        rows.push(data.costs[r]);
+        rows.push(costs[r]);
         rows.extend_from_slice(&data.next_observations[r * o..(r + 1) * o]);
     }
     rows
+}
+
+/// A context of `n` transitions drawn i.i.d. (with replacement) from `data`, as rows
+/// `[s, a, c, s']` (n x width, row-major). The reward is not part of a context.
+pub fn sample_context(data: &Transitions, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    context_rows(data, &sample_indices(data.len(), n, rng), &data.costs)
 }
 
 /// What the policy and the trainer need of a context encoder, so that other encoders (the
@@ -339,13 +349,14 @@ pub struct MetaBatchShape {
 /// Eq. 7 on a meta-batch: `contexts[i]` holds `m` contexts of task i (m x n x width,
 /// row-major). L_cc is computed for every ordered pair of different tasks (i, j): positives
 /// are task j's contexts relabelled by task i's cost model, negatives task i's contexts
-/// relabelled by task j's.
+/// relabelled by task j's; `relabelled(i, j)` gives task j's contexts with task i's labels
+/// (see [`model_relabelling`]).
 pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     encoder: &E,
     decoder: &CostDecoder,
     contexts: &[Vec<f32>],
     shape: MetaBatchShape,
-    cost_models: &[&crate::algo::cost_model::CostModel],
+    relabelled: &dyn Fn(usize, usize) -> Result<Vec<f32>>,
     cfg: &EncoderLossConfig,
 ) -> Result<EncoderLosses> {
     let MetaBatchShape {
@@ -363,15 +374,12 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     let all = Tensor::cat(&z, 0)?;
     let dml = dml_loss(&all, &labels, cfg.lambda1, cfg.p, cfg.epsilon)?;
     let mut cc_terms = Vec::new();
-    for i in 0..tasks {
-        for j in 0..tasks {
-            if i == j {
-                continue;
-            }
-            let positive = encode(&relabel(&contexts[j], obs_dim, act_dim, cost_models[i])?)?;
-            let negative = encode(&relabel(&contexts[i], obs_dim, act_dim, cost_models[j])?)?;
+    for (i, anchor) in z.iter().enumerate() {
+        for j in (0..tasks).filter(|&j| j != i) {
+            let positive = encode(&relabelled(i, j)?)?;
+            let negative = encode(&relabelled(j, i)?)?;
             cc_terms.push(cc_loss(
-                &z[i],
+                anchor,
                 &positive,
                 &negative,
                 cfg.lambda2,
@@ -394,6 +402,16 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
         dec: dec.to_scalar::<f32>()? as f64,
         total,
     })
+}
+
+/// The relabelling of [`encoder_losses`] computed with the cost models: `(i, j)` -> task j's
+/// `contexts` with their cost column from `cost_models[i]`.
+pub fn model_relabelling<'a>(
+    contexts: &'a [Vec<f32>],
+    shape: MetaBatchShape,
+    cost_models: &'a [&'a crate::algo::cost_model::CostModel],
+) -> impl Fn(usize, usize) -> Result<Vec<f32>> + 'a {
+    move |i, j| relabel(&contexts[j], shape.obs_dim, shape.act_dim, cost_models[i])
 }
 
 /// Hyper-parameters of the context encoder and its training (SPEC section 6, paper Tables 5

@@ -503,6 +503,32 @@ pub fn load_encoder(
     Ok(encoder)
 }
 
+/// `table[i][j]`: task i's cost-model labels of every transition of task j (the data's own
+/// costs when i == j), computed once: the encoder's relabelling is then a lookup.
+fn label_table(
+    datasets: &[Transitions],
+    models: &[TaskModels],
+) -> Result<Vec<Vec<Vec<f32>>>, TrainError> {
+    let mut table = Vec::with_capacity(models.len());
+    for (i, model) in models.iter().enumerate() {
+        let mut per_task = Vec::with_capacity(datasets.len());
+        for (j, data) in datasets.iter().enumerate() {
+            if i == j {
+                per_task.push(data.costs.clone());
+                continue;
+            }
+            let mut labels = Vec::with_capacity(data.len());
+            let all: Vec<usize> = (0..data.len()).collect();
+            for chunk in all.chunks(8192) {
+                labels.extend(model.cost_model.labels(&cost_model::inputs(data, chunk)?)?);
+            }
+            per_task.push(labels);
+        }
+        table.push(per_task);
+    }
+    Ok(table)
+}
+
 /// `count` contexts of each task (task-major, each `count x n x width` row-major).
 fn meta_batch(
     datasets: &[Transitions],
@@ -587,19 +613,36 @@ pub fn train_encoder(
         obs_dim: o,
         act_dim: a,
     };
-    let frozen: Vec<&CostModel> = models.iter().map(|m| &m.cost_model).collect();
+    let table = label_table(datasets, models)?;
     for epoch in start + 1..=cfg.epochs {
         let mut rng = derived_rng(seed, stream::ENCODER_EPOCH, epoch as u64);
         let (mut dml, mut cc, mut dec, mut total) = (0.0, 0.0, 0.0, 0.0);
         for _ in 0..cfg.steps_per_epoch {
             opt.lr = schedule.at(opt.steps());
-            let contexts = meta_batch(datasets, cfg.meta_batch, cfg.context_size, &mut rng);
+            let indices: Vec<Vec<Vec<usize>>> = datasets
+                .iter()
+                .map(|d| {
+                    (0..cfg.meta_batch)
+                        .map(|_| encoder::sample_indices(d.len(), cfg.context_size, &mut rng))
+                        .collect()
+                })
+                .collect();
+            let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
+                indices[task]
+                    .iter()
+                    .flat_map(|ix| encoder::context_rows(&datasets[task], ix, costs))
+                    .collect()
+            };
+            let contexts: Vec<Vec<f32>> = (0..datasets.len())
+                .map(|t| rows(t, &datasets[t].costs))
+                .collect();
+            let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
             let l = encoder::encoder_losses(
                 &encoder,
                 &decoder,
                 &contexts,
                 shape,
-                &frozen,
+                &relabelled,
                 &losses_cfg,
             )?;
             opt.step(&vars, &l.total.backward()?)?;
