@@ -235,7 +235,12 @@ pub struct CpqBatch {
     /// (n, 1) each.
     pub rewards: Tensor,
     pub costs: Tensor,
+    /// 1 where the transition ended in a failure (n, 1): the reward critics bootstrap through
+    /// time-limit ends.
     pub dones: Tensor,
+    /// 1 where the trajectory ended there, by failure or time limit (n, 1): the cost critic's
+    /// cost-to-go is the cost until the episode ends, the quantity the budget b bounds.
+    pub episode_ends: Tensor,
 }
 
 /// What one update measured.
@@ -388,6 +393,8 @@ impl CpqLearner {
         let (a_cur, _) = self
             .actor
             .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
+        // Policy samples at the current states: CQL's current-policy actions and, below, the
+        // cost critic's OOD candidates (the same distribution, drawn once).
         let a_cur = a_cur.detach();
         let xa_data = critic_input(&b.x, &b.actions)?;
         // CQL's sampled actions, shared by both critics: uniform, current-policy and
@@ -432,21 +439,15 @@ impl CpqLearner {
             .actor
             .sample(&b.x_next, &random_matrix(rng, n, act_dim, false)?)?;
         let qc_next_c = self.targets[2].forward(&critic_input(&b.x_next, &a_next_c.detach())?)?;
-        let yc = cost_target(&b.costs, &b.dones, &qc_next_c, cfg.cost_gamma)?;
-        let (a_ood, _) = self
-            .actor
-            .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
-        let a_ood = a_ood.detach();
+        let yc = cost_target(&b.costs, &b.episode_ends, &qc_next_c, cfg.cost_gamma)?;
+        let a_ood = &a_cur;
         let kl = cvae
-            .posterior(&Tensor::cat(
-                &[&repeat_rows(&b.obs, k)?, &a_ood],
-                D::Minus1,
-            )?)
+            .posterior(&Tensor::cat(&[&repeat_rows(&b.obs, k)?, a_ood], D::Minus1)?)
             .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
             .detach()
             .unsqueeze(D::Minus1)?;
         let mask = ood_mask(&kl, cfg.kl_threshold)?;
-        let qc_ood = self.critics[2].forward(&critic_input(&xr, &a_ood)?)?;
+        let qc_ood = self.critics[2].forward(&critic_input(&xr, a_ood)?)?;
         let qc_data = self.critics[2].forward(&xa_data)?;
         let loss_qc = cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq)?;
         self.cost_opt

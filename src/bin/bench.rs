@@ -1,7 +1,8 @@
 //! `bench`: training-workload benchmarks that print their own figures.
 //! `bench cpq` measures one context-conditioned CPQ update at the workload of
 //! `../shared/bench/cpq_torch.py` (AntDir sizes: state 29 + latent 16, action 8, batch 1024,
-//! CQL with 10 repeated actions, 10 OOD samples per state).
+//! CQL with 10 repeated actions, 10 OOD samples per state); `bench encoder` one training step
+//! of the context encoder at the env's sizes.
 
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -35,6 +36,16 @@ enum Command {
         #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
         sizes: Sizes,
     },
+    /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
+    /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
+    Encoder {
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 30)]
+        steps: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
+        sizes: Sizes,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -47,14 +58,22 @@ enum Sizes {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let Command::Cpq {
-        threads,
-        updates,
-        sizes,
-    } = cli.command;
+    let (Command::Cpq { threads, .. } | Command::Encoder { threads, .. }) = cli.command;
     // Read by candle once, before its first operation.
     std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
-    match bench_cpq(threads, updates, sizes) {
+    let result = match cli.command {
+        Command::Cpq {
+            threads,
+            updates,
+            sizes,
+        } => bench_cpq(threads, updates, sizes),
+        Command::Encoder {
+            threads,
+            steps,
+            sizes,
+        } => bench_encoder(threads, steps, sizes),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -63,12 +82,84 @@ fn main() -> ExitCode {
     }
 }
 
-fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Result<()> {
-    let name = match sizes {
-        Sizes::AntDir => "ant-dir",
-        Sizes::CheetahWalk => "cheetah-walk",
+impl Sizes {
+    fn env(self) -> &'static str {
+        match self {
+            Sizes::AntDir => "ant-dir",
+            Sizes::CheetahWalk => "cheetah-walk",
+        }
+    }
+}
+
+fn msg(e: String) -> candle_core::Error {
+    candle_core::Error::Msg(e)
+}
+
+fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Result<()> {
+    use costa::algo::encoder::{transition_width, ContextEncoder, CostDecoder, EncoderConfig};
+    let name = sizes.env();
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (o, a, tasks) = (meta.obs_dim(), meta.act_dim(), spec.num_train_tasks());
+    let (cfg, _): (EncoderConfig, _) =
+        costa::config::layered("encoder", &[(&spec.path, spec.overrides("encoder"))])
+            .map_err(|e| msg(e.to_string()))?;
+    let mut rng = derived_rng(0, 0, 0);
+    // Synthetic datasets and relabelling of the env's sizes.
+    let len = 20_000;
+    let datasets: Vec<costa::data::Transitions> = (0..tasks)
+        .map(|_| {
+            let mut t = costa::data::Transitions::new(o, a);
+            for _ in 0..len {
+                let s: Vec<f32> = (0..o)
+                    .map(|_| rng.sample(rand_distr::StandardNormal))
+                    .collect();
+                let u: Vec<f32> = (0..a).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let cost = f32::from(u8::from(rng.random_bool(0.1)));
+                t.push(&s, &u, 0.0, cost, &s, false, false);
+            }
+            t
+        })
+        .collect();
+    let table: Vec<Vec<Vec<f32>>> = (0..tasks)
+        .map(|_| {
+            (0..tasks)
+                .map(|_| {
+                    (0..len)
+                        .map(|_| f32::from(u8::from(rng.random_bool(0.1))))
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let encoder = cfg.build(transition_width(o, a), &mut rng)?;
+    let decoder = CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?;
+    let vars: Vec<candle_core::Var> = encoder
+        .vars()
+        .into_iter()
+        .chain(decoder.net.vars())
+        .collect();
+    let mut opt = costa::nn::adam::Adam::with_weight_decay(&vars, cfg.lr, cfg.weight_decay);
+    let step = |opt: &mut costa::nn::adam::Adam, rng: &mut rand_chacha::ChaCha8Rng| {
+        costa::train::encoder_step(&encoder, &decoder, &vars, opt, &datasets, &table, &cfg, rng)
+            .map_err(|e| msg(e.to_string()))
     };
-    let msg = |e: String| candle_core::Error::Msg(e);
+    for _ in 0..3 {
+        step(&mut opt, &mut rng)?;
+    }
+    let clock = Instant::now();
+    for _ in 0..steps {
+        step(&mut opt, &mut rng)?;
+    }
+    println!(
+        "encoder sizes={name} tasks={tasks} threads={threads} {:.2} steps/s",
+        steps as f64 / clock.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Result<()> {
+    let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
@@ -129,6 +220,7 @@ fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Resul
             rewards: column(&rewards)?,
             costs: column(&costs)?,
             dones: column(&dones)?,
+            episode_ends: column(&dones)?,
         })
     };
     for _ in 0..3 {

@@ -78,12 +78,23 @@ impl Mlp {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = h
-                .matmul(layer.weight.as_tensor())?
-                .broadcast_add(layer.bias.as_tensor())?;
-            if i < last {
-                h = self.activation.apply(&h)?;
-            }
+            let pre = h.matmul(layer.weight.as_tensor())?;
+            let bias = layer.bias.as_tensor();
+            // The fused kernels take (rows, cols); other ranks use candle's broadcast.
+            h = if pre.rank() == 2 && i < last && self.activation == Activation::Relu {
+                ops::bias_relu(&pre, bias)?
+            } else {
+                let out = if pre.rank() == 2 {
+                    ops::bias_add(&pre, bias)?
+                } else {
+                    pre.broadcast_add(bias)?
+                };
+                if i < last {
+                    self.activation.apply(&out)?
+                } else {
+                    out
+                }
+            };
         }
         Ok(h)
     }

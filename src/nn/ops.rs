@@ -4,7 +4,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// tanh for f32 as a rational function (the odd 13/even 6 minimax form used by Eigen and XLA),
-/// clamped where it saturates; within 2e-7 of libm's tanh (tested).
+/// clamped where it saturates; within 4e-7 of libm's tanh (tests/ops.rs).
 #[inline(always)]
 // The coefficients are the published ones, digit for digit.
 #[allow(clippy::excessive_precision)]
@@ -116,4 +116,194 @@ impl CustomOp2 for TanhGrad {
 /// Elementwise tanh with a fused backward pass.
 pub fn tanh(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Tanh)
+}
+
+/// Element types of the bias kernels.
+trait Element:
+    Copy + Default + PartialOrd + std::ops::Add<Output = Self> + std::ops::Mul<Output = Self>
+{
+}
+impl Element for f32 {}
+impl Element for f64 {}
+
+/// Row-major `(rows, cols)` plus a bias of `cols`, optionally through ReLU.
+fn add_bias<T: Element>(x: &[T], b: &[T], relu: bool) -> Vec<T> {
+    let mut out = Vec::with_capacity(x.len());
+    for row in x.chunks_exact(b.len()) {
+        out.extend(row.iter().zip(b).map(|(&v, &c)| {
+            let s = v + c;
+            if relu && s <= T::default() {
+                T::default()
+            } else {
+                s
+            }
+        }));
+    }
+    out
+}
+
+/// Column sums of a row-major matrix with `cols` columns: the bias gradient.
+fn column_sums<T: Element>(g: &[T], cols: usize) -> Vec<T> {
+    let mut acc = vec![T::default(); cols];
+    for row in g.chunks_exact(cols) {
+        for (a, &v) in acc.iter_mut().zip(row) {
+            *a = *a + v;
+        }
+    }
+    acc
+}
+
+/// `x + b` (or `relu(x + b)`) for `x` (rows, cols) and `b` (cols), with a backward pass that
+/// sums the gradient over rows in one cache-friendly pass (candle's generic reduction over
+/// the broadcast dimension was a fifth of encoder training time).
+struct BiasAct {
+    relu: bool,
+}
+
+fn cols_of(l: &Layout) -> Result<usize> {
+    match l.shape().dims() {
+        [_, cols] => Ok(*cols),
+        dims => Err(candle_core::Error::Msg(format!(
+            "bias op: input must be (rows, cols), got {dims:?}"
+        ))),
+    }
+}
+
+impl CustomOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        if self.relu {
+            "bias-relu"
+        } else {
+            "bias-add"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let cols = cols_of(l1)?;
+        if l2.shape().dims() != [cols] {
+            return Err(candle_core::Error::Msg(format!(
+                "bias op: bias must be ({cols}), got {:?}",
+                l2.shape().dims()
+            )));
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(b)) => CpuStorage::F32(add_bias(
+                contiguous(x, l1, "bias op")?,
+                contiguous(b, l2, "bias op")?,
+                self.relu,
+            )),
+            (CpuStorage::F64(x), CpuStorage::F64(b)) => CpuStorage::F64(add_bias(
+                contiguous(x, l1, "bias op")?,
+                contiguous(b, l2, "bias op")?,
+                self.relu,
+            )),
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "bias op: dtypes must be f32 or f64 and agree".into(),
+                ))
+            }
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad_res.contiguous()?;
+        let grad_pre = if self.relu {
+            res.contiguous()?.apply_op2_no_bwd(&grad, &ReluGrad)?
+        } else {
+            grad
+        };
+        let grad_b = grad_pre.apply_op1_no_bwd(&ColumnSums)?;
+        Ok((Some(grad_pre), Some(grad_b)))
+    }
+}
+
+/// `(y, g) -> g * (y > 0)`: ReLU's gradient from its output.
+struct ReluGrad;
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn mask<T: Element>(y: &[T], g: &[T]) -> Vec<T> {
+            y.iter()
+                .zip(g)
+                .map(|(&y, &g)| if y > T::default() { g } else { T::default() })
+                .collect()
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(y), CpuStorage::F32(g)) => CpuStorage::F32(mask(
+                contiguous(y, l1, "relu grad")?,
+                contiguous(g, l2, "relu grad")?,
+            )),
+            (CpuStorage::F64(y), CpuStorage::F64(g)) => CpuStorage::F64(mask(
+                contiguous(y, l1, "relu grad")?,
+                contiguous(g, l2, "relu grad")?,
+            )),
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "relu grad: dtypes must be f32 or f64 and agree".into(),
+                ))
+            }
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// Column sums of a (rows, cols) matrix -> (cols).
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "column-sums"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let cols = cols_of(layout)?;
+        let out = match storage {
+            CpuStorage::F32(g) => {
+                CpuStorage::F32(column_sums(contiguous(g, layout, "column sums")?, cols))
+            }
+            CpuStorage::F64(g) => {
+                CpuStorage::F64(column_sums(contiguous(g, layout, "column sums")?, cols))
+            }
+            _ => {
+                return Err(candle_core::Error::Msg(
+                    "column sums: dtype must be f32 or f64".into(),
+                ))
+            }
+        };
+        Ok((out, Shape::from(cols)))
+    }
+}
+
+/// `x + b` for `x` (rows, cols) and `b` (cols), with a fused bias-gradient pass.
+pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(b, BiasAct { relu: false })
+}
+
+/// `relu(x + b)` for `x` (rows, cols) and `b` (cols), forward and backward fused; the
+/// subgradient at 0 is 0, as in PyTorch.
+pub fn bias_relu(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(b, BiasAct { relu: true })
 }

@@ -503,9 +503,57 @@ pub fn load_encoder(
     Ok(encoder)
 }
 
+/// One AdamW step of the encoder and its cost decoder on a fresh meta-batch (Eq. 7);
+/// `table` is [`label_table`]'s relabelling. Returns the losses of the step.
+#[allow(clippy::too_many_arguments)]
+pub fn encoder_step(
+    encoder: &AttentionEncoder,
+    decoder: &CostDecoder,
+    vars: &[candle_core::Var],
+    opt: &mut Adam,
+    datasets: &[Transitions],
+    table: &[Vec<Vec<f32>>],
+    cfg: &EncoderConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<encoder::EncoderLosses, TrainError> {
+    let shape = MetaBatchShape {
+        per_task: cfg.meta_batch,
+        obs_dim: datasets[0].obs_dim,
+        act_dim: datasets[0].act_dim,
+    };
+    let indices: Vec<Vec<Vec<usize>>> = datasets
+        .iter()
+        .map(|d| {
+            (0..cfg.meta_batch)
+                .map(|_| encoder::sample_indices(d.len(), cfg.context_size, rng))
+                .collect()
+        })
+        .collect();
+    let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
+        indices[task]
+            .iter()
+            .flat_map(|ix| encoder::context_rows(&datasets[task], ix, costs))
+            .collect()
+    };
+    let contexts: Vec<Vec<f32>> = (0..datasets.len())
+        .map(|t| rows(t, &datasets[t].costs))
+        .collect();
+    let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
+    let losses = encoder::encoder_losses(
+        encoder,
+        decoder,
+        &contexts,
+        shape,
+        &relabelled,
+        &cfg.losses(),
+    )?;
+    opt.step(vars, &losses.total.backward()?)?;
+    Ok(losses)
+}
+
 /// `table[i][j]`: task i's cost-model labels of every transition of task j (the data's own
 /// costs when i == j), computed once: the encoder's relabelling is then a lookup.
-fn label_table(
+pub fn label_table(
     datasets: &[Transitions],
     models: &[TaskModels],
 ) -> Result<Vec<Vec<Vec<f32>>>, TrainError> {
@@ -607,45 +655,15 @@ pub fn train_encoder(
     let bar = StageBar::new("encoder", cfg.epochs as u64);
     bar.set_position(start as u64);
     let schedule = cfg.schedule();
-    let losses_cfg = cfg.losses();
-    let shape = MetaBatchShape {
-        per_task: cfg.meta_batch,
-        obs_dim: o,
-        act_dim: a,
-    };
     let table = label_table(datasets, models)?;
     for epoch in start + 1..=cfg.epochs {
         let mut rng = derived_rng(seed, stream::ENCODER_EPOCH, epoch as u64);
         let (mut dml, mut cc, mut dec, mut total) = (0.0, 0.0, 0.0, 0.0);
         for _ in 0..cfg.steps_per_epoch {
             opt.lr = schedule.at(opt.steps());
-            let indices: Vec<Vec<Vec<usize>>> = datasets
-                .iter()
-                .map(|d| {
-                    (0..cfg.meta_batch)
-                        .map(|_| encoder::sample_indices(d.len(), cfg.context_size, &mut rng))
-                        .collect()
-                })
-                .collect();
-            let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
-                indices[task]
-                    .iter()
-                    .flat_map(|ix| encoder::context_rows(&datasets[task], ix, costs))
-                    .collect()
-            };
-            let contexts: Vec<Vec<f32>> = (0..datasets.len())
-                .map(|t| rows(t, &datasets[t].costs))
-                .collect();
-            let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
-            let l = encoder::encoder_losses(
-                &encoder,
-                &decoder,
-                &contexts,
-                shape,
-                &relabelled,
-                &losses_cfg,
+            let l = encoder_step(
+                &encoder, &decoder, &vars, &mut opt, datasets, &table, cfg, &mut rng,
             )?;
-            opt.step(&vars, &l.total.backward()?)?;
             dml += l.dml;
             cc += l.cc;
             dec += l.dec;
@@ -755,8 +773,10 @@ pub fn cpq_batch(data: &Transitions, rows: &[usize], z: &[f32]) -> candle_core::
         actions: Tensor::from_vec(actions, (n, a), &Device::Cpu)?,
         rewards: column(&|r| data.rewards[r])?,
         costs: column(&|r| data.costs[r])?,
-        // Time-limit ends bootstrap; only failures end the return.
+        // The reward bootstraps through time-limit ends; the undiscounted cost-to-go stops
+        // at every episode end (it is compared with the episode budget).
         dones: column(&|r| f32::from(u8::from(data.terminals[r])))?,
+        episode_ends: column(&|r| f32::from(u8::from(data.terminals[r] || data.timeouts[r])))?,
     })
 }
 

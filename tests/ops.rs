@@ -1,0 +1,116 @@
+//! The fused kernels of `nn::ops` against candle's own operations and libm.
+
+use candle_core::{DType, Device, Tensor, Var};
+use costa::nn::ops;
+
+#[test]
+fn rational_tanh_is_within_4e7_of_libm() {
+    let mut worst = 0f64;
+    for i in -200_000..=200_000 {
+        let x = i as f32 * 1e-4; // [-20, 20]
+        let err = (ops::tanh_f32(x) as f64 - (x as f64).tanh()).abs();
+        worst = worst.max(err);
+    }
+    eprintln!("max |tanh_f32 - tanh| on [-20, 20]: {worst:e}");
+    assert!(worst < 4e-7, "{worst}");
+    assert_eq!(ops::tanh_f32(0.0), 0.0);
+    assert_eq!(ops::tanh_f32(30.0), ops::tanh_f32(8.0));
+}
+
+#[test]
+fn fast_tanh_gradient_is_one_minus_tanh_squared() {
+    let x =
+        Var::from_tensor(&Tensor::new(&[-1.5f64, 0.0, 0.3, 2.0], &Device::Cpu).unwrap()).unwrap();
+    let grads = ops::tanh(x.as_tensor())
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let g: Vec<f64> = grads.get(x.as_tensor()).unwrap().to_vec1().unwrap();
+    for (gi, xi) in g.iter().zip([-1.5f64, 0.0, 0.3, 2.0]) {
+        assert!((gi - (1.0 - xi.tanh().powi(2))).abs() < 1e-12);
+    }
+}
+
+/// Forward values and gradients of `loss(op(x, b))` with the fused op and with candle's
+/// broadcast add (+ relu), for a weighted sum as the loss so every gradient entry differs.
+fn compare(relu: bool) {
+    let (rows, cols) = (7, 5);
+    let xv: Vec<f64> = (0..rows * cols)
+        .map(|i| ((i * 37 % 23) as f64 - 11.0) / 7.0)
+        .collect();
+    // No pre-activation is exactly 0, where the two ReLU subgradients (0 here, as in PyTorch;
+    // 1 in candle) differ.
+    let bv: Vec<f64> = (0..cols).map(|i| (i as f64 - 2.0) / 3.0 + 0.05).collect();
+    let weights = Tensor::from_vec(
+        (0..rows * cols)
+            .map(|i| 1.0 + i as f64 / 10.0)
+            .collect::<Vec<_>>(),
+        (rows, cols),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |fused: bool| -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let x =
+            Var::from_tensor(&Tensor::from_vec(xv.clone(), (rows, cols), &Device::Cpu).unwrap())
+                .unwrap();
+        let b =
+            Var::from_tensor(&Tensor::from_vec(bv.clone(), cols, &Device::Cpu).unwrap()).unwrap();
+        let y = match (fused, relu) {
+            (true, true) => ops::bias_relu(x.as_tensor(), b.as_tensor()).unwrap(),
+            (true, false) => ops::bias_add(x.as_tensor(), b.as_tensor()).unwrap(),
+            (false, true) => x
+                .as_tensor()
+                .broadcast_add(b.as_tensor())
+                .unwrap()
+                .relu()
+                .unwrap(),
+            (false, false) => x.as_tensor().broadcast_add(b.as_tensor()).unwrap(),
+        };
+        let grads = (&y * &weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        (
+            y.flatten_all().unwrap().to_vec1().unwrap(),
+            grads
+                .get(x.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap(),
+            grads.get(b.as_tensor()).unwrap().to_vec1().unwrap(),
+        )
+    };
+    let (fused, reference) = (run(true), run(false));
+    assert_eq!(fused.0, reference.0, "values");
+    assert_eq!(fused.1, reference.1, "input gradient");
+    for (f, r) in fused.2.iter().zip(&reference.2) {
+        assert!((f - r).abs() < 1e-12, "bias gradient {f} vs {r}");
+    }
+    if relu {
+        assert!(fused.0.contains(&0.0) && fused.0.iter().any(|&v| v > 0.0));
+    }
+}
+
+#[test]
+fn fused_bias_add_matches_broadcast_add_forward_and_backward() {
+    compare(false);
+}
+
+#[test]
+fn fused_bias_relu_matches_broadcast_add_and_relu_forward_and_backward() {
+    compare(true);
+}
+
+#[test]
+fn bias_ops_reject_a_bias_of_the_wrong_width() {
+    let x = Tensor::zeros((3, 4), DType::F32, &Device::Cpu).unwrap();
+    let b = Tensor::zeros(5, DType::F32, &Device::Cpu).unwrap();
+    let err = ops::bias_add(&x, &b).unwrap_err().to_string();
+    assert!(err.contains("bias must be (4)"), "{err}");
+}
