@@ -44,8 +44,16 @@ fn the_gate_zeroes_the_bootstrap_where_the_cost_value_exceeds_the_budget() {
     .unwrap();
     // Safe: 1 + 9; unsafe: 1; terminal: 1; exactly at the budget counts as safe: 1 + 9.
     assert_eq!(values(&y), vec![10.0, 1.0, 1.0, 10.0]);
-    let yc = cost_target(&col(&[1.0, 0.0]), &col(&[0.0, 1.0]), &col(&[7.0, 7.0]), 1.0).unwrap();
-    assert_eq!(values(&yc), vec![8.0, 0.0]);
+    let yc = cost_target(
+        &col(&[1.0, 0.0, 1.0]),
+        &col(&[0.0, 1.0, 0.0]),
+        &col(&[7.0, 7.0, 400.0]),
+        1.0,
+        300.0,
+    )
+    .unwrap();
+    // 1 + 7; an episode end: 0; capped at the most cost an episode can still hold.
+    assert_eq!(values(&yc), vec![8.0, 0.0, 300.0]);
 }
 
 #[test]
@@ -129,6 +137,7 @@ fn the_ood_penalty_moves_the_cost_critic() {
                 &net.forward(&ood).unwrap(),
                 &mask,
                 alpha,
+                1e6,
             )
             .unwrap();
             opt.step(&vars, &loss.backward().unwrap()).unwrap();
@@ -180,7 +189,7 @@ fn small_learner(seed: u64) -> (CpqLearner, costa::algo::cvae::Cvae) {
     config.ood_samples = 4;
     config.kl_threshold = 0.5;
     (
-        CpqLearner::new(3 + 2, 2, config, 10.0, &mut rng).unwrap(),
+        CpqLearner::new(3 + 2, 2, config, 10.0, 300.0, &mut rng).unwrap(),
         cvae,
     )
 }
@@ -245,4 +254,30 @@ fn a_cpq_update_is_deterministic_and_moves_every_network() {
             assert!((t - (0.995 * t0 + 0.005 * c)).abs() < 1e-5);
         }
     }
+}
+
+#[test]
+fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
+    // Loss terms by hand: Bellman (0.5 - 1)^2 = 0.25; penalty over the two OOD values
+    // (5 capped to 1, and 0.2) is (1 + 0.2) / 2 = 0.6, times alpha 2.
+    let q_data = Var::from_tensor(&col(&[0.5])).unwrap();
+    let q_ood = Var::from_tensor(&col(&[5.0, 0.2, 0.7])).unwrap();
+    let mask = col(&[1.0, 1.0, 0.0]);
+    let loss = cost_critic_loss(
+        q_data.as_tensor(),
+        &col(&[1.0]),
+        q_ood.as_tensor(),
+        &mask,
+        2.0,
+        1.0,
+    )
+    .unwrap();
+    assert!((values(&loss.reshape(1).unwrap())[0] - (0.25 - 1.2)).abs() < 1e-6);
+    let grads = loss.backward().unwrap();
+    // Above the cap no gradient; below it -alpha / count; unmasked rows none.
+    assert_eq!(
+        values(grads.get(q_ood.as_tensor()).unwrap()),
+        vec![0.0, -1.0, 0.0]
+    );
+    assert_eq!(values(grads.get(q_data.as_tensor()).unwrap()), vec![-1.0]);
 }

@@ -151,21 +151,42 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
 }
 
 #[test]
-fn one_seed_gives_bit_identical_runs_and_another_seed_does_not() {
+fn one_seed_gives_bit_identical_runs_on_any_thread_count_and_another_seed_does_not() {
     let root = temp_dir("train-determinism");
-    let (a, b, c) = (root.join("a"), root.join("b"), root.join("c"));
-    for (dir, seed) in [(&a, "7"), (&b, "7"), (&c, "8")] {
-        let out = run(&mut train(None, smoke_data(), dir, &["--seed", seed]));
+    let (a, b, c, d) = (
+        root.join("a"),
+        root.join("b"),
+        root.join("c"),
+        root.join("d"),
+    );
+    // `train` passes --threads 2 first; a later --threads wins.
+    for (dir, seed, threads) in [
+        (&a, "7", "2"),
+        (&b, "7", "2"),
+        (&c, "8", "2"),
+        (&d, "7", "1"),
+    ] {
+        let out = run(&mut train(
+            None,
+            smoke_data(),
+            dir,
+            &["--seed", seed, "--threads", threads],
+        ));
         assert!(out.status.success(), "{}", text(&out.stderr));
     }
-    let (fa, fb, fc) = (
+    let (fa, fb, fc, fd) = (
         deterministic_files(&a),
         deterministic_files(&b),
         deterministic_files(&c),
+        deterministic_files(&d),
     );
     assert!(fa.len() >= 12, "{} files", fa.len());
     for ((name, x), (_, y)) in fa.iter().zip(&fb) {
         assert!(x == y, "{name} differs between two runs of seed 7");
+    }
+    assert_eq!(fa.len(), fd.len());
+    for ((name, x), (_, y)) in fa.iter().zip(&fd) {
+        assert!(x == y, "{name} differs between 2 threads and 1 thread");
     }
     let policy = |f: &[(String, Vec<u8>)]| {
         f.iter()

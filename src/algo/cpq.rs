@@ -4,7 +4,7 @@
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
 use crate::nn::{Activation, Mlp};
-use candle_core::{DType, Result, Tensor, Var, D};
+use candle_core::{backprop::GradStore, DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 
 /// A tanh-squashed Gaussian policy: an MLP gives mean and log-std (clamped).
@@ -93,14 +93,19 @@ pub fn gated_reward_target(
     Ok((reward + ((keep * next_value)? * gamma)?)?.detach())
 }
 
-/// The cost target `c + gamma_c (1 - done) Q_c'(s', a')` (detached).
+/// The cost target `c + gamma_c (1 - done) Q_c'(s', a')`, clamped to `[0, cap]` (detached).
+/// `cap` is the largest possible cost-to-go (one unit per remaining step of an episode): with
+/// the undiscounted backup, a target above it could only come from an overestimate.
 pub fn cost_target(
     cost: &Tensor,
     done: &Tensor,
     next_cost_value: &Tensor,
     gamma_c: f64,
+    cap: f64,
 ) -> Result<Tensor> {
-    Ok((cost + (((1.0 - done)? * next_cost_value)? * gamma_c)?)?.detach())
+    Ok((cost + (((1.0 - done)? * next_cost_value)? * gamma_c)?)?
+        .clamp(0.0, cap)?
+        .detach())
 }
 
 /// 1 where an action's CVAE KL score is >= the threshold d (out of distribution), else 0.
@@ -108,19 +113,23 @@ pub fn ood_mask(kl_scores: &Tensor, threshold: f64) -> Result<Tensor> {
     kl_scores.ge(threshold)?.to_dtype(DType::F32)
 }
 
-/// Eq. 10: `mean((Q_c - y_c)^2) - alpha_cpq * mean over OOD samples of Q_c(s, a_ood)`.
+/// Eq. 10: `mean((Q_c - y_c)^2) - alpha_cpq * mean over OOD samples of min(Q_c(s, a_ood), cap)`.
 /// `ood_values` (k, 1) are Q_c at sampled actions, `ood_mask` (k, 1) marks the OOD ones; the
-/// penalty keeps its gradient into Q_c (the authors' code computes it without gradient).
+/// penalty keeps its gradient into Q_c (the authors' code computes it without gradient) until
+/// Q_c reaches `cap`, the largest possible cost-to-go: without the cap the penalty is unbounded
+/// below and, through the undiscounted backup, drives every cost value to infinity.
 pub fn cost_critic_loss(
     cost_value: &Tensor,
     target: &Tensor,
     ood_values: &Tensor,
     ood_mask: &Tensor,
     alpha_cpq: f64,
+    cap: f64,
 ) -> Result<Tensor> {
     let bellman = cost_value.sub(target)?.sqr()?.mean_all()?;
     let count = ood_mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
-    let penalty = ((ood_values * ood_mask)?.sum_all()? / count)?;
+    let capped = ood_values.minimum(cap)?;
+    let penalty = ((capped * ood_mask)?.sum_all()? / count)?;
     bellman - (penalty * alpha_cpq)?
 }
 
@@ -263,9 +272,14 @@ pub struct CpqLearner {
     pub log_alpha: Var,
     /// Episode cost budget b that the cost critic's values are compared with.
     pub budget: f64,
+    /// Largest possible cost-to-go (the episode length: at most one unit of cost per step).
+    pub cost_cap: f64,
     pub config: CpqConfig,
+    /// Threads for the four independent losses of an update (1: in turn).
+    pub threads: usize,
     actor_opt: crate::nn::adam::Adam,
-    reward_opt: crate::nn::adam::Adam,
+    /// One Adam per reward critic (element-wise, so the same as one over both).
+    reward_opts: [crate::nn::adam::Adam; 2],
     cost_opt: crate::nn::adam::Adam,
     alpha_opt: crate::nn::adam::Adam,
 }
@@ -301,6 +315,7 @@ impl CpqLearner {
         act_dim: usize,
         config: CpqConfig,
         budget: f64,
+        cost_cap: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
         let actor =
@@ -317,14 +332,13 @@ impl CpqLearner {
         }
         let log_alpha =
             Var::from_tensor(&Tensor::zeros(1, DType::F32, &candle_core::Device::Cpu)?)?;
-        let reward_vars: Vec<Var> = critics[0]
-            .vars()
-            .into_iter()
-            .chain(critics[1].vars())
-            .collect();
         Ok(CpqLearner {
             actor_opt: crate::nn::adam::Adam::new(&actor.net.vars(), config.actor_lr),
-            reward_opt: crate::nn::adam::Adam::new(&reward_vars, config.critic_lr),
+            reward_opts: [
+                crate::nn::adam::Adam::new(&critics[0].vars(), config.critic_lr),
+                crate::nn::adam::Adam::new(&critics[1].vars(), config.critic_lr),
+            ],
+            threads: 1,
             cost_opt: crate::nn::adam::Adam::new(&critics[2].vars(), config.critic_lr),
             alpha_opt: crate::nn::adam::Adam::new(
                 std::slice::from_ref(&log_alpha),
@@ -335,51 +349,58 @@ impl CpqLearner {
             targets,
             log_alpha,
             budget,
+            cost_cap,
             config,
         })
     }
 
     /// One update of actor, temperature, reward critics and cost critic, then the targets;
-    /// `cvae` is the batch's task's OOD detector. Noise for every sample comes from `rng`.
+    /// `cvae` is the batch's task's OOD detector. Noise for every sample comes from `rng`,
+    /// drawn before any work starts, so the result does not depend on [`CpqLearner::threads`].
     pub fn update(
         &mut self,
         b: &CpqBatch,
         cvae: &crate::algo::cvae::Cvae,
         rng: &mut ChaCha8Rng,
     ) -> Result<CpqMetrics> {
-        let cfg = self.config.clone();
+        let cfg = &self.config;
         let (n, _) = b.x.dims2()?;
         let act_dim = self.actor.act_dim;
+        let k = cfg.ood_samples;
         let alpha = self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64;
+        let noise_pi = random_matrix(rng, n, act_dim, false)?;
+        let noise_next = random_matrix(rng, n, act_dim, false)?;
+        let noise_cur = random_matrix(rng, n * k, act_dim, false)?;
+        let cql_noise = if cfg.cql_weight > 0.0 {
+            Some((
+                random_matrix(rng, n * k, act_dim, true)?,
+                random_matrix(rng, n * k, act_dim, false)?,
+            ))
+        } else {
+            None
+        };
 
-        // Actor and temperature (Eq. 13 with entropy).
-        let (a_pi, logp) = self
-            .actor
-            .sample(&b.x, &random_matrix(rng, n, act_dim, false)?)?;
-        let xa = critic_input(&b.x, &a_pi)?;
-        let q_pi = self.critics[0]
-            .forward(&xa)?
-            .minimum(&self.critics[1].forward(&xa)?)?;
-        let qc_pi = self.critics[2].forward(&xa)?;
-        let loss_actor = actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)?;
-        self.actor_opt
-            .step(&self.actor.net.vars(), &loss_actor.backward()?)?;
-        let target_entropy = -(act_dim as f64);
-        let loss_alpha = temperature_loss(&self.log_alpha, &logp, target_entropy)?;
-        self.alpha_opt.step(
-            std::slice::from_ref(&self.log_alpha),
-            &loss_alpha.backward()?,
-        )?;
-
-        // Reward critics: the gated target (Eq. 11-12) and CQL.
-        let (a_next, _) = self
-            .actor
-            .sample(&b.x_next, &random_matrix(rng, n, act_dim, false)?)?;
-        let xa_next = critic_input(&b.x_next, &a_next.detach())?;
+        // Policy samples that carry no gradient: next actions for both targets, and
+        // current-state samples that serve as CQL's current-policy actions and as the cost
+        // critic's OOD candidates (one distribution, drawn once).
+        let xr = repeat_rows(&b.x, k)?;
+        let a_next = self.actor.sample(&b.x_next, &noise_next)?.0.detach();
+        let a_cur = self.actor.sample(&xr, &noise_cur)?.0.detach();
+        // CQL's actions at the current states: uniform, current-policy, next-state-policy.
+        let cql_actions = match cql_noise {
+            Some((a_rand, noise)) => {
+                let x_next_rep = repeat_rows(&b.x_next, k)?;
+                let a_nxt = self.actor.sample(&x_next_rep, &noise)?.0.detach();
+                Some([a_rand, a_cur.clone(), a_nxt])
+            }
+            None => None,
+        };
+        let xa_next = critic_input(&b.x_next, &a_next)?;
         let q_next = self.targets[0]
             .forward(&xa_next)?
             .minimum(&self.targets[1].forward(&xa_next)?)?;
         let qc_next = self.targets[2].forward(&xa_next)?;
+        // Eq. 11-12 and the undiscounted cost backup of Eq. 10.
         let y = gated_reward_target(
             &b.rewards,
             &b.dones,
@@ -388,29 +409,38 @@ impl CpqLearner {
             cfg.gamma,
             self.budget,
         )?;
-        let k = cfg.ood_samples;
-        let xr = repeat_rows(&b.x, k)?;
-        let (a_cur, _) = self
-            .actor
-            .sample(&xr, &random_matrix(rng, n * k, act_dim, false)?)?;
-        // Policy samples at the current states: CQL's current-policy actions and, below, the
-        // cost critic's OOD candidates (the same distribution, drawn once).
-        let a_cur = a_cur.detach();
+        let yc = cost_target(
+            &b.costs,
+            &b.episode_ends,
+            &qc_next,
+            cfg.cost_gamma,
+            self.cost_cap,
+        )?;
+        let kl = cvae
+            .posterior(&Tensor::cat(
+                &[&repeat_rows(&b.obs, k)?, &a_cur],
+                D::Minus1,
+            )?)
+            .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
+            .detach()
+            .unsqueeze(D::Minus1)?;
+        let mask = ood_mask(&kl, cfg.kl_threshold)?;
         let xa_data = critic_input(&b.x, &b.actions)?;
-        // CQL's sampled actions, shared by both critics: uniform, current-policy and
-        // next-state-policy actions at the current states.
-        let cql_actions = if cfg.cql_weight > 0.0 {
-            let a_rand = random_matrix(rng, n * k, act_dim, true)?;
-            let x_next_rep = repeat_rows(&b.x_next, k)?;
-            let (a_nxt, _) = self
-                .actor
-                .sample(&x_next_rep, &random_matrix(rng, n * k, act_dim, false)?)?;
-            Some([a_rand, a_cur.clone(), a_nxt.detach()])
-        } else {
-            None
+
+        // Four independent losses with their gradients, on up to `threads` threads.
+        let actor_job = || -> Result<(Tensor, GradStore, Tensor)> {
+            let (a_pi, logp) = self.actor.sample(&b.x, &noise_pi)?;
+            let xa = critic_input(&b.x, &a_pi)?;
+            // The critics are constants here: no gradient for their weights.
+            let q_pi = self.critics[0]
+                .forward_frozen(&xa)?
+                .minimum(&self.critics[1].forward_frozen(&xa)?)?;
+            let qc_pi = self.critics[2].forward_frozen(&xa)?;
+            let loss = actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)?;
+            let grads = loss.backward()?;
+            Ok((loss, grads, logp.detach()))
         };
-        let mut loss_q: Option<Tensor> = None;
-        for q in &self.critics[..2] {
+        let reward_job = |q: &Mlp| -> Result<(Tensor, GradStore)> {
             let q_data = q.forward(&xa_data)?;
             let mut loss = q_data.sub(&y)?.sqr()?.mean_all()?;
             if let Some(actions) = &cql_actions {
@@ -421,44 +451,57 @@ impl CpqLearner {
                 let lse = Tensor::cat(&qs, 1)?.log_sum_exp(D::Minus1)?.mean_all()?;
                 loss = (loss + ((lse - q_data.mean_all()?)? * cfg.cql_weight)?)?;
             }
-            loss_q = Some(match loss_q {
-                Some(l) => (l + loss)?,
-                None => loss,
-            });
-        }
-        let loss_q = loss_q.expect("two reward critics");
-        let reward_vars: Vec<Var> = self.critics[0]
-            .vars()
-            .into_iter()
-            .chain(self.critics[1].vars())
-            .collect();
-        self.reward_opt.step(&reward_vars, &loss_q.backward()?)?;
+            let grads = loss.backward()?;
+            Ok((loss, grads))
+        };
+        let cost_job = || -> Result<(Tensor, GradStore)> {
+            let qc = &self.critics[2];
+            let qc_ood = qc.forward(&critic_input(&xr, &a_cur)?)?;
+            let qc_data = qc.forward(&xa_data)?;
+            let loss =
+                cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq, self.cost_cap)?;
+            let grads = loss.backward()?;
+            Ok((loss, grads))
+        };
+        let (actor_out, reward0, reward1, cost_out) = if self.threads > 1 {
+            std::thread::scope(|scope| {
+                let r0 = scope.spawn(|| reward_job(&self.critics[0]));
+                let r1 = scope.spawn(|| reward_job(&self.critics[1]));
+                let c = scope.spawn(cost_job);
+                let a = actor_job();
+                let join = |h: std::thread::ScopedJoinHandle<'_, Result<(Tensor, GradStore)>>| {
+                    h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+                };
+                (a, join(r0), join(r1), join(c))
+            })
+        } else {
+            (
+                actor_job(),
+                reward_job(&self.critics[0]),
+                reward_job(&self.critics[1]),
+                cost_job(),
+            )
+        };
+        let (loss_actor, actor_grads, logp) = actor_out?;
+        let ((loss_q0, grads_q0), (loss_q1, grads_q1)) = (reward0?, reward1?);
+        let (loss_qc, cost_grads) = cost_out?;
 
-        // Cost critic (Eq. 10): undiscounted backup, OOD penalty with gradient.
-        let (a_next_c, _) = self
-            .actor
-            .sample(&b.x_next, &random_matrix(rng, n, act_dim, false)?)?;
-        let qc_next_c = self.targets[2].forward(&critic_input(&b.x_next, &a_next_c.detach())?)?;
-        let yc = cost_target(&b.costs, &b.episode_ends, &qc_next_c, cfg.cost_gamma)?;
-        let a_ood = &a_cur;
-        let kl = cvae
-            .posterior(&Tensor::cat(&[&repeat_rows(&b.obs, k)?, a_ood], D::Minus1)?)
-            .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
-            .detach()
-            .unsqueeze(D::Minus1)?;
-        let mask = ood_mask(&kl, cfg.kl_threshold)?;
-        let qc_ood = self.critics[2].forward(&critic_input(&xr, a_ood)?)?;
-        let qc_data = self.critics[2].forward(&xa_data)?;
-        let loss_qc = cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq)?;
-        self.cost_opt
-            .step(&self.critics[2].vars(), &loss_qc.backward()?)?;
-
+        self.actor_opt.step(&self.actor.net.vars(), &actor_grads)?;
+        let loss_alpha = temperature_loss(&self.log_alpha, &logp, -(act_dim as f64))?;
+        self.alpha_opt.step(
+            std::slice::from_ref(&self.log_alpha),
+            &loss_alpha.backward()?,
+        )?;
+        self.reward_opts[0].step(&self.critics[0].vars(), &grads_q0)?;
+        self.reward_opts[1].step(&self.critics[1].vars(), &grads_q1)?;
+        self.cost_opt.step(&self.critics[2].vars(), &cost_grads)?;
+        let tau = self.config.tau;
         for (t, c) in self.targets.iter().zip(&self.critics) {
-            soft_update(&t.vars(), &c.vars(), cfg.tau)?;
+            soft_update(&t.vars(), &c.vars(), tau)?;
         }
         Ok(CpqMetrics {
             actor_loss: loss_actor.to_scalar::<f32>()? as f64,
-            reward_critic_loss: loss_q.to_scalar::<f32>()? as f64,
+            reward_critic_loss: (loss_q0.to_scalar::<f32>()? + loss_q1.to_scalar::<f32>()?) as f64,
             cost_critic_loss: loss_qc.to_scalar::<f32>()? as f64,
             alpha,
             ood_share: mask.mean_all()?.to_scalar::<f32>()? as f64,
@@ -487,7 +530,8 @@ impl CpqLearner {
             .map(|(n, v)| (n, v.as_tensor().clone()))
             .collect();
         out.extend(self.actor_opt.state("actor.adam")?);
-        out.extend(self.reward_opt.state("reward.adam")?);
+        out.extend(self.reward_opts[0].state("reward0.adam")?);
+        out.extend(self.reward_opts[1].state("reward1.adam")?);
         out.extend(self.cost_opt.state("cost.adam")?);
         out.extend(self.alpha_opt.state("alpha.adam")?);
         Ok(out)
@@ -500,9 +544,11 @@ impl CpqLearner {
         tensors: &std::collections::HashMap<String, Tensor>,
     ) -> std::result::Result<(), crate::nn::checkpoint::CheckpointError> {
         crate::nn::checkpoint::restore(path, tensors, &self.named_vars())?;
+        let [reward0, reward1] = &mut self.reward_opts;
         for (name, opt) in [
             ("actor.adam", &mut self.actor_opt),
-            ("reward.adam", &mut self.reward_opt),
+            ("reward0.adam", reward0),
+            ("reward1.adam", reward1),
             ("cost.adam", &mut self.cost_opt),
             ("alpha.adam", &mut self.alpha_opt),
         ] {

@@ -58,9 +58,15 @@ enum Sizes {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let (Command::Cpq { threads, .. } | Command::Encoder { threads, .. }) = cli.command;
-    // Read by candle once, before its first operation.
-    std::env::set_var("RAYON_NUM_THREADS", threads.max(1).to_string());
+    // Read by candle once, before its first operation. A CPQ update spreads its independent
+    // losses over the threads, each loss on one core; the encoder step uses candle's threads.
+    let matmul_threads = match cli.command {
+        Command::Cpq { .. } => 1,
+        Command::Encoder { threads, .. } => threads.max(1),
+    };
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", matmul_threads.to_string());
+    }
     let result = match cli.command {
         Command::Cpq {
             threads,
@@ -173,7 +179,15 @@ fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Resul
     let batch_size = config.batch_size;
     let mut rng = derived_rng(0, 0, 0);
     let cvae = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
-    let mut learner = CpqLearner::new(s_dim + latent, a_dim, config, budget, &mut rng)?;
+    let mut learner = CpqLearner::new(
+        s_dim + latent,
+        a_dim,
+        config,
+        budget,
+        spec.max_episode_steps as f64,
+        &mut rng,
+    )?;
+    learner.threads = threads.max(1);
     // A synthetic buffer like the PyTorch script's.
     let buf = 100_000;
     let normal = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> Vec<f32> {

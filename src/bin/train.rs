@@ -11,7 +11,11 @@ use std::process::ExitCode;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(name = "train", about = "Train COSTA offline on an env's datasets")]
+#[command(
+    name = "train",
+    about = "Train COSTA offline on an env's datasets",
+    args_override_self = true
+)]
 struct Cli {
     /// Meta-environment (kebab-case).
     #[arg(long)]
@@ -27,7 +31,8 @@ struct Cli {
     /// Run directory (default runs/<env>/costa/seed<S>/).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Compute threads (candle's matmuls and the evaluation episodes; default: all cores).
+    /// Threads for independent work: per-task models, the losses of a CPQ update, evaluation
+    /// episodes (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -57,8 +62,10 @@ fn main() -> ExitCode {
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .max(1);
-    // Read by candle once, before its first operation.
-    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    // Every matmul runs on one core; the cores go to independent work instead (per-task models,
+    // the four losses of a CPQ update, evaluation episodes), which scales better at these
+    // sizes and makes the results independent of the thread count.
+    std::env::set_var("RAYON_NUM_THREADS", "1");
     match run(cli, threads) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

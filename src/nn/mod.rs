@@ -75,11 +75,26 @@ impl Mlp {
 
     /// Output for a batch `x` (n, in) -> (n, out).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_impl(x, false)
+    }
+
+    fn forward_impl(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            let pre = h.matmul(layer.weight.as_tensor())?;
-            let bias = layer.bias.as_tensor();
+            let (weight, bias) = if frozen {
+                (
+                    layer.weight.as_tensor().detach(),
+                    layer.bias.as_tensor().detach(),
+                )
+            } else {
+                (
+                    layer.weight.as_tensor().clone(),
+                    layer.bias.as_tensor().clone(),
+                )
+            };
+            let pre = h.matmul(&weight)?;
+            let bias = &bias;
             // The fused kernels take (rows, cols); other ranks use candle's broadcast.
             h = if pre.rank() == 2 && i < last && self.activation == Activation::Relu {
                 ops::bias_relu(&pre, bias)?
@@ -97,6 +112,11 @@ impl Mlp {
             };
         }
         Ok(h)
+    }
+
+    /// The forward pass with the weights as constants: gradients reach the input only.
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_impl(x, true)
     }
 
     /// Forward pass and its directional derivative with respect to the parameters: for the

@@ -371,13 +371,74 @@ pub fn load_task_models(
     Ok(models)
 }
 
+/// One task's models and figures, or why they could not be made.
+type TaskOutcome = Result<(TaskModels, TaskFigures), TrainError>;
+
+/// Trains task `task`'s cost model and CVAE, measures them, and writes their files.
+fn train_task(
+    paths: &RunPaths,
+    settings: &TrainSettings,
+    data: &Transitions,
+    task: usize,
+) -> Result<(TaskModels, TaskFigures), TrainError> {
+    let seed = settings.run.seed;
+    let (cost_model, cm_history, best) = cost_model::train(
+        data,
+        &settings.cost_model,
+        &mut derived_rng(seed, stream::COST_MODEL, task as u64),
+    )?;
+    let (cvae, cvae_history) = cvae::train(
+        data,
+        &settings.cvae,
+        &mut derived_rng(seed, stream::CVAE, task as u64),
+    )?;
+    let mut rng = derived_rng(seed, stream::KL_FIGURES, task as u64);
+    let rows: Vec<usize> = (0..data.len().min(5000))
+        .map(|_| rng.random_range(0..data.len()))
+        .collect();
+    let d = settings.cpq.kl_threshold;
+    let kl: KlFigures = cvae::kl_data_vs_uniform(&cvae, data, &rows, d, &mut rng)?;
+    let kept = &cm_history[best - 1];
+    let fig = TaskFigures {
+        task,
+        cost_model_best_epoch: best,
+        costly_accuracy: kept.costly_accuracy,
+        safe_accuracy: kept.safe_accuracy,
+        cost_model_epochs: cm_history.iter().map(CostModelRow::from).collect(),
+        cvae_epochs: cvae_history
+            .iter()
+            .map(|e: &CvaeEpoch| CvaeRow {
+                epoch: e.epoch,
+                mse: e.mse,
+                kl: e.kl,
+            })
+            .collect(),
+        kl: KlRow {
+            threshold: d,
+            data_mean: kl.data_mean,
+            uniform_mean: kl.uniform_mean,
+            data_ood_share: kl.data_ood_share,
+            uniform_ood_share: kl.uniform_ood_share,
+        },
+    };
+    let models = TaskModels { cost_model, cvae };
+    let (cost_vars, cvae_vars) = model_vars(&models);
+    write_json(&paths.task_figures(task), &fig)?;
+    checkpoint::save(
+        &paths.cost_model(task),
+        &checkpoint::collect(&cost_vars, vec![]),
+    )?;
+    checkpoint::save(&paths.cvae(task), &checkpoint::collect(&cvae_vars, vec![]))?;
+    Ok((models, fig))
+}
+
 /// Stage 1: trains (or loads) each task's cost model and CVAE.
 pub fn per_task_models(
     paths: &RunPaths,
     settings: &TrainSettings,
     datasets: &[Transitions],
+    threads: usize,
 ) -> Result<Vec<TaskModels>, TrainError> {
-    let seed = settings.run.seed;
     if paths.per_task().is_file() {
         return (0..datasets.len())
             .map(|t| load_task_models(paths, settings, &datasets[t], t))
@@ -385,68 +446,42 @@ pub fn per_task_models(
     }
     std::fs::create_dir_all(paths.root.join("models")).map_err(|e| run_error(&paths.root, e))?;
     let bar = StageBar::new("per-task models", datasets.len() as u64);
+    // Tasks are independent (each draws from its own streams): `threads` workers take them in
+    // turn, so the files do not depend on the thread count.
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<TaskOutcome>>> = (0..datasets.len())
+        .map(|_| std::sync::Mutex::new(None))
+        .collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads.clamp(1, datasets.len()) {
+            scope.spawn(|| loop {
+                let task = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if task >= datasets.len() {
+                    return;
+                }
+                let done = paths.cost_model(task).is_file()
+                    && paths.cvae(task).is_file()
+                    && paths.task_figures(task).is_file();
+                let result = if done {
+                    load_task_models(paths, settings, &datasets[task], task)
+                        .and_then(|m| Ok((m, read_json::<TaskFigures>(&paths.task_figures(task))?)))
+                } else {
+                    train_task(paths, settings, &datasets[task], task)
+                };
+                *results[task].lock().unwrap_or_else(|e| e.into_inner()) = Some(result);
+                bar.inc();
+            });
+        }
+    });
     let mut all = Vec::new();
     let mut figures = Vec::new();
-    for (task, data) in datasets.iter().enumerate() {
-        if paths.cost_model(task).is_file()
-            && paths.cvae(task).is_file()
-            && paths.task_figures(task).is_file()
-        {
-            all.push(load_task_models(paths, settings, data, task)?);
-            figures.push(read_json::<TaskFigures>(&paths.task_figures(task))?);
-            bar.inc();
-            continue;
-        }
-        let (cost_model, cm_history, best) = cost_model::train(
-            data,
-            &settings.cost_model,
-            &mut derived_rng(seed, stream::COST_MODEL, task as u64),
-        )?;
-        let (cvae, cvae_history) = cvae::train(
-            data,
-            &settings.cvae,
-            &mut derived_rng(seed, stream::CVAE, task as u64),
-        )?;
-        let mut rng = derived_rng(seed, stream::KL_FIGURES, task as u64);
-        let rows: Vec<usize> = (0..data.len().min(5000))
-            .map(|_| rng.random_range(0..data.len()))
-            .collect();
-        let d = settings.cpq.kl_threshold;
-        let kl: KlFigures = cvae::kl_data_vs_uniform(&cvae, data, &rows, d, &mut rng)?;
-        let kept = &cm_history[best - 1];
-        let fig = TaskFigures {
-            task,
-            cost_model_best_epoch: best,
-            costly_accuracy: kept.costly_accuracy,
-            safe_accuracy: kept.safe_accuracy,
-            cost_model_epochs: cm_history.iter().map(CostModelRow::from).collect(),
-            cvae_epochs: cvae_history
-                .iter()
-                .map(|e: &CvaeEpoch| CvaeRow {
-                    epoch: e.epoch,
-                    mse: e.mse,
-                    kl: e.kl,
-                })
-                .collect(),
-            kl: KlRow {
-                threshold: d,
-                data_mean: kl.data_mean,
-                uniform_mean: kl.uniform_mean,
-                data_ood_share: kl.data_ood_share,
-                uniform_ood_share: kl.uniform_ood_share,
-            },
-        };
-        let models = TaskModels { cost_model, cvae };
-        let (cost_vars, cvae_vars) = model_vars(&models);
-        write_json(&paths.task_figures(task), &fig)?;
-        checkpoint::save(
-            &paths.cost_model(task),
-            &checkpoint::collect(&cost_vars, vec![]),
-        )?;
-        checkpoint::save(&paths.cvae(task), &checkpoint::collect(&cvae_vars, vec![]))?;
+    for slot in results {
+        let (models, fig) = slot
+            .into_inner()
+            .unwrap_or_else(|e| e.into_inner())
+            .expect("every task was run")?;
         all.push(models);
         figures.push(fig);
-        bar.inc();
     }
     let mut cm_csv = String::from("task,epoch,train_loss,costly_accuracy,safe_accuracy\n");
     let mut cvae_csv = String::from("task,epoch,mse,kl\n");
@@ -939,8 +974,10 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         a,
         cfg.clone(),
         budget,
+        meta.spec.max_episode_steps as f64,
         &mut derived_rng(seed, stream::CPQ_INIT, 0),
     )?;
+    learner.threads = threads;
     let ckpt = paths.cpq_checkpoint();
     let flat_len = tasks * 2 * episodes;
     let mut start = 0usize;
@@ -1138,7 +1175,7 @@ pub fn train(
         }
     };
     let finish = timed("per-task models", paths.per_task().is_file());
-    let models = per_task_models(&paths, &settings, &datasets)?;
+    let models = per_task_models(&paths, &settings, &datasets, threads)?;
     finish(&mut stages);
     let finish = timed("encoder", paths.encoder().is_file());
     let encoder = train_encoder(&paths, &settings, &datasets, &models)?;
