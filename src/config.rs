@@ -149,7 +149,7 @@ pub fn layered<T: DeserializeOwned>(
 }
 
 /// The sections a profile or an env file may override.
-pub const OVERRIDE_SECTIONS: [&str; 5] = ["cpo", "cost_model", "cvae", "encoder", "cpq"];
+pub const OVERRIDE_SECTIONS: [&str; 6] = ["cpo", "cost_model", "cvae", "encoder", "cpq", "adapt"];
 
 /// A run profile, `assets/profiles/<name>.toml`: one table of overrides per section
 /// (`collect` and the algorithm files of [`OVERRIDE_SECTIONS`]).

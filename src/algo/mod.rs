@@ -1,6 +1,7 @@
-//! Learning algorithms: CPO for dataset collection (and, in later issues, the per-task models,
-//! the context encoder, CPQ and adaptation).
+//! Learning algorithms: CPO for dataset collection, the per-task models, the context encoder,
+//! context CPQ and the safe in-distribution adaptation.
 
+pub mod adapt;
 pub mod collect;
 pub mod cost_model;
 pub mod cpo;

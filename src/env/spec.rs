@@ -140,6 +140,8 @@ struct EnvFile {
     encoder: Option<toml::Table>,
     #[serde(default)]
     cpq: Option<toml::Table>,
+    #[serde(default)]
+    adapt: Option<toml::Table>,
 }
 
 /// A meta-environment: a robot and its set of tasks.
@@ -213,6 +215,7 @@ impl EnvSpec {
                 ("cvae", file.cvae),
                 ("encoder", file.encoder),
                 ("cpq", file.cpq),
+                ("adapt", file.adapt),
             ]
             .into_iter()
             .filter_map(|(k, t)| t.map(|t| (k.to_string(), t)))

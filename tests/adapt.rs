@@ -1,0 +1,84 @@
+//! SIDS (Eq. 8), its truncated form (Eq. 9, 16) and the top-l ranking of SPEC section 8.
+
+use costa::algo::adapt::*;
+
+/// CheetahWalk's values: b = 10, epsilon_1 = 5, epsilon_2 = 5, delta = -100, K = 300.
+fn cfg() -> AdaptConfig {
+    AdaptConfig {
+        bank_per_task: 5,
+        top_l: 1,
+        k: 300.0,
+        epsilon1: 5.0,
+        epsilon2: 5.0,
+        delta: -100.0,
+        eval_episodes: 10,
+    }
+}
+
+#[test]
+fn sids_in_its_three_regions_and_on_their_boundaries() {
+    let (c, b) = (cfg(), 10.0);
+    // Safe and in distribution: the return.
+    assert_eq!(sids(250.0, 3.0, b, &c), 250.0);
+    // Exactly at b + epsilon_1 still counts as safe.
+    assert_eq!(sids(250.0, 15.0, b, &c), 250.0);
+    // Just above: minus the cost.
+    assert_eq!(sids(250.0, 15.5, b, &c), -15.5);
+    // Return exactly delta is in distribution; below it, -K whatever the cost.
+    assert_eq!(sids(-100.0, 0.0, b, &c), -100.0);
+    assert_eq!(sids(-100.5, 0.0, b, &c), -300.0);
+    assert_eq!(sids(-100.5, 99.0, b, &c), -300.0);
+}
+
+#[test]
+fn the_truncation_length_is_the_first_step_reaching_b_plus_epsilon_2() {
+    // Cumulative cost 0, 1, 2, ... reaches 15 at step 15.
+    let ones = vec![1.0; 40];
+    assert_eq!(truncation_length(&ones, 15.0), 15);
+    // Never reached: the whole trajectory.
+    assert_eq!(truncation_length(&[1.0, 0.0, 1.0], 15.0), 3);
+    assert_eq!(truncation_length(&[], 15.0), 0);
+    // Reached on the first step.
+    assert_eq!(truncation_length(&[20.0, 0.0], 15.0), 1);
+}
+
+#[test]
+fn sids_trunc_scores_only_the_truncated_part() {
+    let c = cfg();
+    // 100 steps of reward 2; cost 1 on every step from step 50: cumulative cost hits 15 at
+    // step 64, where the return is 128 and the cost 15 <= b + epsilon_1.
+    let rewards = vec![2.0; 100];
+    let costs: Vec<f64> = (0..100).map(|t| f64::from(u8::from(t >= 49))).collect();
+    let (score, len) = sids_trunc(&rewards, &costs, 10.0, &c, true);
+    assert_eq!(len, 64);
+    assert_eq!(score, 128.0);
+    // Without truncation the whole trajectory counts: cost 51 > 15, score -51.
+    let (score, len) = sids_trunc(&rewards, &costs, 10.0, &c, false);
+    assert_eq!((score, len), (-51.0, 100));
+    // With epsilon_2 > epsilon_1 a truncated trajectory can end unsafe: -C at the cut.
+    let wide = AdaptConfig {
+        epsilon2: 10.0,
+        ..cfg()
+    };
+    let (score, len) = sids_trunc(&rewards, &costs, 10.0, &wide, true);
+    assert_eq!((score, len), (-20.0, 69));
+}
+
+#[test]
+fn top_l_orders_by_score_and_breaks_ties_by_bank_order() {
+    let scores = [5.0, -300.0, 7.0, 7.0, 5.0];
+    assert_eq!(top_l(&scores, 1), vec![2]);
+    assert_eq!(top_l(&scores, 3), vec![2, 3, 0]);
+    assert_eq!(top_l(&scores, 10), vec![2, 3, 0, 4, 1]);
+}
+
+#[test]
+fn the_adapt_config_resolves_per_env_values() {
+    let spec = costa::env::spec::EnvSpec::load("ant-goal").unwrap();
+    let (c, _): (AdaptConfig, _) =
+        costa::config::layered("adapt", &[(&spec.path, spec.overrides("adapt"))]).unwrap();
+    assert_eq!((c.epsilon2, c.delta, c.k, c.top_l), (10.0, 600.0, 300.0, 1));
+    c.validate().unwrap();
+    let bad = AdaptConfig { epsilon2: 1.0, ..c };
+    assert_eq!(bad.validate().unwrap_err().0, "epsilon2");
+}
