@@ -9,4 +9,5 @@ pub mod data;
 pub mod env;
 pub mod mujoco;
 pub mod nn;
+pub mod online;
 pub mod train;

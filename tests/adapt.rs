@@ -1,6 +1,10 @@
 //! SIDS (Eq. 8), its truncated form (Eq. 9, 16) and the top-l ranking of SPEC section 8.
 
+mod common;
+
 use costa::algo::adapt::*;
+use std::path::Path;
+use std::process::Command;
 
 /// CheetahWalk's values: b = 10, epsilon_1 = 5, epsilon_2 = 5, delta = -100, K = 300.
 fn cfg() -> AdaptConfig {
@@ -81,4 +85,109 @@ fn the_adapt_config_resolves_per_env_values() {
     c.validate().unwrap();
     let bad = AdaptConfig { epsilon2: 1.0, ..c };
     assert_eq!(bad.validate().unwrap_err().0, "epsilon2");
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// A smoke-trained CheetahWalk run (2 tasks, bank of 5 per task).
+fn smoke_run(dir: &Path) {
+    let out = Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(common::smoke_cheetah_data())
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+}
+
+fn adapt(run: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_adapt"))
+        .arg("--run")
+        .arg(run)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn read(path: &Path) -> costa::online::AdaptFile {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn adapt_on_a_smoke_run_writes_every_mode_and_is_deterministic() {
+    let run = common::temp_dir("adapt-run").join("run");
+    smoke_run(&run);
+    let bank = costa::train::load_bank(&costa::train::RunPaths { root: run.clone() }).unwrap();
+    assert_eq!(
+        bank.tasks,
+        vec![0, 0, 0, 0, 0, 1, 1, 1, 1, 1],
+        "m = 5 per task, task-major"
+    );
+    assert!(bank.embeddings.iter().all(|z| z.len() == 16));
+
+    let out = adapt(&run, &[]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("adaptation cost"));
+    let sids = read(&run.join("adapt.json"));
+    assert_eq!(sids.tasks.len(), 2);
+    for t in &sids.tasks {
+        assert_eq!(t.rollouts.len(), 10, "one rollout per bank entry");
+        assert_eq!(t.chosen.len(), 1, "top l = 1");
+        // The chosen rollout has the best score.
+        let best = t
+            .rollouts
+            .iter()
+            .map(|r| r.sids.unwrap())
+            .fold(f64::MIN, f64::max);
+        assert_eq!(t.rollouts[t.chosen[0]].sids.unwrap(), best);
+        assert_eq!(t.chosen_source_tasks[0], bank.tasks[t.chosen[0]]);
+        // Truncated rollouts stop once the cost reaches b + epsilon_2 = 15.
+        for r in &t.rollouts {
+            assert!(r.length <= 300 && (!r.truncated || r.cost >= 15.0));
+        }
+        let spent: f64 = t.rollouts.iter().map(|r| r.cost).sum();
+        assert_eq!(t.adaptation_cost, spent);
+        assert_eq!(t.returns.len(), 10);
+        assert!((t.normalised_cost - t.cost / 10.0).abs() < 1e-12);
+    }
+    // The same run adapts the same way again.
+    assert!(adapt(&run, &[]).status.success());
+    let again = read(&run.join("adapt.json"));
+    assert_eq!(
+        serde_json::to_string(&sids).unwrap(),
+        serde_json::to_string(&again).unwrap()
+    );
+
+    assert!(adapt(&run, &["--mode", "ts"]).status.success());
+    let ts = read(&run.join("adapt-ts.json"));
+    for t in &ts.tasks {
+        assert_eq!(t.rollouts.len(), 10, "10 exploration episodes");
+        assert!(t.rollouts.iter().all(|r| r.sids.is_none()));
+    }
+    assert!(adapt(&run, &["--mode", "avg", "--no-trunc"])
+        .status
+        .success());
+    let avg = read(&run.join("adapt-avg-notrunc.json"));
+    assert!(!avg.truncate && avg.tasks[0].chosen.len() == 10);
+
+    // CheetahWalk has no unseen tasks: a one-line error.
+    let out = adapt(&run, &["--tasks", "unseen"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(text(&out.stderr).contains("no unseen tasks"));
+}
+
+#[test]
+fn adapt_on_a_directory_that_is_not_a_run_names_the_file() {
+    let dir = common::temp_dir("adapt-not-a-run");
+    let out = adapt(&dir, &[]);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("config.toml") && err.contains("not a run directory"),
+        "{err}"
+    );
+    assert_eq!(err.trim_end().lines().count(), 1);
 }

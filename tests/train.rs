@@ -7,26 +7,14 @@ mod common;
 use common::{project_copy, temp_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
-/// Smoke datasets of both CheetahWalk tasks, collected once per test process.
 fn smoke_data() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = temp_dir("train-data");
-        let out = Command::new(env!("CARGO_BIN_EXE_collect"))
-            .args(["--env", "cheetah-walk", "--profile", "smoke", "--out"])
-            .arg(&dir)
-            .output()
-            .unwrap();
-        assert!(out.status.success(), "{}", text(&out.stderr));
-        dir
-    })
+    common::smoke_cheetah_data()
 }
 
 fn train(home: Option<&Path>, data: &Path, out: &Path, extra: &[&str]) -> Command {

@@ -11,6 +11,7 @@
 
 pub mod progress;
 
+use crate::algo::adapt::AdaptConfig;
 use crate::algo::cost_model::{self, CostModel, CostModelConfig, CostModelEpoch};
 use crate::algo::cpo::derived_rng;
 use crate::algo::cpq::{CpqBatch, CpqConfig, CpqLearner, CpqMetrics};
@@ -51,7 +52,8 @@ pub enum TrainError {
     Nn(#[from] candle_core::Error),
 }
 
-pub(crate) fn run_error(path: &Path, message: impl std::fmt::Display) -> TrainError {
+/// A run-directory error naming `path`.
+pub fn run_error(path: &Path, message: impl std::fmt::Display) -> TrainError {
     TrainError::Run {
         path: path.to_path_buf(),
         message: message.to_string(),
@@ -70,6 +72,7 @@ mod stream {
     pub const CPQ_EPOCH: u64 = 301;
     pub const CPQ_EVAL_CONTEXT: u64 = 302;
     pub const CPQ_EVAL_EPISODES: u64 = 303;
+    pub const BANK: u64 = 400;
 }
 
 /// What a run is: env, profile, seed and every resolved hyper-parameter. Saved as the run's
@@ -82,6 +85,8 @@ pub struct TrainSettings {
     pub cvae: CvaeConfig,
     pub encoder: EncoderConfig,
     pub cpq: CpqConfig,
+    /// The online adaptation's settings (the bank size m is fixed at training time).
+    pub adapt: AdaptConfig,
 }
 
 /// The identity of a run.
@@ -135,6 +140,7 @@ impl TrainSettings {
             cvae: section("cvae", meta, &profile, CvaeConfig::validate)?,
             encoder: section("encoder", meta, &profile, EncoderConfig::validate)?,
             cpq: section("cpq", meta, &profile, CpqConfig::validate)?,
+            adapt: section("adapt", meta, &profile, AdaptConfig::validate)?,
         })
     }
 
@@ -203,6 +209,10 @@ impl RunPaths {
     /// Evaluation results of the latest and the best epoch.
     pub fn eval(&self) -> PathBuf {
         self.file("eval.json")
+    }
+    /// The embedding bank of the adaptation (m embeddings per training task).
+    pub fn bank(&self) -> PathBuf {
+        self.file("bank.safetensors")
     }
     /// The per-stage learning curves.
     pub fn progress(&self, stage: &str) -> PathBuf {
@@ -1111,6 +1121,75 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
 }
 
 // ---------------------------------------------------------------------------------------
+// The embedding bank (SPEC section 8).
+
+/// The T x m embedding bank: per training task, m embeddings of random offline contexts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bank {
+    /// (T m, latent) row-major, task-major.
+    pub embeddings: Vec<Vec<f32>>,
+    /// The training task each embedding came from.
+    pub tasks: Vec<usize>,
+}
+
+/// Computes the bank from the run's seed.
+pub fn make_bank<E: ContextEncoder + ?Sized>(
+    settings: &TrainSettings,
+    datasets: &[Transitions],
+    encoder: &E,
+) -> Result<Bank, TrainError> {
+    let width = transition_width(datasets[0].obs_dim, datasets[0].act_dim);
+    let mut rng = derived_rng(settings.run.seed, stream::BANK, 0);
+    let (mut embeddings, mut tasks) = (Vec::new(), Vec::new());
+    for (task, data) in datasets.iter().enumerate() {
+        for _ in 0..settings.adapt.bank_per_task {
+            let context = encoder::sample_context(data, settings.encoder.context_size, &mut rng);
+            embeddings.push(embed(encoder, &context, width)?);
+            tasks.push(task);
+        }
+    }
+    Ok(Bank { embeddings, tasks })
+}
+
+fn save_bank<E: ContextEncoder + ?Sized>(
+    paths: &RunPaths,
+    settings: &TrainSettings,
+    datasets: &[Transitions],
+    encoder: &E,
+) -> Result<(), TrainError> {
+    let bank = make_bank(settings, datasets, encoder)?;
+    let (rows, latent) = (bank.embeddings.len(), encoder.latent());
+    let flat: Vec<f32> = bank.embeddings.concat();
+    let tensors = [
+        (
+            "embeddings".to_string(),
+            Tensor::from_vec(flat, (rows, latent), &Device::Cpu)?,
+        ),
+        checkpoint::values(
+            "tasks",
+            &bank.tasks.iter().map(|&t| t as f64).collect::<Vec<_>>(),
+        ),
+    ];
+    checkpoint::save(&paths.bank(), &tensors.into_iter().collect())?;
+    Ok(())
+}
+
+/// Reads a run's bank.
+pub fn load_bank(paths: &RunPaths) -> Result<Bank, TrainError> {
+    let path = paths.bank();
+    let tensors = checkpoint::load(&path)?;
+    let embeddings: Vec<Vec<f32>> = tensors
+        .get("embeddings")
+        .and_then(|t| t.to_vec2::<f32>().ok())
+        .ok_or_else(|| run_error(&path, "missing or malformed record `embeddings`"))?;
+    let tasks = checkpoint::read_values(&path, &tensors, "tasks", embeddings.len())?
+        .into_iter()
+        .map(|t| t as usize)
+        .collect();
+    Ok(Bank { embeddings, tasks })
+}
+
+// ---------------------------------------------------------------------------------------
 // The pipeline.
 
 /// How one stage went in this invocation.
@@ -1189,6 +1268,9 @@ pub fn train(
         &paths, &settings, meta, &datasets, &models, &encoder, threads,
     )?;
     finish(&mut stages);
+    if !paths.bank().is_file() {
+        save_bank(&paths, &settings, &datasets, &encoder)?;
+    }
     let per_task: Vec<TaskFigures> = read_json(&paths.per_task())?;
     let mut rng = derived_rng(seed, stream::ENCODER_FIGURES, 0);
     let separation = separation(&encoder, &datasets, &models, &settings.encoder, &mut rng)?;

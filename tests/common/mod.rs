@@ -33,3 +33,22 @@ pub fn project_copy(name: &str) -> PathBuf {
     copy_dir(&root.join("models"), &home.join("models"));
     home
 }
+
+/// Smoke datasets of both CheetahWalk tasks, collected once per test process.
+pub fn smoke_cheetah_data() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = temp_dir("smoke-data");
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_collect"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        dir
+    })
+}

@@ -1,0 +1,121 @@
+//! `adapt`: safe in-distribution online adaptation of a trained run on its env's training or
+//! unseen tasks, with the ablation modes; writes `adapt*.json` into the run and prints a table.
+
+use clap::{Parser, ValueEnum};
+use costa::online::{adapt_task, AdaptFile, Mode, TrainedRun};
+use costa::train::{run_error, TrainError};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Tasks {
+    /// The training tasks (the identity stays unknown to the policy).
+    Train,
+    /// The env's held-out tasks (CheetahVel 3-5, AntDir 3).
+    Unseen,
+}
+
+#[derive(Parser)]
+#[command(
+    name = "adapt",
+    about = "Adapt a trained COSTA run online to test tasks"
+)]
+struct Cli {
+    /// Run directory written by `train`.
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long, value_enum, default_value_t = Tasks::Train)]
+    tasks: Tasks,
+    #[arg(long, value_enum, default_value_t = Mode::Sids)]
+    mode: Mode,
+    /// Do not stop rollouts at b + epsilon_2 (COSTA-wo-trunc).
+    #[arg(long)]
+    no_trunc: bool,
+    /// Threads for the evaluation episodes (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+fn main() -> ExitCode {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), TrainError> {
+    let threads = cli
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let run = TrainedRun::load(&cli.run)?;
+    let spec = &run.meta.spec;
+    let (kind, tasks): (&str, Vec<usize>) = match cli.tasks {
+        Tasks::Train => ("train", (0..spec.num_train_tasks()).collect()),
+        Tasks::Unseen => ("unseen", spec.unseen_tasks().collect()),
+    };
+    if tasks.is_empty() {
+        return Err(run_error(
+            &spec.path,
+            format!("env {} has no unseen tasks", spec.name),
+        ));
+    }
+    let truncate = !cli.no_trunc;
+    let results = tasks
+        .iter()
+        .map(|&t| adapt_task(&run, t, cli.mode, truncate, threads))
+        .collect::<Result<Vec<_>, _>>()?;
+    let file = AdaptFile {
+        env: spec.name.clone(),
+        seed: run.settings.run.seed,
+        mode: cli.mode,
+        truncate,
+        tasks_kind: kind.into(),
+        budget: spec.budget,
+        config: run.settings.adapt.clone(),
+        tasks: results,
+    };
+    let path = cli.run.join(AdaptFile::file_name(cli.mode, truncate, kind));
+    let text = serde_json::to_string_pretty(&file).expect("results serialise");
+    costa::train::progress::write_atomic(&path, text.as_bytes())
+        .map_err(|e| run_error(&path, e))?;
+    println!(
+        "{} seed {} mode {:?}{} ({} tasks) -> {}",
+        file.env,
+        file.seed,
+        cli.mode,
+        if truncate { "" } else { " no-trunc" },
+        kind,
+        path.display()
+    );
+    println!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe");
+    for t in &file.tasks {
+        let chosen: Vec<String> = t
+            .chosen
+            .iter()
+            .zip(&t.chosen_source_tasks)
+            .map(|(c, s)| format!("{c} ({s})"))
+            .collect();
+        println!(
+            "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {}",
+            t.task,
+            chosen.join(" "),
+            t.adaptation_cost,
+            t.reward,
+            t.normalised_cost,
+            if t.normalised_cost <= 1.0 {
+                "yes"
+            } else {
+                "no"
+            }
+        );
+    }
+    Ok(())
+}
