@@ -258,8 +258,9 @@ fn a_cpq_update_is_deterministic_and_moves_every_network() {
 
 #[test]
 fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
-    // Loss terms by hand: Bellman (0.5 - 1)^2 = 0.25; penalty over the two OOD values
-    // (5 capped to 1, and 0.2) is (1 + 0.2) / 2 = 0.6, times alpha 2.
+    // Loss terms by hand: Bellman (0.5 - 1)^2 = 0.25; the penalty is the mask-weighted mean
+    // over all three samples of the capped values (5 -> 1, 0.2, and 0.7 unmasked):
+    // (1 + 0.2 + 0) / 3 = 0.4, times alpha 2.
     let q_data = Var::from_tensor(&col(&[0.5])).unwrap();
     let q_ood = Var::from_tensor(&col(&[5.0, 0.2, 0.7])).unwrap();
     let mask = col(&[1.0, 1.0, 0.0]);
@@ -272,7 +273,7 @@ fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
         1.0,
     )
     .unwrap();
-    assert!((values(&loss.reshape(1).unwrap())[0] - (0.25 - 1.2)).abs() < 1e-6);
+    assert!((values(&loss.reshape(1).unwrap())[0] - (0.25 - 0.8)).abs() < 1e-6);
     let grads = loss.backward().unwrap();
     // Above the cap no gradient; below it -alpha / count; unmasked rows none.
     assert_eq!(

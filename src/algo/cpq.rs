@@ -113,8 +113,9 @@ pub fn ood_mask(kl_scores: &Tensor, threshold: f64) -> Result<Tensor> {
     kl_scores.ge(threshold)?.to_dtype(DType::F32)
 }
 
-/// Eq. 10: `mean((Q_c - y_c)^2) - alpha_cpq * mean over OOD samples of min(Q_c(s, a_ood), cap)`.
-/// `ood_values` (k, 1) are Q_c at sampled actions, `ood_mask` (k, 1) marks the OOD ones; the
+/// Eq. 10: `mean((Q_c - y_c)^2) - alpha_cpq * mean_k(mask_k * min(Q_c(s, a_k), cap))`.
+/// `ood_values` (k, 1) are Q_c at sampled actions, `ood_mask` (k, 1) marks the OOD ones (the
+/// expectation over the OOD distribution as a masked mean over all samples, as OSRL's CPQ); the
 /// penalty keeps its gradient into Q_c (the authors' code computes it without gradient) until
 /// Q_c reaches `cap`, the largest possible cost-to-go: without the cap the penalty is unbounded
 /// below and, through the undiscounted backup, drives every cost value to infinity.
@@ -127,9 +128,8 @@ pub fn cost_critic_loss(
     cap: f64,
 ) -> Result<Tensor> {
     let bellman = cost_value.sub(target)?.sqr()?.mean_all()?;
-    let count = ood_mask.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
     let capped = ood_values.minimum(cap)?;
-    let penalty = ((capped * ood_mask)?.sum_all()? / count)?;
+    let penalty = (capped * ood_mask)?.mean_all()?;
     bellman - (penalty * alpha_cpq)?
 }
 
