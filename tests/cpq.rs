@@ -275,10 +275,11 @@ fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
     .unwrap();
     assert!((values(&loss.reshape(1).unwrap())[0] - (0.25 - 0.8)).abs() < 1e-6);
     let grads = loss.backward().unwrap();
-    // Above the cap no gradient; below it -alpha / count; unmasked rows none.
-    assert_eq!(
-        values(grads.get(q_ood.as_tensor()).unwrap()),
-        vec![0.0, -1.0, 0.0]
+    // Above the cap no gradient; below it -alpha / 3; unmasked rows none.
+    let g = values(grads.get(q_ood.as_tensor()).unwrap());
+    assert!(
+        g[0] == 0.0 && (g[1] + 2.0 / 3.0).abs() < 1e-6 && g[2] == 0.0,
+        "{g:?}"
     );
     assert_eq!(values(grads.get(q_data.as_tensor()).unwrap()), vec![-1.0]);
 }
