@@ -283,3 +283,53 @@ fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
     );
     assert_eq!(values(grads.get(q_data.as_tensor()).unwrap()), vec![-1.0]);
 }
+
+#[test]
+fn learner_state_round_trips_and_continues_identically() {
+    let ((mut a, cvae), (mut b, _)) = (small_learner(11), small_learner(12));
+    let batch = small_batch(2);
+    a.update(&batch, &cvae, &mut derived_rng(1, 0, 0)).unwrap();
+    // b (other initial weights) takes a's saved state and must continue exactly like a.
+    let state: std::collections::HashMap<String, Tensor> = a.state().unwrap().into_iter().collect();
+    let path = std::path::Path::new("in-memory");
+    b.restore(path, &state).unwrap();
+    let ma = a.update(&batch, &cvae, &mut derived_rng(2, 0, 0)).unwrap();
+    let mb = b.update(&batch, &cvae, &mut derived_rng(2, 0, 0)).unwrap();
+    assert_eq!(ma.cost_critic_loss, mb.cost_critic_loss);
+    for (x, y) in a.critics.iter().zip(&b.critics) {
+        assert_eq!(
+            costa::nn::flatten(&x.vars()).unwrap(),
+            costa::nn::flatten(&y.vars()).unwrap()
+        );
+    }
+    assert_eq!(
+        costa::nn::flatten(&a.actor.net.vars()).unwrap(),
+        costa::nn::flatten(&b.actor.net.vars()).unwrap()
+    );
+    // A state missing a tensor is refused with its name.
+    let mut partial = state.clone();
+    partial.remove("critic2.0");
+    let err = b.restore(path, &partial).unwrap_err().to_string();
+    assert!(err.contains("critic2.0"), "{err}");
+}
+
+#[test]
+fn an_update_on_two_threads_equals_one_on_one_thread() {
+    let ((mut a, cvae), (mut b, _)) = (small_learner(5), small_learner(5));
+    b.threads = 2;
+    let batch = small_batch(3);
+    for seed in 0..3 {
+        let ma = a
+            .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
+            .unwrap();
+        let mb = b
+            .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
+            .unwrap();
+        assert_eq!(ma.actor_loss, mb.actor_loss);
+        assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
+    }
+    assert_eq!(
+        costa::nn::flatten(&a.targets[2].vars()).unwrap(),
+        costa::nn::flatten(&b.targets[2].vars()).unwrap()
+    );
+}

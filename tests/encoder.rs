@@ -275,3 +275,28 @@ fn relabelling_replaces_only_the_cost_column() {
         "{agree}/200 relabelled as task 1 would charge them"
     );
 }
+
+#[test]
+fn the_shared_trunk_variant_pools_with_weights_summing_to_one_and_bounds_z() {
+    let mut rng = derived_rng(8, 0, 0);
+    let width = transition_width(3, 2);
+    let encoder = AttentionEncoder::shared_trunk(width, &[16, 8], 4, &mut rng).unwrap();
+    assert!(encoder.weight.is_none());
+    // One trunk: [width, 16, 8, latent + 1] = 3 layers, 6 vars.
+    assert_eq!(encoder.vars().len(), 6);
+    let n = 10;
+    let rows: Vec<f32> = (0..2 * n * width)
+        .map(|i| ((i * 53) % 17) as f32 - 8.0)
+        .collect();
+    let contexts = context_tensor(&rows, 2, n, width);
+    let weights: Vec<Vec<f32>> = encoder.attention(&contexts).unwrap().to_vec2().unwrap();
+    for w in &weights {
+        assert!((w.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+    }
+    let z: Vec<Vec<f32>> = encoder.encode(&contexts).unwrap().to_vec2().unwrap();
+    assert_eq!(z.len(), 2);
+    assert!(
+        z.iter().flatten().all(|v| v.abs() < 1.0),
+        "tanh bounds z: {z:?}"
+    );
+}

@@ -384,22 +384,54 @@ impl CpqLearner {
         // current-state samples that serve as CQL's current-policy actions and as the cost
         // critic's OOD candidates (one distribution, drawn once).
         let xr = repeat_rows(&b.x, k)?;
-        let a_next = self.actor.sample(&b.x_next, &noise_next)?.0.detach();
-        let a_cur = self.actor.sample(&xr, &noise_cur)?.0.detach();
-        // CQL's actions at the current states: uniform, current-policy, next-state-policy.
-        let cql_actions = match cql_noise {
-            Some((a_rand, noise)) => {
-                let x_next_rep = repeat_rows(&b.x_next, k)?;
-                let a_nxt = self.actor.sample(&x_next_rep, &noise)?.0.detach();
-                Some([a_rand, a_cur.clone(), a_nxt])
-            }
-            None => None,
+        // Current-state samples with their OOD mask, and the next-state side (targets and
+        // CQL's next-state actions): independent, so on two threads when there are two.
+        let current_side = || -> Result<(Tensor, Tensor)> {
+            let a_cur = self.actor.sample(&xr, &noise_cur)?.0.detach();
+            let kl = cvae
+                .posterior(&Tensor::cat(
+                    &[&repeat_rows(&b.obs, k)?, &a_cur],
+                    D::Minus1,
+                )?)
+                .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
+                .detach()
+                .unsqueeze(D::Minus1)?;
+            Ok((a_cur, ood_mask(&kl, cfg.kl_threshold)?))
         };
-        let xa_next = critic_input(&b.x_next, &a_next)?;
-        let q_next = self.targets[0]
-            .forward(&xa_next)?
-            .minimum(&self.targets[1].forward(&xa_next)?)?;
-        let qc_next = self.targets[2].forward(&xa_next)?;
+        let next_side = || -> Result<(Tensor, Tensor, Option<Tensor>)> {
+            let a_next = self.actor.sample(&b.x_next, &noise_next)?.0.detach();
+            let xa_next = critic_input(&b.x_next, &a_next)?;
+            let q_next = self.targets[0]
+                .forward(&xa_next)?
+                .minimum(&self.targets[1].forward(&xa_next)?)?;
+            let qc_next = self.targets[2].forward(&xa_next)?;
+            let a_nxt = match &cql_noise {
+                Some((_, noise)) => {
+                    let x_next_rep = repeat_rows(&b.x_next, k)?;
+                    Some(self.actor.sample(&x_next_rep, noise)?.0.detach())
+                }
+                None => None,
+            };
+            Ok((q_next, qc_next, a_nxt))
+        };
+        let (current, next) = if self.threads > 1 {
+            std::thread::scope(|scope| {
+                let next = scope.spawn(next_side);
+                let current = current_side();
+                (
+                    current,
+                    next.join().unwrap_or_else(|p| std::panic::resume_unwind(p)),
+                )
+            })
+        } else {
+            (current_side(), next_side())
+        };
+        let ((a_cur, mask), (q_next, qc_next, a_nxt)) = (current?, next?);
+        // CQL's actions at the current states: uniform, current-policy, next-state-policy.
+        let cql_actions = match (cql_noise, a_nxt) {
+            (Some((a_rand, _)), Some(a_nxt)) => Some([a_rand, a_cur.clone(), a_nxt]),
+            _ => None,
+        };
         // Eq. 11-12 and the undiscounted cost backup of Eq. 10.
         let y = gated_reward_target(
             &b.rewards,
@@ -416,15 +448,7 @@ impl CpqLearner {
             cfg.cost_gamma,
             self.cost_cap,
         )?;
-        let kl = cvae
-            .posterior(&Tensor::cat(
-                &[&repeat_rows(&b.obs, k)?, &a_cur],
-                D::Minus1,
-            )?)
-            .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
-            .detach()
-            .unsqueeze(D::Minus1)?;
-        let mask = ood_mask(&kl, cfg.kl_threshold)?;
+
         let xa_data = critic_input(&b.x, &b.actions)?;
 
         // Four independent losses with their gradients, on up to `threads` threads.
