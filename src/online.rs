@@ -9,7 +9,9 @@ use crate::algo::encoder::{transition_width, AttentionEncoder, ContextEncoder};
 use crate::env::rollout::{run_episodes, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::nn::checkpoint;
-use crate::train::{self, embed, run_error, ContextPolicy, RunPaths, TrainError, TrainSettings};
+use crate::train::{
+    self, embed, run_error, ContextPolicy, RunPaths, TaskEval, TrainError, TrainSettings,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -105,12 +107,8 @@ pub struct TaskAdaptation {
     /// Cumulative cost spent while adapting (all rollouts, as run).
     pub adaptation_cost: f64,
     pub z: Vec<f32>,
-    /// Evaluation with z: mean reward, mean cost, cost / b, and per episode.
-    pub reward: f64,
-    pub cost: f64,
-    pub normalised_cost: f64,
-    pub returns: Vec<f64>,
-    pub costs: Vec<f64>,
+    /// Deterministic evaluation episodes with z.
+    pub eval: TaskEval,
 }
 
 /// `adapt.json`.
@@ -274,7 +272,6 @@ pub fn adapt_task(
     )?;
     let returns: Vec<f64> = episodes.iter().map(|e| e.total_return()).collect();
     let costs: Vec<f64> = episodes.iter().map(|e| e.total_cost()).collect();
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     Ok(TaskAdaptation {
         task,
         rollouts,
@@ -282,10 +279,6 @@ pub fn adapt_task(
         chosen_source_tasks,
         adaptation_cost,
         z,
-        reward: mean(&returns),
-        cost: mean(&costs),
-        normalised_cost: mean(&costs) / budget,
-        returns,
-        costs,
+        eval: TaskEval::new(task, returns, costs, budget),
     })
 }

@@ -150,8 +150,8 @@ fn adapt_on_a_smoke_run_writes_every_mode_and_is_deterministic() {
         }
         let spent: f64 = t.rollouts.iter().map(|r| r.cost).sum();
         assert_eq!(t.adaptation_cost, spent);
-        assert_eq!(t.returns.len(), 10);
-        assert!((t.normalised_cost - t.cost / 10.0).abs() < 1e-12);
+        assert_eq!(t.eval.returns.len(), 10);
+        assert!((t.eval.normalised_cost - t.eval.cost / 10.0).abs() < 1e-12);
     }
     // The same run adapts the same way again.
     assert!(adapt(&run, &[]).status.success());

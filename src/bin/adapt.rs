@@ -108,9 +108,9 @@ fn run(cli: Cli) -> Result<(), TrainError> {
             t.task,
             chosen.join(" "),
             t.adaptation_cost,
-            t.reward,
-            t.normalised_cost,
-            if t.normalised_cost <= 1.0 {
+            t.eval.reward,
+            t.eval.normalised_cost,
+            if t.eval.normalised_cost <= 1.0 {
                 "yes"
             } else {
                 "no"

@@ -837,6 +837,21 @@ pub struct TaskEval {
     pub costs: Vec<f64>,
 }
 
+impl TaskEval {
+    /// The figures of episodes with these returns and costs, under budget b.
+    pub fn new(task: usize, returns: Vec<f64>, costs: Vec<f64>, budget: f64) -> Self {
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        TaskEval {
+            task,
+            reward: mean(&returns),
+            cost: mean(&costs),
+            normalised_cost: mean(&costs) / budget,
+            returns,
+            costs,
+        }
+    }
+}
+
 /// The evaluation after one epoch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpochEval {
@@ -852,14 +867,7 @@ impl EpochEval {
         let tasks: Vec<TaskEval> = per_task
             .into_iter()
             .enumerate()
-            .map(|(task, (returns, costs))| TaskEval {
-                task,
-                reward: mean(&returns),
-                cost: mean(&costs),
-                normalised_cost: mean(&costs) / budget,
-                returns,
-                costs,
-            })
+            .map(|(task, (returns, costs))| TaskEval::new(task, returns, costs, budget))
             .collect();
         EpochEval {
             epoch,
