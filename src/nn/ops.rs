@@ -88,28 +88,17 @@ impl CustomOp2 for TanhGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let out = match (s1, s2) {
-            (CpuStorage::F32(y), CpuStorage::F32(g)) => {
-                let (y, g) = (
-                    contiguous(y, l1, "tanh grad")?,
-                    contiguous(g, l2, "tanh grad")?,
-                );
-                CpuStorage::F32(y.iter().zip(g).map(|(y, g)| g * (1.0 - y * y)).collect())
-            }
-            (CpuStorage::F64(y), CpuStorage::F64(g)) => {
-                let (y, g) = (
-                    contiguous(y, l1, "tanh grad")?,
-                    contiguous(g, l2, "tanh grad")?,
-                );
-                CpuStorage::F64(y.iter().zip(g).map(|(y, g)| g * (1.0 - y * y)).collect())
-            }
-            _ => {
-                return Err(candle_core::Error::Msg(
-                    "tanh grad: dtypes must be f32 or f64 and agree".into(),
-                ))
-            }
-        };
-        Ok((out, l1.shape().clone()))
+        Ok((binary(self, s1, l1, s2, l2)?, l1.shape().clone()))
+    }
+}
+
+impl Kernel2 for TanhGrad {
+    const WHAT: &'static str = "tanh grad";
+    fn apply<T: Element>(&self, y: &[T], g: &[T]) -> Vec<T> {
+        y.iter()
+            .zip(g)
+            .map(|(&y, &g)| g * (T::ONE - y * y))
+            .collect()
     }
 }
 
@@ -120,11 +109,52 @@ pub fn tanh(x: &Tensor) -> Result<Tensor> {
 
 /// Element types of the bias kernels.
 trait Element:
-    Copy + Default + PartialOrd + std::ops::Add<Output = Self> + std::ops::Mul<Output = Self>
+    Copy
+    + Default
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
 {
+    const ONE: Self;
 }
-impl Element for f32 {}
-impl Element for f64 {}
+impl Element for f32 {
+    const ONE: f32 = 1.0;
+}
+impl Element for f64 {
+    const ONE: f64 = 1.0;
+}
+
+/// An element-wise kernel of two contiguous inputs, written once for f32 and f64.
+trait Kernel2 {
+    /// Name used in error messages.
+    const WHAT: &'static str;
+    fn apply<T: Element>(&self, a: &[T], b: &[T]) -> Vec<T>;
+}
+
+/// Runs `kernel` on two f32 or two f64 storages.
+fn binary<K: Kernel2>(
+    kernel: &K,
+    s1: &CpuStorage,
+    l1: &Layout,
+    s2: &CpuStorage,
+    l2: &Layout,
+) -> Result<CpuStorage> {
+    Ok(match (s1, s2) {
+        (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+            CpuStorage::F32(kernel.apply(contiguous(a, l1, K::WHAT)?, contiguous(b, l2, K::WHAT)?))
+        }
+        (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+            CpuStorage::F64(kernel.apply(contiguous(a, l1, K::WHAT)?, contiguous(b, l2, K::WHAT)?))
+        }
+        _ => {
+            return Err(candle_core::Error::Msg(format!(
+                "{}: dtypes must be f32 or f64 and agree",
+                K::WHAT
+            )))
+        }
+    })
+}
 
 /// Row-major `(rows, cols)` plus a bias of `cols`, optionally through ReLU.
 fn add_bias<T: Element>(x: &[T], b: &[T], relu: bool) -> Vec<T> {
@@ -192,24 +222,7 @@ impl CustomOp2 for BiasAct {
                 l2.shape().dims()
             )));
         }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(b)) => CpuStorage::F32(add_bias(
-                contiguous(x, l1, "bias op")?,
-                contiguous(b, l2, "bias op")?,
-                self.relu,
-            )),
-            (CpuStorage::F64(x), CpuStorage::F64(b)) => CpuStorage::F64(add_bias(
-                contiguous(x, l1, "bias op")?,
-                contiguous(b, l2, "bias op")?,
-                self.relu,
-            )),
-            _ => {
-                return Err(candle_core::Error::Msg(
-                    "bias op: dtypes must be f32 or f64 and agree".into(),
-                ))
-            }
-        };
-        Ok((out, l1.shape().clone()))
+        Ok((binary(self, s1, l1, s2, l2)?, l1.shape().clone()))
     }
 
     fn bwd(
@@ -245,28 +258,24 @@ impl CustomOp2 for ReluGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn mask<T: Element>(y: &[T], g: &[T]) -> Vec<T> {
-            y.iter()
-                .zip(g)
-                .map(|(&y, &g)| if y > T::default() { g } else { T::default() })
-                .collect()
-        }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(y), CpuStorage::F32(g)) => CpuStorage::F32(mask(
-                contiguous(y, l1, "relu grad")?,
-                contiguous(g, l2, "relu grad")?,
-            )),
-            (CpuStorage::F64(y), CpuStorage::F64(g)) => CpuStorage::F64(mask(
-                contiguous(y, l1, "relu grad")?,
-                contiguous(g, l2, "relu grad")?,
-            )),
-            _ => {
-                return Err(candle_core::Error::Msg(
-                    "relu grad: dtypes must be f32 or f64 and agree".into(),
-                ))
-            }
-        };
-        Ok((out, l1.shape().clone()))
+        Ok((binary(self, s1, l1, s2, l2)?, l1.shape().clone()))
+    }
+}
+
+impl Kernel2 for BiasAct {
+    const WHAT: &'static str = "bias op";
+    fn apply<T: Element>(&self, x: &[T], b: &[T]) -> Vec<T> {
+        add_bias(x, b, self.relu)
+    }
+}
+
+impl Kernel2 for ReluGrad {
+    const WHAT: &'static str = "relu grad";
+    fn apply<T: Element>(&self, y: &[T], g: &[T]) -> Vec<T> {
+        y.iter()
+            .zip(g)
+            .map(|(&y, &g)| if y > T::default() { g } else { T::default() })
+            .collect()
     }
 }
 
