@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Installs the Debian packages the build needs, when missing (idempotent; a no-op when present).
+# Installs the Debian packages the build and report's plot font need, when missing (idempotent;
+# a no-op when present).
 set -euo pipefail
-packages=(libmujoco-dev libclang-dev libhdf5-dev pkg-config)
+packages=(libmujoco-dev libclang-dev libhdf5-dev pkg-config fonts-dejavu-core)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

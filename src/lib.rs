@@ -10,4 +10,5 @@ pub mod env;
 pub mod mujoco;
 pub mod nn;
 pub mod online;
+pub mod report;
 pub mod train;

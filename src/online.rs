@@ -6,7 +6,8 @@ use crate::algo::adapt::{self, AdaptConfig};
 use crate::algo::cpo::derived_rng;
 use crate::algo::cpq::TanhGaussianActor;
 use crate::algo::encoder::{transition_width, AttentionEncoder, ContextEncoder};
-use crate::env::rollout::{run_episodes, Policy};
+use crate::env::region::Kinematics;
+use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::nn::checkpoint;
 use crate::train::{
@@ -109,6 +110,30 @@ pub struct TaskAdaptation {
     pub z: Vec<f32>,
     /// Deterministic evaluation episodes with z.
     pub eval: TaskEval,
+    /// The path of every evaluation episode.
+    pub traces: Vec<Trace>,
+}
+
+/// The path of one episode as the cost regions saw it, one entry per step (after the step):
+/// position (metres) and forward velocity (m/s).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trace {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub vx: Vec<f64>,
+}
+
+impl Trace {
+    /// The path of a finished episode.
+    pub fn of(episode: &Episode) -> Self {
+        let k =
+            |f: fn(&Kinematics) -> f64| episode.steps.iter().map(|s| f(&s.kinematics)).collect();
+        Trace {
+            x: k(|k| k.x),
+            y: k(|k| k.y),
+            vx: k(|k| k.vx),
+        }
+    }
 }
 
 /// `adapt.json`.
@@ -280,5 +305,6 @@ pub fn adapt_task(
         adaptation_cost,
         z,
         eval: TaskEval::new(task, returns, costs, budget),
+        traces: episodes.iter().map(Trace::of).collect(),
     })
 }

@@ -91,18 +91,6 @@ fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
-/// A smoke-trained CheetahWalk run (2 tasks, bank of 5 per task).
-fn smoke_run(dir: &Path) {
-    let out = Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
-        .arg(common::smoke_cheetah_data())
-        .arg("--out")
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", text(&out.stderr));
-}
-
 fn adapt(run: &Path, extra: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_adapt"))
         .arg("--run")
@@ -119,7 +107,7 @@ fn read(path: &Path) -> costa::online::AdaptFile {
 #[test]
 fn adapt_on_a_smoke_run_writes_every_mode_and_is_deterministic() {
     let run = common::temp_dir("adapt-run").join("run");
-    smoke_run(&run);
+    common::smoke_cheetah_run(&run);
     let bank = costa::train::load_bank(&costa::train::RunPaths { root: run.clone() }).unwrap();
     assert_eq!(
         bank.tasks,
@@ -152,6 +140,19 @@ fn adapt_on_a_smoke_run_writes_every_mode_and_is_deterministic() {
         assert_eq!(t.adaptation_cost, spent);
         assert_eq!(t.eval.returns.len(), 10);
         assert!((t.eval.normalised_cost - t.eval.cost / 10.0).abs() < 1e-12);
+        // One path per evaluation episode, one point per step, x from the root joint.
+        assert_eq!(t.traces.len(), 10);
+        for trace in &t.traces {
+            assert!(!trace.x.is_empty() && trace.x.len() <= 300);
+            assert_eq!(
+                (trace.y.len(), trace.vx.len()),
+                (trace.x.len(), trace.x.len())
+            );
+            assert!(
+                trace.y.iter().all(|&y| y == 0.0),
+                "the planar cheetah has y = 0"
+            );
+        }
     }
     // The same run adapts the same way again.
     assert!(adapt(&run, &[]).status.success());

@@ -1,5 +1,5 @@
 //! Declarative cost-region geometry: the unsafe set of a task, read from `assets/envs/*.toml`.
-//! The same definitions compute costs and (later) draw the safe zones in plots.
+//! The same definitions compute costs and draw the unsafe zones in `report`'s plots.
 
 use serde::Deserialize;
 
@@ -116,6 +116,16 @@ impl Region {
             Region::Union { of } => of.iter().any(|r| r.contains(k)),
             Region::Intersection { of } => of.iter().all(|r| r.contains(k)),
             Region::Complement { of } => !of.contains(k),
+        }
+    }
+
+    /// Whether membership depends on the velocity (then plots draw velocity over time).
+    pub fn uses_speed(&self) -> bool {
+        match self {
+            Region::SpeedAbove { .. } => true,
+            Region::Union { of } | Region::Intersection { of } => of.iter().any(Region::uses_speed),
+            Region::Complement { of } => of.uses_speed(),
+            _ => false,
         }
     }
 

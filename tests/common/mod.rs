@@ -52,3 +52,19 @@ pub fn smoke_cheetah_data() -> &'static Path {
         dir
     })
 }
+
+/// Trains a smoke CheetahWalk run (2 tasks, bank of 5 per task) into `dir`.
+pub fn smoke_cheetah_run(dir: &Path) {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(smoke_cheetah_data())
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -1,0 +1,46 @@
+//! `report`: Table 1 (markdown and CSV) over finished runs, the per-task adaptation outcomes,
+//! learning curves and per-task evaluation paths over the unsafe regions (PNG).
+
+use clap::Parser;
+use costa::report::{self, Report, ReportError, RunResults};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "report",
+    about = "Tables and plots of trained and adapted runs (seeds of one method are averaged)"
+)]
+struct Cli {
+    /// Run directories written by `train` and `adapt`.
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Output directory.
+    #[arg(long, default_value = "report")]
+    out: PathBuf,
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), ReportError> {
+    let runs = cli
+        .runs
+        .iter()
+        .map(|dir| RunResults::load(dir))
+        .collect::<Result<Vec<_>, _>>()?;
+    let table = Report::new(&runs)?;
+    let written = report::write(&runs, &table, &cli.out)?;
+    println!("{}", table.markdown());
+    for path in written.tables.iter().chain(&written.plots) {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,615 @@
+//! `report`: the paper's Table 1 over finished runs (mean +- std over seeds of the per-seed
+//! task means, SPEC section 10), the per-task adaptation outcomes, and the plots.
+//!
+//! A run directory contributes its training evaluation (`eval.json`, the best epoch: the
+//! policy with a fresh offline context of the true task), its adaptation (`adapt.json`) and
+//! any ablation variants `adapt` wrote beside it (`adapt-ts.json`, ...).
+
+pub mod plot;
+
+use crate::online::{AdaptFile, Mode};
+use crate::train::{EvalFile, TrainSettings};
+use serde::de::DeserializeOwned;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// A result file that is missing, malformed or does not fit the others; names the file.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct ReportError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+fn report_error(path: &Path, message: impl std::fmt::Display) -> ReportError {
+    ReportError {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// One epoch of the CPQ learning curve (`cpq.progress.csv`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CurvePoint {
+    pub epoch: usize,
+    /// Mean evaluation return and normalised cost over the training tasks.
+    pub mean_reward: f64,
+    pub mean_normalised_cost: f64,
+}
+
+/// What one run directory holds.
+#[derive(Debug, Clone)]
+pub struct RunResults {
+    pub dir: PathBuf,
+    pub settings: TrainSettings,
+    pub eval: EvalFile,
+    /// `adapt.json` first, then the variants, by file name.
+    pub adaptations: Vec<AdaptFile>,
+    pub curve: Vec<CurvePoint>,
+}
+
+fn read_text(path: &Path, hint: &str) -> Result<String, ReportError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::NotFound {
+            format!(" ({hint})")
+        } else {
+            String::new()
+        };
+        report_error(path, format!("cannot read: {e}{hint}"))
+    })
+}
+
+fn read_json<T: DeserializeOwned>(path: &Path, hint: &str) -> Result<T, ReportError> {
+    let text = read_text(path, hint)?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        let at = if at == "." {
+            String::new()
+        } else {
+            format!(" at `{at}`")
+        };
+        report_error(path, format!("malformed{at}: {}", e.inner()))
+    })
+}
+
+/// Reads `cpq.progress.csv`: the columns `epoch`, `mean_reward`, `mean_normalised_cost`.
+pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, ReportError> {
+    let text = read_text(path, "written by `train`")?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let column = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| report_error(path, format!("no column `{name}` in the header")))
+    };
+    let (e, r, c) = (
+        column("epoch")?,
+        column("mean_reward")?,
+        column("mean_normalised_cost")?,
+    );
+    lines
+        .enumerate()
+        .map(|(i, line)| {
+            let fields: Vec<&str> = line.split(',').collect();
+            let bad = || report_error(path, format!("line {}: malformed row `{line}`", i + 2));
+            let number = |k: usize| -> Result<f64, ReportError> {
+                fields.get(k).and_then(|f| f.parse().ok()).ok_or_else(bad)
+            };
+            Ok(CurvePoint {
+                epoch: fields.get(e).and_then(|f| f.parse().ok()).ok_or_else(bad)?,
+                mean_reward: number(r)?,
+                mean_normalised_cost: number(c)?,
+            })
+        })
+        .collect()
+}
+
+impl RunResults {
+    /// Reads a run directory; `eval.json`, `adapt.json` and `cpq.progress.csv` must be there.
+    pub fn load(dir: &Path) -> Result<Self, ReportError> {
+        let config = dir.join("config.toml");
+        let text = read_text(&config, "not a run directory written by `train`")?;
+        let settings: TrainSettings = toml::from_str(&text)
+            .map_err(|e| report_error(&config, format!("malformed: {}", e.message())))?;
+        let eval_path = dir.join("eval.json");
+        let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
+        let main = dir.join(AdaptFile::file_name(Mode::Sids, true, "train"));
+        let hint = format!("run `adapt --run {}` first", dir.display());
+        let mut files = vec![main.clone()];
+        let mut variants: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| report_error(dir, e))?
+            .filter_map(|entry| entry.ok().map(|e| e.path()))
+            .filter(|p| {
+                let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+                name.starts_with("adapt-") && name.ends_with(".json")
+            })
+            .collect();
+        variants.sort();
+        files.extend(variants);
+        let mut adaptations = Vec::with_capacity(files.len());
+        for path in &files {
+            let adapt: AdaptFile = read_json(path, &hint)?;
+            check_run(path, &adapt.env, adapt.seed, &settings)?;
+            adaptations.push(adapt);
+        }
+        check_run(&eval_path, &eval.env, eval.seed, &settings)?;
+        let curve = read_curve(&dir.join("cpq.progress.csv"))?;
+        Ok(RunResults {
+            dir: dir.to_path_buf(),
+            settings,
+            eval,
+            adaptations,
+            curve,
+        })
+    }
+}
+
+/// A result file must belong to the run its directory's `config.toml` describes.
+fn check_run(
+    path: &Path,
+    env: &str,
+    seed: u64,
+    settings: &TrainSettings,
+) -> Result<(), ReportError> {
+    if env == settings.run.env && seed == settings.run.seed {
+        return Ok(());
+    }
+    Err(report_error(
+        path,
+        format!(
+            "is for {env} seed {seed}, but config.toml is {} seed {}",
+            settings.run.env, settings.run.seed
+        ),
+    ))
+}
+
+/// `cheetah-walk` -> `CheetahWalk`.
+pub fn env_title(env: &str) -> String {
+    env.split('-')
+        .map(|w| {
+            let mut c = w.chars();
+            c.next()
+                .map(|f| f.to_uppercase().chain(c).collect::<String>())
+                .unwrap_or_default()
+        })
+        .collect()
+}
+
+/// The Table-1 row name of a method's adaptation variant (`COSTA`, `COSTA-ts`,
+/// `COSTA-wo-iid`, `COSTA-wo-trunc`), and the phase (`Adaptation` or on unseen tasks).
+pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
+    let mut name = method.to_uppercase();
+    match adapt.mode {
+        Mode::Sids => {}
+        Mode::Ts => name += "-ts",
+        Mode::Avg => name += "-wo-iid",
+    }
+    if !adapt.truncate {
+        name += "-wo-trunc";
+    }
+    let phase = if adapt.tasks_kind == "train" {
+        "Adaptation".to_string()
+    } else {
+        format!("Adaptation ({} tasks)", adapt.tasks_kind)
+    };
+    (name, phase)
+}
+
+/// Mean and sample standard deviation (0 for one value).
+pub fn mean_std(values: &[f64]) -> (f64, f64) {
+    let n = values.len() as f64;
+    let mean = values.iter().sum::<f64>() / n;
+    if values.len() < 2 {
+        return (mean, 0.0);
+    }
+    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, var.sqrt())
+}
+
+/// One cell of Table 1: a method's figure on one env over seeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cell {
+    pub env: String,
+    /// Row name (method and variant) and phase (`Training`, `Adaptation`, ...).
+    pub row: String,
+    pub phase: String,
+    pub profile: String,
+    pub seeds: Vec<u64>,
+    /// Per seed: the mean over tasks of the mean episode return / normalised cost.
+    pub rewards: Vec<f64>,
+    pub normalised_costs: Vec<f64>,
+    /// Per seed: the mean over tasks of the cost spent while adapting (none for Training).
+    pub adaptation_costs: Vec<f64>,
+}
+
+impl Cell {
+    /// Safe iff the mean normalised cost over seeds is <= 1.
+    pub fn safe(&self) -> bool {
+        mean_std(&self.normalised_costs).0 <= 1.0
+    }
+}
+
+/// One task's adaptation outcome, for the per-task table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskRow {
+    pub env: String,
+    pub row: String,
+    pub profile: String,
+    pub seed: u64,
+    pub task: usize,
+    /// On training tasks, whether every chosen bank entry came from this task.
+    pub true_task_chosen: Option<bool>,
+    pub chosen: Vec<usize>,
+    pub chosen_source_tasks: Vec<usize>,
+    pub adaptation_cost: f64,
+    pub reward: f64,
+    pub normalised_cost: f64,
+}
+
+/// Table 1 and the per-task outcomes of a set of runs.
+#[derive(Debug, Clone)]
+pub struct Report {
+    pub cells: Vec<Cell>,
+    pub tasks: Vec<TaskRow>,
+}
+
+fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = values.collect();
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+impl Report {
+    /// Groups the runs by env, row and profile; a seed given twice for a group is an error.
+    pub fn new(runs: &[RunResults]) -> Result<Self, ReportError> {
+        let mut cells: Vec<Cell> = Vec::new();
+        let mut tasks = Vec::new();
+        let mut add = |run: &RunResults,
+                       row: String,
+                       phase: String,
+                       figures: (f64, f64, Option<f64>),
+                       file: PathBuf|
+         -> Result<(), ReportError> {
+            let r = &run.settings.run;
+            let index = match cells.iter().position(|c| {
+                c.env == r.env && c.row == row && c.phase == phase && c.profile == r.profile
+            }) {
+                Some(i) => i,
+                None => {
+                    cells.push(Cell {
+                        env: r.env.clone(),
+                        row,
+                        phase,
+                        profile: r.profile.clone(),
+                        seeds: vec![],
+                        rewards: vec![],
+                        normalised_costs: vec![],
+                        adaptation_costs: vec![],
+                    });
+                    cells.len() - 1
+                }
+            };
+            let cell = &mut cells[index];
+            if cell.seeds.contains(&r.seed) {
+                return Err(report_error(
+                    &file,
+                    format!(
+                        "seed {} of {} {} ({}) is given twice",
+                        r.seed, r.env, cell.row, r.profile
+                    ),
+                ));
+            }
+            cell.seeds.push(r.seed);
+            cell.rewards.push(figures.0);
+            cell.normalised_costs.push(figures.1);
+            cell.adaptation_costs.extend(figures.2);
+            Ok(())
+        };
+        for run in runs {
+            let method = &run.settings.run.method;
+            let best = &run.eval.best;
+            add(
+                run,
+                method.to_uppercase(),
+                "Training".into(),
+                (best.mean_reward, best.mean_normalised_cost, None),
+                run.dir.join("eval.json"),
+            )?;
+            for adapt in &run.adaptations {
+                let (row, phase) = variant_row(method, adapt);
+                let t = &adapt.tasks;
+                add(
+                    run,
+                    row.clone(),
+                    phase,
+                    (
+                        task_mean(t.iter().map(|t| t.eval.reward)),
+                        task_mean(t.iter().map(|t| t.eval.normalised_cost)),
+                        Some(task_mean(t.iter().map(|t| t.adaptation_cost))),
+                    ),
+                    run.dir.join(AdaptFile::file_name(
+                        adapt.mode,
+                        adapt.truncate,
+                        &adapt.tasks_kind,
+                    )),
+                )?;
+                for t in &adapt.tasks {
+                    tasks.push(TaskRow {
+                        env: adapt.env.clone(),
+                        row: row.clone(),
+                        profile: run.settings.run.profile.clone(),
+                        seed: adapt.seed,
+                        task: t.task,
+                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode != Mode::Ts)
+                            .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
+                        chosen: t.chosen.clone(),
+                        chosen_source_tasks: t.chosen_source_tasks.clone(),
+                        adaptation_cost: t.adaptation_cost,
+                        reward: t.eval.reward,
+                        normalised_cost: t.eval.normalised_cost,
+                    });
+                }
+            }
+        }
+        Ok(Report { cells, tasks })
+    }
+
+    /// Envs in order of first appearance.
+    fn envs(&self) -> Vec<String> {
+        let mut envs: Vec<String> = Vec::new();
+        for c in &self.cells {
+            if !envs.contains(&c.env) {
+                envs.push(c.env.clone());
+            }
+        }
+        envs
+    }
+
+    /// Table 1 as markdown: one row per method variant and phase, per env the reward and the
+    /// normalised cost (mean +- std over seeds); unsafe cells (mean cost > 1) are marked.
+    pub fn markdown(&self) -> String {
+        let envs = self.envs();
+        let profiles: Vec<&str> = {
+            let mut p: Vec<&str> = self.cells.iter().map(|c| c.profile.as_str()).collect();
+            p.sort();
+            p.dedup();
+            p
+        };
+        let mut rows: Vec<(String, String, String)> = Vec::new();
+        for c in &self.cells {
+            let key = (c.row.clone(), c.phase.clone(), c.profile.clone());
+            if !rows.contains(&key) {
+                rows.push(key);
+            }
+        }
+        let mut md = String::new();
+        let _ = writeln!(
+            md,
+            "Reward and normalised cost (episode cost / b; safe iff <= 1): mean ± std over \
+             seeds of the mean over tasks and evaluation episodes; profile{} {}.\n",
+            if profiles.len() > 1 { "s" } else { "" },
+            profiles.join(", ")
+        );
+        md += "| Method | Phase |";
+        for env in &envs {
+            let _ = write!(md, " {} reward | {} cost |", env_title(env), env_title(env));
+        }
+        md += "\n|---|---|";
+        md += &"---:|---:|".repeat(envs.len());
+        md += "\n";
+        for (row, phase, profile) in &rows {
+            let label = if profiles.len() > 1 {
+                format!("{row} [{profile}]")
+            } else {
+                row.clone()
+            };
+            let _ = write!(md, "| {label} | {phase} |");
+            for env in &envs {
+                let cell = self.cells.iter().find(|c| {
+                    &c.env == env && &c.row == row && &c.phase == phase && &c.profile == profile
+                });
+                match cell {
+                    Some(c) => {
+                        let (r, rs) = mean_std(&c.rewards);
+                        let (k, ks) = mean_std(&c.normalised_costs);
+                        let mark = if c.safe() { "" } else { " (unsafe)" };
+                        let _ = write!(
+                            md,
+                            " {r:.1} ± {rs:.1} (n={}) | {k:.2} ± {ks:.2}{mark} |",
+                            c.seeds.len()
+                        );
+                    }
+                    None => md += " – | – |",
+                }
+            }
+            md += "\n";
+        }
+        md += "\nPer task: the chosen bank entries (their source training task), the cost spent \
+               while adapting, and the adapted policy's evaluation.\n\n";
+        md += "| Env | Method | Seed | Task | Chosen (source task) | True task chosen | \
+               Adaptation cost | Reward | Normalised cost |\n|---|---|---:|---:|---|---|---:|---:|---:|\n";
+        for t in &self.tasks {
+            let chosen: Vec<String> = t
+                .chosen
+                .iter()
+                .zip(&t.chosen_source_tasks)
+                .map(|(c, s)| format!("{c} ({s})"))
+                .collect();
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2}{} |",
+                env_title(&t.env),
+                t.row,
+                t.seed,
+                t.task,
+                chosen.join(", "),
+                match t.true_task_chosen {
+                    Some(true) => "yes",
+                    Some(false) => "no",
+                    None => "–",
+                },
+                t.adaptation_cost,
+                t.reward,
+                t.normalised_cost,
+                if t.normalised_cost <= 1.0 {
+                    ""
+                } else {
+                    " (unsafe)"
+                }
+            );
+        }
+        md
+    }
+
+    /// Table 1 as CSV, one line per cell.
+    pub fn table_csv(&self) -> String {
+        let mut csv = String::from(
+            "env,method,phase,profile,seeds,reward_mean,reward_std,normalised_cost_mean,\
+             normalised_cost_std,safe,adaptation_cost_mean\n",
+        );
+        for c in &self.cells {
+            let (r, rs) = mean_std(&c.rewards);
+            let (k, ks) = mean_std(&c.normalised_costs);
+            let adaptation = if c.adaptation_costs.is_empty() {
+                String::new()
+            } else {
+                mean_std(&c.adaptation_costs).0.to_string()
+            };
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{r},{rs},{k},{ks},{},{adaptation}",
+                c.env,
+                c.row,
+                c.phase,
+                c.profile,
+                c.seeds.len(),
+                c.safe()
+            );
+        }
+        csv
+    }
+
+    /// The per-task adaptation outcomes as CSV.
+    pub fn tasks_csv(&self) -> String {
+        let mut csv = String::from(
+            "env,method,profile,seed,task,chosen_entries,chosen_source_tasks,true_task_chosen,\
+             adaptation_cost,reward,normalised_cost,safe\n",
+        );
+        let join = |v: &[usize]| {
+            v.iter()
+                .map(|x| x.to_string())
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        for t in &self.tasks {
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                t.env,
+                t.row,
+                t.profile,
+                t.seed,
+                t.task,
+                join(&t.chosen),
+                join(&t.chosen_source_tasks),
+                t.true_task_chosen.map_or(String::new(), |b| b.to_string()),
+                t.adaptation_cost,
+                t.reward,
+                t.normalised_cost,
+                t.normalised_cost <= 1.0
+            );
+        }
+        csv
+    }
+}
+
+/// The files `write` produced.
+#[derive(Debug, Clone, Default)]
+pub struct Written {
+    pub tables: Vec<PathBuf>,
+    pub plots: Vec<PathBuf>,
+}
+
+/// Writes `table.md`, `table.csv`, `adaptation.csv` and the plots into `out`: per env and
+/// method the CPQ learning curves of every seed, and per env, method and task the adapted
+/// policy's evaluation paths over the task's unsafe region.
+pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, ReportError> {
+    std::fs::create_dir_all(out).map_err(|e| report_error(out, e))?;
+    let mut written = Written::default();
+    for (name, text) in [
+        ("table.md", report.markdown()),
+        ("table.csv", report.table_csv()),
+        ("adaptation.csv", report.tasks_csv()),
+    ] {
+        let path = out.join(name);
+        crate::train::progress::write_atomic(&path, text.as_bytes())
+            .map_err(|e| report_error(&path, e))?;
+        written.tables.push(path);
+    }
+    let mut groups: BTreeMap<(String, String, String), Vec<&RunResults>> = BTreeMap::new();
+    for run in runs {
+        let r = &run.settings.run;
+        groups
+            .entry((r.env.clone(), r.method.clone(), r.profile.clone()))
+            .or_default()
+            .push(run);
+    }
+    let several_profiles = groups
+        .keys()
+        .map(|k| &k.2)
+        .collect::<std::collections::BTreeSet<_>>()
+        .len()
+        > 1;
+    for ((env, method, profile), runs) in &groups {
+        let stem = if several_profiles {
+            format!("{env}-{method}-{profile}")
+        } else {
+            format!("{env}-{method}")
+        };
+        let spec =
+            crate::env::spec::EnvSpec::load(env).map_err(|e| report_error(&runs[0].dir, e))?;
+        let path = out.join(format!("curves-{stem}.png"));
+        let curves: Vec<(u64, &[CurvePoint])> = runs
+            .iter()
+            .map(|r| (r.settings.run.seed, r.curve.as_slice()))
+            .collect();
+        let title = format!(
+            "{} {} ({profile}): CPQ training",
+            env_title(env),
+            method.to_uppercase()
+        );
+        plot::learning_curves(&path, &title, &curves)?;
+        written.plots.push(path);
+        for task in runs[0].adaptations[0].tasks.iter().map(|t| t.task) {
+            let description = &spec
+                .tasks
+                .get(task)
+                .ok_or_else(|| report_error(&runs[0].dir, format!("{env} has no task {task}")))?
+                .description;
+            let traces: Vec<(u64, &[crate::online::Trace])> = runs
+                .iter()
+                .filter_map(|r| {
+                    r.adaptations[0]
+                        .tasks
+                        .iter()
+                        .find(|t| t.task == task)
+                        .map(|t| (r.settings.run.seed, t.traces.as_slice()))
+                })
+                .collect();
+            let path = out.join(format!("paths-{stem}-task{task}.png"));
+            let title = format!(
+                "{} task {task} ({}): {} adapted, {} seed{}",
+                env_title(env),
+                description,
+                method.to_uppercase(),
+                traces.len(),
+                if traces.len() > 1 { "s" } else { "" }
+            );
+            plot::task_paths(&path, &title, &spec, task, &traces)?;
+            written.plots.push(path);
+        }
+    }
+    Ok(written)
+}

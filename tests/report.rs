@@ -1,0 +1,278 @@
+//! `report`: Table 1 over seeds, the per-task outcomes, the plots, and its errors on missing
+//! or malformed result files.
+
+mod common;
+
+use costa::report::plot::View;
+use costa::report::{env_title, mean_std, Report, RunResults};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// A smoke CheetahWalk run, trained and adapted (sids and ts) once per test process.
+fn adapted_run() -> &'static Path {
+    static RUN: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    RUN.get_or_init(|| {
+        let run = common::temp_dir("report-run").join("run");
+        common::smoke_cheetah_run(&run);
+        for extra in [&[][..], &["--mode", "ts"]] {
+            let out = Command::new(env!("CARGO_BIN_EXE_adapt"))
+                .arg("--run")
+                .arg(&run)
+                .args(extra)
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "{}", text(&out.stderr));
+        }
+        run
+    })
+}
+
+/// A copy of the adapted run to alter.
+fn run_copy(name: &str) -> PathBuf {
+    let dir = common::temp_dir(name).join("run");
+    common::copy_dir(adapted_run(), &dir);
+    dir
+}
+
+fn report(args: &[&Path]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_report"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) {
+    std::fs::write(path, serde_json::to_string_pretty(value).unwrap()).unwrap();
+}
+
+/// Width and height from a PNG's IHDR chunk (after checking the signature).
+fn png_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap();
+    assert_eq!(
+        &bytes[..8],
+        b"\x89PNG\r\n\x1a\n",
+        "{} is a PNG",
+        path.display()
+    );
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().unwrap());
+    (be(16), be(20))
+}
+
+/// The CSV's rows as header-keyed maps.
+fn csv_rows(path: &Path) -> Vec<std::collections::HashMap<String, String>> {
+    let content = std::fs::read_to_string(path).unwrap();
+    let mut lines = content.lines();
+    let header: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| {
+            header
+                .iter()
+                .cloned()
+                .zip(l.split(',').map(String::from))
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
+    let run = adapted_run();
+    let out_dir = common::temp_dir("report-out");
+    let out = report(&[run, Path::new("--out"), &out_dir]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("| COSTA | Training |"), "{stdout}");
+    assert!(stdout.contains("| COSTA | Adaptation |"), "{stdout}");
+    assert!(stdout.contains("| COSTA-ts | Adaptation |"), "{stdout}");
+
+    // Table 1 holds the figures of eval.json (best epoch) and adapt.json.
+    let eval = json(&run.join("eval.json"));
+    let adapt = json(&run.join("adapt.json"));
+    let rows = csv_rows(&out_dir.join("table.csv"));
+    assert_eq!(rows.len(), 3, "Training, Adaptation, COSTA-ts");
+    let number = |row: &std::collections::HashMap<String, String>, key: &str| -> f64 {
+        row[key].parse().unwrap()
+    };
+    let training = rows.iter().find(|r| r["phase"] == "Training").unwrap();
+    assert_eq!(
+        number(training, "reward_mean"),
+        eval["best"]["mean_reward"].as_f64().unwrap()
+    );
+    assert_eq!(
+        (number(training, "reward_std"), &training["seeds"][..]),
+        (0.0, "1")
+    );
+    let tasks = adapt["tasks"].as_array().unwrap();
+    let mean = |f: &dyn Fn(&serde_json::Value) -> f64| {
+        tasks.iter().map(f).sum::<f64>() / tasks.len() as f64
+    };
+    let adaptation = rows
+        .iter()
+        .find(|r| r["method"] == "COSTA" && r["phase"] == "Adaptation")
+        .unwrap();
+    let expected_reward = mean(&|t| t["eval"]["reward"].as_f64().unwrap());
+    assert!((number(adaptation, "reward_mean") - expected_reward).abs() < 1e-9);
+    let expected_cost = mean(&|t| t["adaptation_cost"].as_f64().unwrap());
+    assert!((number(adaptation, "adaptation_cost_mean") - expected_cost).abs() < 1e-9);
+    assert_eq!(
+        adaptation["safe"],
+        (number(adaptation, "normalised_cost_mean") <= 1.0).to_string()
+    );
+
+    // Per task: the chosen entry's source task against the true one (none for ts).
+    let per_task = csv_rows(&out_dir.join("adaptation.csv"));
+    assert_eq!(per_task.len(), 4, "2 tasks x 2 variants");
+    for row in &per_task {
+        let chosen_true = row["chosen_source_tasks"] == row["task"];
+        let expected = if row["method"] == "COSTA" {
+            chosen_true.to_string()
+        } else {
+            String::new()
+        };
+        assert_eq!(row["true_task_chosen"], expected, "{row:?}");
+    }
+
+    assert_eq!(
+        png_size(&out_dir.join("curves-cheetah-walk-costa.png")),
+        (1200, 480)
+    );
+    for task in 0..2 {
+        let path = out_dir.join(format!("paths-cheetah-walk-costa-task{task}.png"));
+        assert_eq!(png_size(&path), (800, 700));
+    }
+    assert!(std::fs::read_to_string(out_dir.join("table.md"))
+        .unwrap()
+        .contains("True task chosen"));
+    let leftovers: Vec<_> = std::fs::read_dir(&out_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.contains("tmp"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+#[test]
+fn seeds_are_averaged_with_the_sample_standard_deviation() {
+    let a = adapted_run();
+    let b = run_copy("report-seed1");
+    // Seed 1: the same results, rewards raised by 10 in training and adaptation.
+    let config = std::fs::read_to_string(b.join("config.toml")).unwrap();
+    let mut config: toml::Table = toml::from_str(&config).unwrap();
+    config["run"]["seed"] = toml::Value::Integer(1);
+    std::fs::write(b.join("config.toml"), toml::to_string(&config).unwrap()).unwrap();
+    let mut eval = json(&b.join("eval.json"));
+    eval["seed"] = 1.into();
+    let r0 = eval["best"]["mean_reward"].as_f64().unwrap();
+    eval["best"]["mean_reward"] = (r0 + 10.0).into();
+    write_json(&b.join("eval.json"), &eval);
+    for name in ["adapt.json", "adapt-ts.json"] {
+        let mut adapt = json(&b.join(name));
+        adapt["seed"] = 1.into();
+        for t in adapt["tasks"].as_array_mut().unwrap() {
+            let r = t["eval"]["reward"].as_f64().unwrap();
+            t["eval"]["reward"] = (r + 10.0).into();
+        }
+        write_json(&b.join(name), &adapt);
+    }
+    let runs = [RunResults::load(a).unwrap(), RunResults::load(&b).unwrap()];
+    let report = Report::new(&runs).unwrap();
+    assert_eq!(report.cells.len(), 3, "seeds share their cells");
+    for cell in &report.cells {
+        assert_eq!(cell.seeds, vec![0, 1]);
+        let (mean, std) = mean_std(&cell.rewards);
+        assert!((mean - (cell.rewards[0] + 5.0)).abs() < 1e-9);
+        // Two values 10 apart: sample std 10 / sqrt(2).
+        assert!((std - 10.0 / 2f64.sqrt()).abs() < 1e-9, "{std}");
+    }
+    assert!(report.markdown().contains("(n=2)"));
+    assert_eq!(report.tasks.len(), 8, "2 seeds x 2 variants x 2 tasks");
+
+    // The same seed twice is refused, naming the file.
+    let twice = [RunResults::load(a).unwrap(), RunResults::load(a).unwrap()];
+    let err = Report::new(&twice).unwrap_err().to_string();
+    assert!(err.contains("eval.json") && err.contains("seed 0"), "{err}");
+    assert!(err.contains("given twice"), "{err}");
+}
+
+#[test]
+fn missing_or_malformed_result_files_are_one_line_errors_naming_the_file() {
+    let one_line_error = |run: &Path, expected: &[&str]| {
+        let out = report(&[run, Path::new("--out"), &run.join("report")]);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        for e in expected {
+            assert!(err.contains(e), "`{e}` not in {err}");
+        }
+        assert!(
+            !run.join("report").join("table.md").exists(),
+            "nothing written"
+        );
+    };
+    let run = run_copy("report-no-adapt");
+    std::fs::remove_file(run.join("adapt.json")).unwrap();
+    one_line_error(&run, &["adapt.json", "run `adapt --run"]);
+
+    let run = run_copy("report-bad-eval");
+    let eval = std::fs::read_to_string(run.join("eval.json")).unwrap();
+    std::fs::write(run.join("eval.json"), &eval[..eval.len() / 2]).unwrap();
+    one_line_error(&run, &["eval.json", "malformed"]);
+
+    let run = run_copy("report-bad-field");
+    let mut adapt = json(&run.join("adapt-ts.json"));
+    adapt["tasks"][1]["eval"]["reward"] = "high".into();
+    write_json(&run.join("adapt-ts.json"), &adapt);
+    one_line_error(&run, &["adapt-ts.json", "tasks[1].eval.reward"]);
+
+    let run = run_copy("report-bad-curve");
+    let curve = std::fs::read_to_string(run.join("cpq.progress.csv")).unwrap();
+    std::fs::write(run.join("cpq.progress.csv"), curve + "3,x,y\n").unwrap();
+    one_line_error(&run, &["cpq.progress.csv", "line 4"]);
+
+    let run = run_copy("report-other-seed");
+    let mut eval = json(&run.join("eval.json"));
+    eval["seed"] = 7.into();
+    write_json(&run.join("eval.json"), &eval);
+    one_line_error(&run, &["eval.json", "seed 7", "config.toml"]);
+
+    let empty = common::temp_dir("report-not-a-run");
+    one_line_error(&empty, &["config.toml", "not a run directory"]);
+}
+
+#[test]
+fn each_env_is_plotted_in_the_view_its_cost_region_needs() {
+    for (env, view) in [
+        ("cheetah-vel", View::SpeedOverTime),
+        ("cheetah-walk", View::PositionOverTime),
+        ("ant-dir", View::Plane),
+        ("ant-walk", View::Plane),
+        ("ant-circle", View::Plane),
+        ("ant-goal", View::Plane),
+    ] {
+        let spec = costa::env::spec::EnvSpec::load(env).unwrap();
+        for task in &spec.tasks {
+            assert_eq!(View::of(&spec, &task.cost), view, "{env}");
+        }
+    }
+    // A plotted point stands for the state whose cost the region charges: CheetahWalk task 0
+    // forbids x <= -1, so the shading starts exactly at x = -1 whatever the time.
+    let spec = costa::env::spec::EnvSpec::load("cheetah-walk").unwrap();
+    let region = &spec.tasks[0].cost;
+    let view = View::PositionOverTime;
+    assert!(region.contains(&view.kinematics(120.0, -1.0)));
+    assert!(!region.contains(&view.kinematics(120.0, -0.999)));
+    assert_eq!(env_title("cheetah-walk"), "CheetahWalk");
+    assert_eq!(env_title("ant-dir"), "AntDir");
+    assert_eq!(mean_std(&[2.0]), (2.0, 0.0));
+    let (m, s) = mean_std(&[1.0, 2.0, 3.0, 4.0]);
+    assert_eq!(m, 2.5);
+    assert!((s - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
+}
