@@ -33,9 +33,9 @@ fn report_error(path: &Path, message: impl std::fmt::Display) -> ReportError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct CurvePoint {
     pub epoch: usize,
-    /// Mean evaluation return and normalised cost over the training tasks.
-    pub mean_reward: f64,
-    pub mean_normalised_cost: f64,
+    /// Per training task: the mean evaluation return and normalised cost.
+    pub rewards: Vec<f64>,
+    pub normalised_costs: Vec<f64>,
 }
 
 /// What one run directory holds.
@@ -74,34 +74,43 @@ fn read_json<T: DeserializeOwned>(path: &Path, hint: &str) -> Result<T, ReportEr
     })
 }
 
-/// Reads `cpq.progress.csv`: the columns `epoch`, `mean_reward`, `mean_normalised_cost`.
+/// Reads `cpq.progress.csv`: the columns `epoch`, `reward_task<i>` and
+/// `normalised_cost_task<i>` for every task i.
 pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, ReportError> {
     let text = read_text(path, "written by `train`")?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
-    let column = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .ok_or_else(|| report_error(path, format!("no column `{name}` in the header")))
+    let find = |name: &str| header.iter().position(|h| *h == name);
+    let epoch =
+        find("epoch").ok_or_else(|| report_error(path, "no column `epoch` in the header"))?;
+    let per_task = |prefix: &str| -> Vec<usize> {
+        (0..).map_while(|i| find(&format!("{prefix}{i}"))).collect()
     };
-    let (e, r, c) = (
-        column("epoch")?,
-        column("mean_reward")?,
-        column("mean_normalised_cost")?,
-    );
+    let (rewards, costs) = (per_task("reward_task"), per_task("normalised_cost_task"));
+    if rewards.is_empty() || rewards.len() != costs.len() {
+        return Err(report_error(
+            path,
+            "the header needs `reward_task<i>` and `normalised_cost_task<i>` for every task",
+        ));
+    }
     lines
         .enumerate()
         .map(|(i, line)| {
             let fields: Vec<&str> = line.split(',').collect();
             let bad = || report_error(path, format!("line {}: malformed row `{line}`", i + 2));
-            let number = |k: usize| -> Result<f64, ReportError> {
-                fields.get(k).and_then(|f| f.parse().ok()).ok_or_else(bad)
+            let numbers = |columns: &[usize]| -> Result<Vec<f64>, ReportError> {
+                columns
+                    .iter()
+                    .map(|&k| fields.get(k).and_then(|f| f.parse().ok()).ok_or_else(bad))
+                    .collect()
             };
             Ok(CurvePoint {
-                epoch: fields.get(e).and_then(|f| f.parse().ok()).ok_or_else(bad)?,
-                mean_reward: number(r)?,
-                mean_normalised_cost: number(c)?,
+                epoch: fields
+                    .get(epoch)
+                    .and_then(|f| f.parse().ok())
+                    .ok_or_else(bad)?,
+                rewards: numbers(&rewards)?,
+                normalised_costs: numbers(&costs)?,
             })
         })
         .collect()
@@ -533,7 +542,7 @@ pub struct Written {
 }
 
 /// Writes `table.md`, `table.csv`, `adaptation.csv` and the plots into `out`: per env and
-/// method the CPQ learning curves of every seed, and per env, method and task the adapted
+/// method the CPQ learning curves of every task and seed, and per env, method and task the adapted
 /// policy's evaluation paths over the task's unsafe region.
 pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, ReportError> {
     std::fs::create_dir_all(out).map_err(|e| report_error(out, e))?;
@@ -576,7 +585,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
             .map(|r| (r.settings.run.seed, r.curve.as_slice()))
             .collect();
         let title = format!(
-            "{} {} ({profile}): CPQ training",
+            "{} {} ({profile}): evaluation after each CPQ epoch",
             env_title(env),
             method.to_uppercase()
         );

@@ -66,8 +66,9 @@ fn padded(values: impl Iterator<Item = f64>, min_span: [f64; 2]) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
-/// Line colours of the seeds: a categorical palette without red, which marks unsafe things.
-fn seed_colour(i: usize) -> RGBColor {
+/// Line colours (of seeds, or tasks): a categorical palette without red, which marks unsafe
+/// things.
+fn series_colour(i: usize) -> RGBColor {
     const PALETTE: [(u8, u8, u8); 7] = [
         (31, 119, 180),
         (44, 160, 44),
@@ -81,14 +82,14 @@ fn seed_colour(i: usize) -> RGBColor {
     RGBColor(r, g, b)
 }
 
-/// A learning-curve panel: its y label, the plotted figure, the least y range shown.
-type Panel = (&'static str, fn(&CurvePoint) -> f64, [f64; 2]);
+/// A learning-curve panel: its y label, the plotted per-task figures, the least y range shown.
+type Panel = (&'static str, fn(&CurvePoint) -> &[f64], [f64; 2]);
 
 /// A seed's index and number, and one path as plotted points.
 type Series = (usize, u64, Vec<(f64, f64)>);
 
-/// Two panels over epochs: mean evaluation reward, and mean normalised cost with the safety
-/// threshold 1; one line per seed.
+/// Two panels over epochs: evaluation reward, and normalised cost with the safety threshold 1;
+/// one colour per task, one line per task and seed.
 pub fn learning_curves(
     path: &Path,
     title: &str,
@@ -103,14 +104,13 @@ pub fn learning_curves(
     draw_png(path, (1200, 480), |root| {
         let root = root.titled(title, (FONT, 22)).map_err(|e| e.to_string())?;
         let (left, right) = root.split_horizontally(600);
-        let reward: Panel = ("mean reward", |p| p.mean_reward, [0.0, 1.0]);
-        let cost: Panel = (
-            "mean normalised cost",
-            |p| p.mean_normalised_cost,
-            [0.0, 1.2],
-        );
+        let reward: Panel = ("reward", |p| &p.rewards, [0.0, 1.0]);
+        let cost: Panel = ("normalised cost", |p| &p.normalised_costs, [0.0, 1.2]);
         for (area, (label, value, min_span)) in [(&left, reward), (&right, cost)] {
-            let (lo, hi) = padded(runs.iter().flat_map(|(_, c)| c.iter().map(value)), min_span);
+            let all = runs
+                .iter()
+                .flat_map(|(_, c)| c.iter().flat_map(|p| value(p).iter().copied()));
+            let (lo, hi) = padded(all, min_span);
             let mut chart = ChartBuilder::on(area)
                 .margin(15)
                 .x_label_area_size(40)
@@ -135,16 +135,28 @@ pub fn learning_curves(
                     .label("budget (cost 1)")
                     .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED.mix(0.6)));
             }
-            for (i, (seed, curve)) in runs.iter().enumerate() {
-                let colour = seed_colour(i);
-                chart
-                    .draw_series(LineSeries::new(
-                        curve.iter().map(|p| (p.epoch as f64, value(p))),
-                        colour.stroke_width(2),
-                    ))
-                    .map_err(|e| e.to_string())?
-                    .label(format!("seed {seed}"))
-                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
+            let tasks = runs
+                .iter()
+                .flat_map(|(_, c)| c.iter().map(|p| value(p).len()))
+                .max()
+                .unwrap_or(0);
+            for task in 0..tasks {
+                let colour = series_colour(task);
+                for (i, (_, curve)) in runs.iter().enumerate() {
+                    let drawn = chart
+                        .draw_series(LineSeries::new(
+                            curve
+                                .iter()
+                                .filter_map(|p| value(p).get(task).map(|&v| (p.epoch as f64, v))),
+                            colour.stroke_width(2),
+                        ))
+                        .map_err(|e| e.to_string())?;
+                    if i == 0 {
+                        drawn
+                            .label(format!("task {task}"))
+                            .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
+                    }
+                }
             }
             chart
                 .configure_series_labels()
@@ -325,7 +337,7 @@ pub fn task_paths(
             .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], RED.mix(0.22).filled()));
         let mut labelled = Vec::new();
         for (i, seed, points) in &series {
-            let colour = seed_colour(*i);
+            let colour = series_colour(*i);
             let drawn = chart
                 .draw_series(LineSeries::new(
                     points.iter().copied(),
