@@ -333,3 +333,22 @@ fn an_update_on_two_threads_equals_one_on_one_thread() {
         costa::nn::flatten(&b.targets[2].vars()).unwrap()
     );
 }
+
+#[test]
+fn the_safe_share_counts_policy_actions_within_the_budget() {
+    let batch = small_batch(2);
+    let mut shares = Vec::new();
+    for budget in [1e9, -1e9] {
+        let (mut learner, cvae) = small_learner(5);
+        learner.budget = budget;
+        let m = learner
+            .update(&batch, &cvae, &mut derived_rng(9, 0, 0))
+            .unwrap();
+        shares.push((m.safe_share, m.policy_cost_value));
+    }
+    // Every Q_c(s, a_pi) is below 1e9 and above -1e9; the values come from the same critic
+    // and the same policy samples, whatever the budget.
+    assert_eq!((shares[0].0, shares[1].0), (1.0, 0.0));
+    assert_eq!(shares[0].1, shares[1].1);
+    assert!(shares[0].1.is_finite());
+}

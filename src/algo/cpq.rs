@@ -261,6 +261,11 @@ pub struct CpqMetrics {
     pub alpha: f64,
     /// Share of sampled policy actions the CVAE flagged as OOD.
     pub ood_share: f64,
+    /// Share of batch states whose policy action the cost critic deems safe (Q_c <= b): only
+    /// those carry the reward's gradient into the actor.
+    pub safe_share: f64,
+    /// Mean cost critic value Q_c(s, a_pi) of the policy's actions.
+    pub policy_cost_value: f64,
 }
 
 /// The CPQ learner: actor, two reward critics, a cost critic, their targets, optimisers and
@@ -452,7 +457,7 @@ impl CpqLearner {
         let xa_data = critic_input(&b.x, &b.actions)?;
 
         // Four independent losses with their gradients, on up to `threads` threads.
-        let actor_job = || -> Result<(Tensor, GradStore, Tensor)> {
+        let actor_job = || -> Result<(Tensor, GradStore, Tensor, Tensor)> {
             let (a_pi, logp) = self.actor.sample(&b.x, &noise_pi)?;
             let xa = critic_input(&b.x, &a_pi)?;
             // The critics are constants here: no gradient for their weights.
@@ -462,7 +467,7 @@ impl CpqLearner {
             let qc_pi = self.critics[2].forward_frozen(&xa)?;
             let loss = actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)?;
             let grads = loss.backward()?;
-            Ok((loss, grads, logp.detach()))
+            Ok((loss, grads, logp.detach(), qc_pi))
         };
         let reward_job = |q: &Mlp| -> Result<(Tensor, GradStore)> {
             let q_data = q.forward(&xa_data)?;
@@ -506,7 +511,7 @@ impl CpqLearner {
                 cost_job(),
             )
         };
-        let (loss_actor, actor_grads, logp) = actor_out?;
+        let (loss_actor, actor_grads, logp, qc_pi) = actor_out?;
         let ((loss_q0, grads_q0), (loss_q1, grads_q1)) = (reward0?, reward1?);
         let (loss_qc, cost_grads) = cost_out?;
 
@@ -529,6 +534,12 @@ impl CpqLearner {
             cost_critic_loss: loss_qc.to_scalar::<f32>()? as f64,
             alpha,
             ood_share: mask.mean_all()?.to_scalar::<f32>()? as f64,
+            safe_share: qc_pi
+                .le(self.budget)?
+                .to_dtype(DType::F32)?
+                .mean_all()?
+                .to_scalar::<f32>()? as f64,
+            policy_cost_value: qc_pi.mean_all()?.to_scalar::<f32>()? as f64,
         })
     }
 }

@@ -1027,7 +1027,9 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         "epoch,updates,update_seconds,actor_loss,reward_critic_loss,cost_critic_loss,alpha,ood_share",
     );
     for t in 0..tasks {
-        header += &format!(",reward_task{t},normalised_cost_task{t}");
+        header += &format!(
+            ",reward_task{t},normalised_cost_task{t},safe_share_task{t},policy_cost_value_task{t}"
+        );
     }
     header += ",mean_reward,mean_normalised_cost";
     let mut csv = ProgressCsv::open(&paths.progress("cpq"), &header, start)?;
@@ -1037,6 +1039,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     for epoch in start + 1..=cfg.epochs {
         let mut rng = derived_rng(seed, stream::CPQ_EPOCH, epoch as u64);
         let mut sum = CpqMetrics::default();
+        // Per task: the summed safe share and policy cost value of its updates.
+        let mut per_task = vec![(0.0, 0.0); tasks];
         let clock = Instant::now();
         for _ in 0..cfg.steps_per_epoch {
             for (task, data) in datasets.iter().enumerate() {
@@ -1053,6 +1057,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
                 sum.cost_critic_loss += m.cost_critic_loss;
                 sum.alpha += m.alpha;
                 sum.ood_share += m.ood_share;
+                per_task[task].0 += m.safe_share;
+                per_task[task].1 += m.policy_cost_value;
             }
         }
         let seconds = clock.elapsed().as_secs_f64();
@@ -1097,8 +1103,15 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
             sum.alpha / k,
             sum.ood_share / k
         );
-        for t in &eval.tasks {
-            row += &format!(",{},{}", t.reward, t.normalised_cost);
+        let steps = cfg.steps_per_epoch as f64;
+        for (t, (safe, cost_value)) in eval.tasks.iter().zip(&per_task) {
+            row += &format!(
+                ",{},{},{},{}",
+                t.reward,
+                t.normalised_cost,
+                safe / steps,
+                cost_value / steps
+            );
         }
         row += &format!(",{},{}", eval.mean_reward, eval.mean_normalised_cost);
         csv.row(&row)?;
