@@ -114,6 +114,18 @@ pub struct TaskAdaptation {
     pub traces: Vec<Trace>,
 }
 
+impl TaskAdaptation {
+    /// The chosen entries with their source tasks, `entry (task)`, comma-separated.
+    pub fn chosen_label(&self) -> String {
+        self.chosen
+            .iter()
+            .zip(&self.chosen_source_tasks)
+            .map(|(c, s)| format!("{c} ({s})"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    }
+}
+
 /// The path of one episode as the cost regions saw it, one entry per step (after the step):
 /// position (metres) and forward velocity (m/s).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -97,16 +97,10 @@ fn run(cli: Cli) -> Result<(), TrainError> {
     );
     println!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe");
     for t in &file.tasks {
-        let chosen: Vec<String> = t
-            .chosen
-            .iter()
-            .zip(&t.chosen_source_tasks)
-            .map(|(c, s)| format!("{c} ({s})"))
-            .collect();
         println!(
             "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {}",
             t.task,
-            chosen.join(" "),
+            t.chosen_label(),
             t.adaptation_cost,
             t.eval.reward,
             t.eval.normalised_cost,

@@ -253,6 +253,8 @@ pub struct TaskRow {
     pub true_task_chosen: Option<bool>,
     pub chosen: Vec<usize>,
     pub chosen_source_tasks: Vec<usize>,
+    /// `entry (source task)` of each chosen entry.
+    pub chosen_label: String,
     pub adaptation_cost: f64,
     pub reward: f64,
     pub normalised_cost: f64,
@@ -354,6 +356,7 @@ impl Report {
                         true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode != Mode::Ts)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
+                        chosen_label: t.chosen_label(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),
                         adaptation_cost: t.adaptation_cost,
                         reward: t.eval.reward,
@@ -440,12 +443,6 @@ impl Report {
         md += "| Env | Method | Seed | Task | Chosen (source task) | True task chosen | \
                Adaptation cost | Reward | Normalised cost |\n|---|---|---:|---:|---|---|---:|---:|---:|\n";
         for t in &self.tasks {
-            let chosen: Vec<String> = t
-                .chosen
-                .iter()
-                .zip(&t.chosen_source_tasks)
-                .map(|(c, s)| format!("{c} ({s})"))
-                .collect();
             let _ = writeln!(
                 md,
                 "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2}{} |",
@@ -453,7 +450,7 @@ impl Report {
                 t.row,
                 t.seed,
                 t.task,
-                chosen.join(", "),
+                t.chosen_label,
                 match t.true_task_chosen {
                     Some(true) => "yes",
                     Some(false) => "no",

@@ -39,15 +39,10 @@ pub fn smoke_cheetah_data() -> &'static Path {
     static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     DIR.get_or_init(|| {
         let dir = temp_dir("smoke-data");
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_collect"))
-            .args(["--env", "cheetah-walk", "--profile", "smoke", "--out"])
-            .arg(&dir)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        run_ok(
+            std::process::Command::new(env!("CARGO_BIN_EXE_collect"))
+                .args(["--env", "cheetah-walk", "--profile", "smoke", "--out"])
+                .arg(&dir),
         );
         dir
     })
@@ -55,13 +50,18 @@ pub fn smoke_cheetah_data() -> &'static Path {
 
 /// Trains a smoke CheetahWalk run (2 tasks, bank of 5 per task) into `dir`.
 pub fn smoke_cheetah_run(dir: &Path) {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
-        .arg(smoke_cheetah_data())
-        .arg("--out")
-        .arg(dir)
-        .output()
-        .unwrap();
+    run_ok(
+        std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+            .arg(smoke_cheetah_data())
+            .arg("--out")
+            .arg(dir),
+    );
+}
+
+/// Runs a command and fails the test with its stderr unless it succeeds.
+pub fn run_ok(command: &mut std::process::Command) {
+    let out = command.output().unwrap();
     assert!(
         out.status.success(),
         "{}",
