@@ -249,7 +249,8 @@ pub struct TaskRow {
     pub profile: String,
     pub seed: u64,
     pub task: usize,
-    /// On training tasks, whether every chosen bank entry came from this task.
+    /// On training tasks with SIDS ranking, whether every chosen bank entry came from this
+    /// task (ts and avg choose no entry).
     pub true_task_chosen: Option<bool>,
     pub chosen: Vec<usize>,
     pub chosen_source_tasks: Vec<usize>,
@@ -353,7 +354,7 @@ impl Report {
                         profile: run.settings.run.profile.clone(),
                         seed: adapt.seed,
                         task: t.task,
-                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode != Mode::Ts)
+                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode == Mode::Sids)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
                         chosen_label: t.chosen_label(),
