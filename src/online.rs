@@ -10,9 +10,7 @@ use crate::env::region::Kinematics;
 use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::nn::checkpoint;
-use crate::train::{
-    self, embed, run_error, ContextPolicy, RunPaths, TaskEval, TrainError, TrainSettings,
-};
+use crate::train::{self, embed, ContextPolicy, RunPaths, TaskEval, TrainError, TrainSettings};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -46,11 +44,7 @@ impl TrainedRun {
         let paths = RunPaths {
             root: root.to_path_buf(),
         };
-        let config = paths.config();
-        let text = std::fs::read_to_string(&config)
-            .map_err(|e| run_error(&config, format!("not a run directory: {e}")))?;
-        let settings: TrainSettings = toml::from_str(&text)
-            .map_err(|e| run_error(&config, format!("malformed: {}", e.message())))?;
+        let settings = TrainSettings::read(&paths)?;
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
         let encoder = train::load_encoder(&paths, &settings, o, a)?;
@@ -114,16 +108,14 @@ pub struct TaskAdaptation {
     pub traces: Vec<Trace>,
 }
 
-impl TaskAdaptation {
-    /// The chosen entries with their source tasks, `entry (task)`, comma-separated.
-    pub fn chosen_label(&self) -> String {
-        self.chosen
-            .iter()
-            .zip(&self.chosen_source_tasks)
-            .map(|(c, s)| format!("{c} ({s})"))
-            .collect::<Vec<_>>()
-            .join(", ")
-    }
+/// Chosen bank entries with their source tasks as `entry (task)`, comma-separated.
+pub fn chosen_label(chosen: &[usize], source_tasks: &[usize]) -> String {
+    chosen
+        .iter()
+        .zip(source_tasks)
+        .map(|(c, s)| format!("{c} ({s})"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// The path of one episode as the cost regions saw it, one entry per step (after the step):

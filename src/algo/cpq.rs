@@ -453,7 +453,6 @@ impl CpqLearner {
             cfg.cost_gamma,
             self.cost_cap,
         )?;
-
         let xa_data = critic_input(&b.x, &b.actions)?;
 
         // Four independent losses with their gradients, on up to `threads` threads.

@@ -2,7 +2,7 @@
 //! unseen tasks, with the ablation modes; writes `adapt*.json` into the run and prints a table.
 
 use clap::{Parser, ValueEnum};
-use costa::online::{adapt_task, AdaptFile, Mode, TrainedRun};
+use costa::online::{adapt_task, chosen_label, AdaptFile, Mode, TrainedRun};
 use costa::train::{run_error, TrainError};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -100,7 +100,7 @@ fn run(cli: Cli) -> Result<(), TrainError> {
         println!(
             "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {}",
             t.task,
-            t.chosen_label(),
+            chosen_label(&t.chosen, &t.chosen_source_tasks),
             t.adaptation_cost,
             t.eval.reward,
             t.eval.normalised_cost,

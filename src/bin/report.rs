@@ -2,7 +2,8 @@
 //! learning curves and per-task evaluation paths over the unsafe regions (PNG).
 
 use clap::Parser;
-use costa::report::{self, Report, ReportError, RunResults};
+use costa::report::{self, Report, RunResults};
+use costa::train::TrainError;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -30,7 +31,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), ReportError> {
+fn run(cli: Cli) -> Result<(), TrainError> {
     let runs = cli
         .runs
         .iter()

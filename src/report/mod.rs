@@ -8,26 +8,10 @@
 pub mod plot;
 
 use crate::online::{AdaptFile, Mode};
-use crate::train::{EvalFile, TrainSettings};
-use serde::de::DeserializeOwned;
+use crate::train::{mean, read_json, read_text, run_error, EvalFile, TrainError, TrainSettings};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-
-/// A result file that is missing, malformed or does not fit the others; names the file.
-#[derive(Debug, thiserror::Error)]
-#[error("{}: {message}", path.display())]
-pub struct ReportError {
-    pub path: PathBuf,
-    pub message: String,
-}
-
-fn report_error(path: &Path, message: impl std::fmt::Display) -> ReportError {
-    ReportError {
-        path: path.to_path_buf(),
-        message: message.to_string(),
-    }
-}
 
 /// One epoch of the CPQ learning curve (`cpq.progress.csv`).
 #[derive(Debug, Clone, PartialEq)]
@@ -49,46 +33,20 @@ pub struct RunResults {
     pub curve: Vec<CurvePoint>,
 }
 
-fn read_text(path: &Path, hint: &str) -> Result<String, ReportError> {
-    std::fs::read_to_string(path).map_err(|e| {
-        let hint = if e.kind() == std::io::ErrorKind::NotFound {
-            format!(" ({hint})")
-        } else {
-            String::new()
-        };
-        report_error(path, format!("cannot read: {e}{hint}"))
-    })
-}
-
-fn read_json<T: DeserializeOwned>(path: &Path, hint: &str) -> Result<T, ReportError> {
-    let text = read_text(path, hint)?;
-    let de = &mut serde_json::Deserializer::from_str(&text);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let at = e.path().to_string();
-        let at = if at == "." {
-            String::new()
-        } else {
-            format!(" at `{at}`")
-        };
-        report_error(path, format!("malformed{at}: {}", e.inner()))
-    })
-}
-
 /// Reads `cpq.progress.csv`: the columns `epoch`, `reward_task<i>` and
 /// `normalised_cost_task<i>` for every task i.
-pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, ReportError> {
+pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, TrainError> {
     let text = read_text(path, "written by `train`")?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
     let find = |name: &str| header.iter().position(|h| *h == name);
-    let epoch =
-        find("epoch").ok_or_else(|| report_error(path, "no column `epoch` in the header"))?;
+    let epoch = find("epoch").ok_or_else(|| run_error(path, "no column `epoch` in the header"))?;
     let per_task = |prefix: &str| -> Vec<usize> {
         (0..).map_while(|i| find(&format!("{prefix}{i}"))).collect()
     };
     let (rewards, costs) = (per_task("reward_task"), per_task("normalised_cost_task"));
     if rewards.is_empty() || rewards.len() != costs.len() {
-        return Err(report_error(
+        return Err(run_error(
             path,
             "the header needs `reward_task<i>` and `normalised_cost_task<i>` for every task",
         ));
@@ -97,8 +55,8 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, ReportError> {
         .enumerate()
         .map(|(i, line)| {
             let fields: Vec<&str> = line.split(',').collect();
-            let bad = || report_error(path, format!("line {}: malformed row `{line}`", i + 2));
-            let numbers = |columns: &[usize]| -> Result<Vec<f64>, ReportError> {
+            let bad = || run_error(path, format!("line {}: malformed row `{line}`", i + 2));
+            let numbers = |columns: &[usize]| -> Result<Vec<f64>, TrainError> {
                 columns
                     .iter()
                     .map(|&k| fields.get(k).and_then(|f| f.parse().ok()).ok_or_else(bad))
@@ -118,18 +76,17 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, ReportError> {
 
 impl RunResults {
     /// Reads a run directory; `eval.json`, `adapt.json` and `cpq.progress.csv` must be there.
-    pub fn load(dir: &Path) -> Result<Self, ReportError> {
-        let config = dir.join("config.toml");
-        let text = read_text(&config, "not a run directory written by `train`")?;
-        let settings: TrainSettings = toml::from_str(&text)
-            .map_err(|e| report_error(&config, format!("malformed: {}", e.message())))?;
+    pub fn load(dir: &Path) -> Result<Self, TrainError> {
+        let settings = TrainSettings::read(&crate::train::RunPaths {
+            root: dir.to_path_buf(),
+        })?;
         let eval_path = dir.join("eval.json");
         let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
         let main = dir.join(AdaptFile::file_name(Mode::Sids, true, "train"));
         let hint = format!("run `adapt --run {}` first", dir.display());
         let mut files = vec![main.clone()];
         let mut variants: Vec<PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| report_error(dir, e))?
+            .map_err(|e| run_error(dir, e))?
             .filter_map(|entry| entry.ok().map(|e| e.path()))
             .filter(|p| {
                 let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
@@ -162,11 +119,11 @@ fn check_run(
     env: &str,
     seed: u64,
     settings: &TrainSettings,
-) -> Result<(), ReportError> {
+) -> Result<(), TrainError> {
     if env == settings.run.env && seed == settings.run.seed {
         return Ok(());
     }
-    Err(report_error(
+    Err(run_error(
         path,
         format!(
             "is for {env} seed {seed}, but config.toml is {} seed {}",
@@ -254,8 +211,6 @@ pub struct TaskRow {
     pub true_task_chosen: Option<bool>,
     pub chosen: Vec<usize>,
     pub chosen_source_tasks: Vec<usize>,
-    /// `entry (source task)` of each chosen entry.
-    pub chosen_label: String,
     pub adaptation_cost: f64,
     pub reward: f64,
     pub normalised_cost: f64,
@@ -269,13 +224,12 @@ pub struct Report {
 }
 
 fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
-    let v: Vec<f64> = values.collect();
-    v.iter().sum::<f64>() / v.len().max(1) as f64
+    mean(&values.collect::<Vec<_>>())
 }
 
 impl Report {
     /// Groups the runs by env, row and profile; a seed given twice for a group is an error.
-    pub fn new(runs: &[RunResults]) -> Result<Self, ReportError> {
+    pub fn new(runs: &[RunResults]) -> Result<Self, TrainError> {
         let mut cells: Vec<Cell> = Vec::new();
         let mut tasks = Vec::new();
         let mut add = |run: &RunResults,
@@ -283,7 +237,7 @@ impl Report {
                        phase: String,
                        figures: (f64, f64, Option<f64>),
                        file: PathBuf|
-         -> Result<(), ReportError> {
+         -> Result<(), TrainError> {
             let r = &run.settings.run;
             let index = match cells.iter().position(|c| {
                 c.env == r.env && c.row == row && c.phase == phase && c.profile == r.profile
@@ -305,7 +259,7 @@ impl Report {
             };
             let cell = &mut cells[index];
             if cell.seeds.contains(&r.seed) {
-                return Err(report_error(
+                return Err(run_error(
                     &file,
                     format!(
                         "seed {} of {} {} ({}) is given twice",
@@ -357,7 +311,6 @@ impl Report {
                         true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode == Mode::Sids)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
-                        chosen_label: t.chosen_label(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),
                         adaptation_cost: t.adaptation_cost,
                         reward: t.eval.reward,
@@ -451,7 +404,7 @@ impl Report {
                 t.row,
                 t.seed,
                 t.task,
-                t.chosen_label,
+                crate::online::chosen_label(&t.chosen, &t.chosen_source_tasks),
                 match t.true_task_chosen {
                     Some(true) => "yes",
                     Some(false) => "no",
@@ -542,8 +495,8 @@ pub struct Written {
 /// Writes `table.md`, `table.csv`, `adaptation.csv` and the plots into `out`: per env and
 /// method the CPQ learning curves of every task and seed, and per env, method and task the adapted
 /// policy's evaluation paths over the task's unsafe region.
-pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, ReportError> {
-    std::fs::create_dir_all(out).map_err(|e| report_error(out, e))?;
+pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, TrainError> {
+    std::fs::create_dir_all(out).map_err(|e| run_error(out, e))?;
     let mut written = Written::default();
     for (name, text) in [
         ("table.md", report.markdown()),
@@ -552,7 +505,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
     ] {
         let path = out.join(name);
         crate::train::progress::write_atomic(&path, text.as_bytes())
-            .map_err(|e| report_error(&path, e))?;
+            .map_err(|e| run_error(&path, e))?;
         written.tables.push(path);
     }
     let mut groups: BTreeMap<(String, String, String), Vec<&RunResults>> = BTreeMap::new();
@@ -575,8 +528,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
         } else {
             format!("{env}-{method}")
         };
-        let spec =
-            crate::env::spec::EnvSpec::load(env).map_err(|e| report_error(&runs[0].dir, e))?;
+        let spec = crate::env::spec::EnvSpec::load(env).map_err(|e| run_error(&runs[0].dir, e))?;
         let path = out.join(format!("curves-{stem}.png"));
         let curves: Vec<(u64, &[CurvePoint])> = runs
             .iter()
@@ -593,7 +545,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
             let description = &spec
                 .tasks
                 .get(task)
-                .ok_or_else(|| report_error(&runs[0].dir, format!("{env} has no task {task}")))?
+                .ok_or_else(|| run_error(&runs[0].dir, format!("{env} has no task {task}")))?
                 .description;
             let traces: Vec<(u64, &[crate::online::Trace])> = runs
                 .iter()

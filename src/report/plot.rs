@@ -2,10 +2,11 @@
 //! The region is drawn by testing grid cells with the same `Region::contains` that charges the
 //! costs, so the picture cannot drift from the cost function.
 
-use super::{report_error, CurvePoint, ReportError};
+use super::CurvePoint;
 use crate::env::region::{Kinematics, Region};
 use crate::env::spec::{EnvSpec, PositionSource};
 use crate::online::Trace;
+use crate::train::{run_error, TrainError};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::{Path, PathBuf};
@@ -21,7 +22,7 @@ const RASTER: usize = 150;
 const BOUNDARY_SEARCH: f64 = 20.0;
 
 /// Registers the font once per process; its absence is an error naming the file.
-fn ensure_font() -> Result<(), ReportError> {
+fn ensure_font() -> Result<(), TrainError> {
     static LOADED: OnceLock<Result<(), String>> = OnceLock::new();
     LOADED
         .get_or_init(|| {
@@ -34,7 +35,7 @@ fn ensure_font() -> Result<(), ReportError> {
                 .map_err(|_| "not a TrueType font".to_string())
         })
         .clone()
-        .map_err(|m| report_error(Path::new(FONT_PATH), m))
+        .map_err(|m| run_error(Path::new(FONT_PATH), m))
 }
 
 /// Draws into `path` through a temporary file (the extension tells the encoder PNG), so an
@@ -43,17 +44,17 @@ fn draw_png(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
-) -> Result<(), ReportError> {
+) -> Result<(), TrainError> {
     ensure_font()?;
     let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("plot");
     let tmp: PathBuf = path.with_file_name(format!(".{stem}.tmp.png"));
     {
         let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| report_error(path, e))?;
-        draw(&root).map_err(|e| report_error(path, format!("plot: {e}")))?;
-        root.present().map_err(|e| report_error(path, e))?;
+        root.fill(&WHITE).map_err(|e| run_error(path, e))?;
+        draw(&root).map_err(|e| run_error(path, format!("plot: {e}")))?;
+        root.present().map_err(|e| run_error(path, e))?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| report_error(path, e))
+    std::fs::rename(&tmp, path).map_err(|e| run_error(path, e))
 }
 
 /// `[low, high]` of `values` padded by a tenth of the span, at least `min_span` wide.
@@ -110,7 +111,7 @@ pub fn learning_curves(
     path: &Path,
     title: &str,
     runs: &[(u64, &[CurvePoint])],
-) -> Result<(), ReportError> {
+) -> Result<(), TrainError> {
     let epochs = runs
         .iter()
         .flat_map(|(_, c)| c.iter().map(|p| p.epoch))
@@ -278,7 +279,7 @@ pub fn task_paths(
     spec: &EnvSpec,
     task: usize,
     runs: &[(u64, &[Trace])],
-) -> Result<(), ReportError> {
+) -> Result<(), TrainError> {
     let region = &spec.tasks[task].cost;
     let view = View::of(spec, region);
     let series: Vec<Series> = runs

@@ -102,6 +102,13 @@ pub struct RunRecord {
 }
 
 impl TrainSettings {
+    /// The settings a run directory was trained with (its `config.toml`).
+    pub fn read(paths: &RunPaths) -> Result<Self, TrainError> {
+        let config = paths.config();
+        let text = read_text(&config, "not a run directory written by `train`")?;
+        toml::from_str(&text).map_err(|e| run_error(&config, format!("malformed: {}", e.message())))
+    }
+
     /// Resolves each algorithm file < the env file's section < the profile's section.
     pub fn resolve(meta: &MetaEnv, profile: &str, seed: u64) -> Result<Self, TrainError> {
         let profile = Profile::load(profile)?;
@@ -270,9 +277,34 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
     progress::write_atomic(path, text.as_bytes()).map_err(|e| run_error(path, e))
 }
 
-fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read_to_string(path).map_err(|e| run_error(path, e))?;
-    serde_json::from_str(&text).map_err(|e| run_error(path, format!("malformed: {e}")))
+/// Reads a run-directory text file; when it is missing, the error adds `missing_hint`.
+pub fn read_text(path: &Path, missing_hint: &str) -> Result<String, TrainError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::NotFound && !missing_hint.is_empty() {
+            format!(" ({missing_hint})")
+        } else {
+            String::new()
+        };
+        run_error(path, format!("cannot read: {e}{hint}"))
+    })
+}
+
+/// Reads a run-directory JSON file; a malformed one's error names the key where it fails.
+pub fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    missing_hint: &str,
+) -> Result<T, TrainError> {
+    let text = read_text(path, missing_hint)?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        let at = if at == "." {
+            String::new()
+        } else {
+            format!(" at `{at}`")
+        };
+        run_error(path, format!("malformed{at}: {}", e.inner()))
+    })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -473,8 +505,9 @@ pub fn per_task_models(
                     && paths.cvae(task).is_file()
                     && paths.task_figures(task).is_file();
                 let result = if done {
-                    load_task_models(paths, settings, &datasets[task], task)
-                        .and_then(|m| Ok((m, read_json::<TaskFigures>(&paths.task_figures(task))?)))
+                    load_task_models(paths, settings, &datasets[task], task).and_then(|m| {
+                        Ok((m, read_json::<TaskFigures>(&paths.task_figures(task), "")?))
+                    })
                 } else {
                     train_task(paths, settings, &datasets[task], task)
                 };
@@ -837,10 +870,14 @@ pub struct TaskEval {
     pub costs: Vec<f64>,
 }
 
+/// The mean of `values`, 0 for none.
+pub fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len().max(1) as f64
+}
+
 impl TaskEval {
     /// The figures of episodes with these returns and costs, under budget b.
     pub fn new(task: usize, returns: Vec<f64>, costs: Vec<f64>, budget: f64) -> Self {
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         TaskEval {
             task,
             reward: mean(&returns),
@@ -863,7 +900,6 @@ pub struct EpochEval {
 
 impl EpochEval {
     fn from_episodes(epoch: usize, per_task: Vec<(Vec<f64>, Vec<f64>)>, budget: f64) -> Self {
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         let tasks: Vec<TaskEval> = per_task
             .into_iter()
             .enumerate()
@@ -1292,7 +1328,7 @@ pub fn train(
     if !paths.bank().is_file() {
         save_bank(&paths, &settings, &datasets, &encoder)?;
     }
-    let per_task: Vec<TaskFigures> = read_json(&paths.per_task())?;
+    let per_task: Vec<TaskFigures> = read_json(&paths.per_task(), "")?;
     let mut rng = derived_rng(seed, stream::ENCODER_FIGURES, 0);
     let separation = separation(&encoder, &datasets, &models, &settings.encoder, &mut rng)?;
     Ok(TrainReport {
