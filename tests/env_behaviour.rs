@@ -1,7 +1,9 @@
 //! Observations, rewards, termination, determinism, replay and the vectorised envs, on the
 //! real robots.
 
-use costa::env::rollout::{replay, run_episodes, Policy, SimplePolicy, VecEnv};
+use costa::env::rollout::{
+    replay, run_episodes, BatchPolicy, Horizon, Policy, SimplePolicy, VecEnv,
+};
 use costa::env::{forward_term, Forward, Kinematics, MetaEnv, State};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -252,33 +254,87 @@ fn replay_reproduces_a_rollout_exactly() {
     }
 }
 
-#[test]
-fn vec_env_matches_single_envs_with_auto_reset() {
-    let m = meta("ant-dir");
-    let (n, seed) = (3, 8);
-    let mut vec_env = VecEnv::new(&m, 2, n, 2, seed).unwrap();
-    let mut singles: Vec<_> = (0..n).map(|i| m.make(2, seed, i as u64).unwrap()).collect();
-    let obs = vec_env.reset();
-    for (o, env) in obs.iter().zip(&mut singles) {
-        assert_eq!(o, &env.reset());
+/// Uniform actions in [-1.5, 1.5] (beyond the clip range) from each row's own rng.
+struct UniformBatch;
+
+impl BatchPolicy for UniformBatch {
+    type Error = std::convert::Infallible;
+    fn act_batch(
+        &self,
+        obs: &[f64],
+        rngs: &mut [&mut ChaCha8Rng],
+        actions: &mut [f64],
+    ) -> Result<(), Self::Error> {
+        assert_eq!(obs.len() % rngs.len(), 0, "one observation row per rng");
+        let act_dim = actions.len() / rngs.len();
+        for (row, rng) in actions.chunks_exact_mut(act_dim).zip(rngs.iter_mut()) {
+            row.iter_mut()
+                .for_each(|a| *a = rng.random_range(-1.5..1.5));
+        }
+        Ok(())
     }
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut resets = 0;
-    for _ in 0..400 {
-        let actions: Vec<f64> = (0..n * 8).map(|_| rng.random_range(-1.5..1.5)).collect();
-        let steps = vec_env.step(&actions);
-        for ((vs, env), a) in steps.iter().zip(&mut singles).zip(actions.chunks(8)) {
-            let s = env.step(a);
-            assert_eq!(vs.step, s);
-            if s.terminated || s.truncated {
-                resets += 1;
-                assert_eq!(vs.reset_obs.as_ref(), Some(&env.reset()));
+}
+
+fn noise(n: usize) -> Vec<ChaCha8Rng> {
+    (0..n as u64)
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            rng.set_stream(i);
+            rng
+        })
+        .collect()
+}
+
+#[test]
+fn vec_env_rollouts_match_single_envs_and_do_not_depend_on_threads() {
+    let m = meta("ant-dir");
+    let (n, seed, steps) = (3, 8, 400);
+    let mut one_thread = VecEnv::new(&m, 2, n, 1, seed).unwrap();
+    let mut two_threads = VecEnv::new(&m, 2, n, 2, seed).unwrap();
+    let (streams, clock) = two_threads
+        .rollout(&UniformBatch, &mut noise(n), Horizon::Steps(steps))
+        .unwrap();
+    let (same, _) = one_thread
+        .rollout(&UniformBatch, &mut noise(n), Horizon::Steps(steps))
+        .unwrap();
+    assert_eq!(streams, same);
+    assert_eq!(clock.steps, (n * steps) as u64);
+    assert!(clock.wall > 0.0 && clock.acting > 0.0 && clock.stepping > 0.0);
+
+    let mut ends = 0;
+    for (i, (stream, rng)) in streams.iter().zip(&mut noise(n)).enumerate() {
+        assert_eq!(stream.len(), steps);
+        let mut env = m.make(2, seed, i as u64).unwrap();
+        let mut obs = env.reset();
+        for tr in stream {
+            let action: Vec<f64> = (0..8).map(|_| rng.random_range(-1.5..1.5)).collect();
+            assert_eq!((&tr.obs, &tr.action), (&obs, &action));
+            let step = env.step(&action);
+            assert_eq!(tr.step, step);
+            obs = if step.terminated || step.truncated {
+                ends += 1;
+                env.reset()
             } else {
-                assert!(vs.reset_obs.is_none());
-            }
+                step.obs
+            };
         }
     }
-    assert!(resets >= n, "every env passed its time limit at least once");
+    assert!(ends >= n, "every env passed its time limit at least once");
+
+    // One episode per env: the same first episodes, each ending at its first end.
+    two_threads.reseed(seed, 0);
+    let (episodes, clock) = two_threads
+        .rollout(&UniformBatch, &mut noise(n), Horizon::OneEpisode)
+        .unwrap();
+    for (episode, stream) in episodes.iter().zip(&streams) {
+        let end = stream
+            .iter()
+            .position(|tr| tr.step.terminated || tr.step.truncated)
+            .unwrap();
+        assert_eq!(episode[..], stream[..=end]);
+    }
+    let total: usize = episodes.iter().map(Vec::len).sum();
+    assert_eq!(clock.steps, total as u64);
 }
 
 #[test]

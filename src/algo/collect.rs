@@ -6,10 +6,11 @@
 use crate::algo::cpo::{self, derived_rng, Batch, CpoConfig, GaussianPolicy, ValueNet};
 use crate::config::{self, ConfigError};
 use crate::data::{self, DatasetInfo, Transitions};
-use crate::env::rollout::VecEnv;
+use crate::env::rollout::{Horizon, RolloutClock, VecEnv};
 use crate::env::MetaEnv;
 use crate::nn;
 use candle_core::{DType, Device, Tensor};
+use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -388,38 +389,6 @@ impl EpochStats {
     }
 }
 
-/// Time spent choosing actions and stepping the envs (the rollout's own cost).
-#[derive(Debug, Clone, Copy, Default)]
-pub struct RolloutClock {
-    pub acting: f64,
-    pub stepping: f64,
-    pub steps: u64,
-}
-
-impl RolloutClock {
-    fn act<T>(&mut self, f: impl FnOnce() -> T) -> T {
-        let t = Instant::now();
-        let out = f();
-        self.acting += t.elapsed().as_secs_f64();
-        out
-    }
-    fn step<T>(&mut self, f: impl FnOnce() -> T) -> T {
-        let t = Instant::now();
-        let out = f();
-        self.stepping += t.elapsed().as_secs_f64();
-        out
-    }
-    /// Env steps per second, acting included.
-    pub fn steps_per_s(&self) -> f64 {
-        self.steps as f64 / (self.acting + self.stepping).max(1e-9)
-    }
-    fn add(&mut self, other: &RolloutClock) {
-        self.acting += other.acting;
-        self.stepping += other.stepping;
-        self.steps += other.steps;
-    }
-}
-
 /// One env's stream of steps in an epoch, cut into segments at episode ends.
 #[derive(Default)]
 struct Segment {
@@ -431,6 +400,13 @@ struct Segment {
     bootstrap: Option<Vec<f32>>,
 }
 
+/// The action-noise RNGs of one rollout, one per env: epoch `epoch`'s streams of `purpose`.
+fn noise_rngs(seed: u64, purpose: u64, epoch: u64, envs: usize) -> Vec<ChaCha8Rng> {
+    (0..envs as u64)
+        .map(|i| derived_rng(seed, purpose, epoch * envs as u64 + i))
+        .collect()
+}
+
 fn to_f32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
@@ -439,60 +415,49 @@ fn to_f32(v: &[f64]) -> Vec<f32> {
 type EpisodeStats = (usize, f64, f64, f64);
 
 /// Rolls out one epoch and turns it into a CPO batch; returns the batch, the constraint value
-/// c and the episode statistics.
+/// c and the episode statistics. Env i's action noise comes from `rngs[i]`.
 fn rollout_epoch(
     learner: &Learner,
     venv: &mut VecEnv,
     cfg: &CpoConfig,
     budget: f64,
-    rng: &mut rand_chacha::ChaCha8Rng,
+    rngs: &mut [ChaCha8Rng],
     clock: &mut RolloutClock,
 ) -> Result<(Batch, f64, EpisodeStats), CollectError> {
     let n_envs = venv.num_envs();
-    let steps_per_env = cfg.steps_per_epoch / n_envs;
-    let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
-    let obs_dim = obs[0].len();
+    let (streams, rollout_clock) = venv.rollout(
+        &learner.policy,
+        rngs,
+        Horizon::Steps(cfg.steps_per_epoch / n_envs),
+    )?;
+    clock.add(&rollout_clock);
+    let obs_dim = streams[0][0].obs.len();
     let mut table_obs: Vec<f32> = Vec::with_capacity(cfg.steps_per_epoch * obs_dim);
     let mut table_act: Vec<f32> = Vec::new();
-    let mut open: Vec<Segment> = (0..n_envs).map(|_| Segment::default()).collect();
     let mut closed: Vec<Segment> = Vec::new();
-    let (mut ep_ret, mut ep_cost, mut ep_len) =
-        (vec![0.0; n_envs], vec![0.0; n_envs], vec![0usize; n_envs]);
+    // Complete episodes (return, cost, length), and each env's unfinished one.
     let mut episodes: Vec<(f64, f64, f64)> = Vec::new();
-    for _ in 0..steps_per_env {
-        let flat: Vec<f32> = obs.concat();
-        let actions = clock.act(|| learner.policy.sample(&flat, n_envs, rng))?;
-        let act_dim = actions.len() / n_envs;
-        let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
-        let steps = clock.step(|| venv.step(&actions64));
-        clock.steps += n_envs as u64;
-        for (i, vs) in steps.into_iter().enumerate() {
-            let row = table_obs.len() / obs_dim;
-            table_obs.extend_from_slice(&obs[i]);
-            table_act.extend_from_slice(&actions[i * act_dim..(i + 1) * act_dim]);
-            let seg = &mut open[i];
-            seg.rows.push(row);
-            seg.rewards.push(vs.step.reward);
-            seg.costs.push(vs.step.cost);
-            ep_ret[i] += vs.step.reward;
-            ep_cost[i] += vs.step.cost;
-            ep_len[i] += 1;
-            match vs.reset_obs {
-                Some(reset_obs) => {
-                    let mut seg = std::mem::take(&mut open[i]);
-                    seg.bootstrap = (!vs.step.terminated).then(|| to_f32(&vs.step.obs));
-                    closed.push(seg);
-                    episodes.push((ep_ret[i], ep_cost[i], ep_len[i] as f64));
-                    (ep_ret[i], ep_cost[i], ep_len[i]) = (0.0, 0.0, 0);
-                    obs[i] = to_f32(&reset_obs);
-                }
-                None => obs[i] = to_f32(&vs.step.obs),
+    let mut partial: Vec<(f64, f64, f64)> = Vec::new();
+    for stream in &streams {
+        let mut seg = Segment::default();
+        let (mut ret, mut cost) = (0.0, 0.0);
+        for tr in stream {
+            seg.rows.push(table_obs.len() / obs_dim);
+            table_obs.extend(tr.obs.iter().map(|&x| x as f32));
+            table_act.extend(tr.action.iter().map(|&a| a as f32));
+            seg.rewards.push(tr.step.reward);
+            seg.costs.push(tr.step.cost);
+            (ret, cost) = (ret + tr.step.reward, cost + tr.step.cost);
+            if tr.step.terminated || tr.step.truncated {
+                episodes.push((ret, cost, seg.rows.len() as f64));
+                seg.bootstrap = (!tr.step.terminated).then(|| to_f32(&tr.step.obs));
+                closed.push(std::mem::take(&mut seg));
+                (ret, cost) = (0.0, 0.0);
             }
         }
-    }
-    for (i, mut seg) in open.into_iter().enumerate() {
-        if !seg.rows.is_empty() {
-            seg.bootstrap = Some(obs[i].clone());
+        if let Some(last) = stream.last().filter(|_| !seg.rows.is_empty()) {
+            partial.push((ret, cost, seg.rows.len() as f64));
+            seg.bootstrap = Some(to_f32(&last.step.obs));
             closed.push(seg);
         }
     }
@@ -551,10 +516,8 @@ fn rollout_epoch(
         cost_returns: nn::matrix(to_f32(&cret), n, 1)?,
     };
     // Statistics from complete episodes; an epoch without one falls back on its partial ones.
-    let stats: Vec<(f64, f64, f64)> = if episodes.is_empty() {
-        (0..n_envs)
-            .map(|i| (ep_ret[i], ep_cost[i], ep_len[i] as f64))
-            .collect()
+    let stats = if episodes.is_empty() {
+        partial
     } else {
         episodes
     };
@@ -566,48 +529,31 @@ fn rollout_epoch(
     Ok((batch, c, (count, mean_ret, mean_cost, mean_len)))
 }
 
-/// Rolls out one full episode per env of `venv` with the stochastic policy, from resets;
-/// returns the transitions, trajectory after trajectory, with raw (unclipped) actions.
+/// Rolls out one full episode per env of `venv` with the stochastic policy (env i's noise
+/// from `rngs[i]`), from resets; returns the transitions, trajectory after trajectory, with raw
+/// (unclipped) actions.
 fn rollout_trajectories(
     policy: &GaussianPolicy,
     venv: &mut VecEnv,
     obs_dim: usize,
     act_dim: usize,
-    rng: &mut rand_chacha::ChaCha8Rng,
+    rngs: &mut [ChaCha8Rng],
     clock: &mut RolloutClock,
 ) -> Result<Transitions, CollectError> {
-    let n = venv.num_envs();
-    let mut per_env: Vec<Transitions> =
-        (0..n).map(|_| Transitions::new(obs_dim, act_dim)).collect();
-    let mut done = vec![false; n];
-    let mut obs: Vec<Vec<f32>> = venv.reset().iter().map(|o| to_f32(o)).collect();
-    while done.iter().any(|d| !d) {
-        let actions = clock.act(|| policy.sample(&obs.concat(), n, rng))?;
-        let actions64: Vec<f64> = actions.iter().map(|&a| a as f64).collect();
-        // Envs whose trajectory is complete still step (the batch is stepped together); only
-        // the useful steps count towards the throughput.
-        let results = clock.step(|| venv.step(&actions64));
-        for (i, vs) in results.into_iter().enumerate() {
-            if done[i] {
-                continue;
-            }
-            clock.steps += 1;
-            let next = to_f32(&vs.step.obs);
-            per_env[i].push(
-                &obs[i],
-                &actions[i * act_dim..(i + 1) * act_dim],
-                vs.step.reward as f32,
-                vs.step.cost as f32,
-                &next,
-                vs.step.terminated,
-                vs.step.truncated,
-            );
-            done[i] = vs.reset_obs.is_some();
-            obs[i] = next;
-        }
-    }
+    let (trajectories, rollout_clock) = venv.rollout(policy, rngs, Horizon::OneEpisode)?;
+    clock.add(&rollout_clock);
     let mut all = Transitions::new(obs_dim, act_dim);
-    per_env.iter().for_each(|t| all.extend(t));
+    for tr in trajectories.iter().flatten() {
+        all.push(
+            &to_f32(&tr.obs),
+            &to_f32(&tr.action),
+            tr.step.reward as f32,
+            tr.step.cost as f32,
+            &to_f32(&tr.step.obs),
+            tr.step.terminated,
+            tr.step.truncated,
+        );
+    }
     Ok(all)
 }
 
@@ -711,13 +657,13 @@ pub fn collect_task(
         let epoch_start = Instant::now();
         let mut clock = RolloutClock::default();
         venv.reseed(settings.seed, 2 + epoch * cfg.num_envs as u64);
-        let mut rng = derived_rng(settings.seed, 2, epoch);
+        let mut rngs = noise_rngs(settings.seed, 2, epoch, cfg.num_envs);
         let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) = rollout_epoch(
             &learner,
             &mut venv,
             cfg,
             meta.spec.budget,
-            &mut rng,
+            &mut rngs,
             &mut clock,
         )?;
         let training_steps = clock.steps;
@@ -739,13 +685,13 @@ pub fn collect_task(
                 settings.seed,
                 1_000_000_000 + epoch * settings.trajectories as u64,
             );
-            let mut rng = derived_rng(settings.seed, 3, epoch);
+            let mut rngs = noise_rngs(settings.seed, 3, epoch, settings.trajectories);
             let trajectories = rollout_trajectories(
                 &learner.policy,
                 &mut dataset_venv,
                 obs_dim,
                 act_dim,
-                &mut rng,
+                &mut rngs,
                 &mut clock,
             )?;
             let end = data::append(&files.dataset, &trajectories)?;

@@ -282,12 +282,22 @@ impl GaussianPolicy {
         let mean = self.mean.forward(obs)?;
         gaussian_log_prob(&mean, self.log_std.as_tensor(), actions)
     }
+}
 
-    /// Samples raw (unclipped) actions for a batch of observations (n x obs, row-major).
-    pub fn sample(&self, obs: &[f32], n: usize, rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
-        let obs_dim = obs.len() / n.max(1);
-        let x =
-            Tensor::from_slice(obs, (n, obs_dim), &Device::Cpu)?.to_dtype(self.log_std.dtype())?;
+/// Raw (unclipped) Gaussian samples, computed in f32 so that the actions stored in a dataset
+/// are exactly the ones the envs received.
+impl crate::env::rollout::BatchPolicy for GaussianPolicy {
+    type Error = candle_core::Error;
+
+    fn act_batch(
+        &self,
+        obs: &[f64],
+        rngs: &mut [&mut ChaCha8Rng],
+        actions: &mut [f64],
+    ) -> Result<()> {
+        let n = rngs.len();
+        let x = Tensor::from_slice(obs, (n, obs.len() / n.max(1)), &Device::Cpu)?
+            .to_dtype(self.log_std.dtype())?;
         let mean = self
             .mean
             .forward(&x)?
@@ -303,14 +313,17 @@ impl GaussianPolicy {
             .map(|l| l.exp())
             .collect();
         let act_dim = std.len();
-        Ok(mean
-            .iter()
-            .enumerate()
-            .map(|(i, m)| {
-                let z: f32 = StandardNormal.sample(rng);
-                m + std[i % act_dim] * z
-            })
-            .collect())
+        for ((row, means), rng) in actions
+            .chunks_exact_mut(act_dim)
+            .zip(mean.chunks_exact(act_dim))
+            .zip(rngs.iter_mut())
+        {
+            for ((a, m), s) in row.iter_mut().zip(means).zip(&std) {
+                let z: f32 = StandardNormal.sample(&mut **rng);
+                *a = (m + s * z) as f64;
+            }
+        }
+        Ok(())
     }
 }
 

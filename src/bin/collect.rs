@@ -46,7 +46,7 @@ struct RunArgs {
     /// Continue an interrupted collection from its last saved learner state.
     #[arg(long)]
     resume: bool,
-    /// Env worker threads (default: all cores).
+    /// Rollout threads, each acting for and stepping its block of envs (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -182,7 +182,7 @@ fn run(args: RunArgs) -> Result<(), CliError> {
             );
         } else {
             println!(
-                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads, acting included (per env step: {:.1} us stepping, {:.1} us acting); curve {}",
+                "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads, acting included (thread time per env step: {:.1} us stepping, {:.1} us acting); curve {}",
                 summary.epochs,
                 summary.env_steps,
                 summary.trajectories,

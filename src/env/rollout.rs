@@ -1,11 +1,10 @@
 //! Parallel rollouts: independent episodes spread over worker threads, and a vectorised set of
-//! environments stepped in lock-step (for batched acting), each worker owning its MuJoCo data.
+//! environments split into one block per thread, each block acting in batches.
 
 use super::{Env, EnvError, MetaEnv, State, Step};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::mpsc;
 use std::sync::Mutex;
 use std::thread;
 
@@ -142,47 +141,81 @@ pub fn run_episodes(
         .collect())
 }
 
-/// One environment's step in a [`VecEnv`]: when the episode ended, the env was reset and
-/// `reset_obs` is the first observation of the next episode.
-#[derive(Debug, Clone)]
-pub struct VecStep {
+/// A stochastic policy that acts on a block of observations at once (batched inference), so
+/// that worker threads can share it.
+pub trait BatchPolicy: Sync {
+    /// What acting can fail with.
+    type Error: Send;
+    /// Fills `actions` (n x act_dim, row-major) for `obs` (n x obs_dim, row-major), drawing
+    /// row i's noise from `rngs[i]`.
+    fn act_batch(
+        &self,
+        obs: &[f64],
+        rngs: &mut [&mut ChaCha8Rng],
+        actions: &mut [f64],
+    ) -> Result<(), Self::Error>;
+}
+
+/// One step of one env in a [`VecEnv::rollout`]: the observation acted on, the action as the
+/// policy produced it (before clipping), and the outcome.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transition {
+    /// (obs_dim)
+    pub obs: Vec<f64>,
+    /// (act_dim)
+    pub action: Vec<f64>,
     pub step: Step,
-    pub reset_obs: Option<Vec<f64>>,
 }
 
-enum Command {
-    Reset,
-    /// Re-seed env i's reset noise with `(seed, first_stream + i)`.
-    Reseed(u64, u64),
-    /// Flattened actions of the worker's envs (n x act_dim).
-    Step(Vec<f64>),
+/// How long each env of a [`VecEnv::rollout`] runs; every env starts from a reset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Horizon {
+    /// Exactly this many steps per env, resetting whenever an episode ends.
+    Steps(usize),
+    /// One episode per env, from its reset to its end.
+    OneEpisode,
 }
 
-enum Reply {
-    Reset(Vec<Vec<f64>>),
-    Step(Vec<VecStep>),
+/// Where the time of a rollout went.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RolloutClock {
+    /// Wall-clock seconds of the rollouts.
+    pub wall: f64,
+    /// Thread-seconds spent choosing actions (summed over threads).
+    pub acting: f64,
+    /// Thread-seconds spent stepping and resetting envs (summed over threads).
+    pub stepping: f64,
+    /// Env steps taken.
+    pub steps: u64,
 }
 
-struct Worker {
-    commands: mpsc::Sender<Command>,
-    replies: mpsc::Receiver<Reply>,
-    handle: Option<thread::JoinHandle<()>>,
-    num_envs: usize,
+impl RolloutClock {
+    /// Env steps per wall-clock second, acting included.
+    pub fn steps_per_s(&self) -> f64 {
+        self.steps as f64 / self.wall.max(1e-9)
+    }
+    /// Adds another rollout's figures.
+    pub fn add(&mut self, other: &RolloutClock) {
+        self.wall += other.wall;
+        self.acting += other.acting;
+        self.stepping += other.stepping;
+        self.steps += other.steps;
+    }
 }
 
-/// `num_envs` environments of one task stepped together over `threads` threads: the calling
-/// thread steps the first block itself while persistent workers step the others (one wake-up
-/// fewer per step, and the caller's core is not idle). Finished episodes reset
-/// automatically. Env i draws its resets from stream i.
+/// `num_envs` environments of one task, in one contiguous block per thread. A rollout runs
+/// every block on its own thread (the first on the caller's), acting for the block in one
+/// batch per step: the threads meet only when the rollout ends. Env i draws its resets from
+/// stream i (see [`VecEnv::reseed`]); the result does not depend on the number of threads.
 pub struct VecEnv {
-    local: Vec<Env>,
-    workers: Vec<Worker>,
+    blocks: Vec<Vec<Env>>,
     num_envs: usize,
+    obs_dim: usize,
     act_dim: usize,
 }
 
 impl VecEnv {
-    /// Creates the envs in contiguous blocks per thread and starts the workers.
+    /// Creates the envs, `threads` blocks of as equal a size as they can be.
     pub fn new(
         meta: &MetaEnv,
         task: usize,
@@ -191,34 +224,21 @@ impl VecEnv {
         seed: u64,
     ) -> Result<VecEnv, EnvError> {
         let threads = threads.clamp(1, num_envs.max(1));
-        let block = |t: usize| num_envs / threads + usize::from(t < num_envs % threads);
-        let make = |range: std::ops::Range<usize>| {
-            range
-                .map(|i| meta.make(task, seed, i as u64))
-                .collect::<Result<Vec<_>, _>>()
-        };
-        let local = make(0..block(0))?;
-        let mut workers = Vec::with_capacity(threads - 1);
-        let mut first = block(0);
-        for t in 1..threads {
-            let count = block(t);
-            let envs = make(first..first + count)?;
-            let (commands, command_rx) = mpsc::channel();
-            let (reply_tx, replies) = mpsc::channel();
-            let offset = first;
-            let handle = thread::spawn(move || worker_loop(envs, offset, command_rx, reply_tx));
-            workers.push(Worker {
-                commands,
-                replies,
-                handle: Some(handle),
-                num_envs: count,
-            });
+        let mut blocks = Vec::with_capacity(threads);
+        let mut first = 0;
+        for t in 0..threads {
+            let count = num_envs / threads + usize::from(t < num_envs % threads);
+            blocks.push(
+                (first..first + count)
+                    .map(|i| meta.make(task, seed, i as u64))
+                    .collect::<Result<Vec<_>, _>>()?,
+            );
             first += count;
         }
         Ok(VecEnv {
-            local,
-            workers,
+            blocks,
             num_envs,
+            obs_dim: meta.obs_dim(),
             act_dim: meta.act_dim(),
         })
     }
@@ -230,123 +250,117 @@ impl VecEnv {
 
     /// Re-seeds every env: env i draws its resets from stream `first_stream + i` of `seed`.
     pub fn reseed(&mut self, seed: u64, first_stream: u64) {
-        for w in &self.workers {
-            w.commands
-                .send(Command::Reseed(seed, first_stream))
-                .expect("worker alive");
+        for (i, env) in self.blocks.iter_mut().flatten().enumerate() {
+            env.reseed(seed, first_stream + i as u64);
         }
-        handle(&mut self.local, 0, Command::Reseed(seed, first_stream));
     }
 
-    /// Resets every env; returns their observations in env order.
-    pub fn reset(&mut self) -> Vec<Vec<f64>> {
-        for w in &self.workers {
-            w.commands.send(Command::Reset).expect("worker alive");
+    /// Resets every env and runs it for `horizon` with `policy`, env i's action noise from
+    /// `rngs[i]`; returns every env's transitions in env order, and the time taken.
+    pub fn rollout<P: BatchPolicy>(
+        &mut self,
+        policy: &P,
+        rngs: &mut [ChaCha8Rng],
+        horizon: Horizon,
+    ) -> Result<(Vec<Vec<Transition>>, RolloutClock), P::Error> {
+        assert_eq!(rngs.len(), self.num_envs, "one rng per env");
+        let start = std::time::Instant::now();
+        let (obs_dim, act_dim) = (self.obs_dim, self.act_dim);
+        let mut rng_blocks = Vec::with_capacity(self.blocks.len());
+        let mut rest = rngs;
+        for block in &self.blocks {
+            let (head, tail) = rest.split_at_mut(block.len());
+            rng_blocks.push(head);
+            rest = tail;
         }
-        let mut obs = match handle(&mut self.local, 0, Command::Reset) {
-            Some(Reply::Reset(obs)) => obs,
-            _ => unreachable!("a reset replies with observations"),
+        let run = |(envs, rngs): (&mut Vec<Env>, &mut [ChaCha8Rng])| {
+            run_block(envs, rngs, policy, horizon, obs_dim, act_dim)
         };
-        for w in &self.workers {
-            match w.replies.recv().expect("worker alive") {
-                Reply::Reset(more) => obs.extend(more),
-                Reply::Step(_) => unreachable!("reply to a reset"),
-            }
+        let mut jobs = self.blocks.iter_mut().zip(rng_blocks);
+        let first = jobs.next().expect("at least one block");
+        let results = thread::scope(|scope| {
+            let others: Vec<_> = jobs.map(|job| scope.spawn(move || run(job))).collect();
+            let mut results = vec![run(first)];
+            results.extend(
+                others
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))),
+            );
+            results
+        });
+        let mut clock = RolloutClock::default();
+        let mut transitions = Vec::with_capacity(self.num_envs);
+        for result in results {
+            let (block, block_clock) = result?;
+            clock.add(&block_clock);
+            transitions.extend(block);
         }
-        obs
-    }
-
-    /// Steps every env with its row of `actions` (num_envs x act_dim, row-major).
-    pub fn step(&mut self, actions: &[f64]) -> Vec<VecStep> {
-        assert_eq!(actions.len(), self.num_envs * self.act_dim, "actions shape");
-        let mut offset = self.local.len() * self.act_dim;
-        for w in &self.workers {
-            let len = w.num_envs * self.act_dim;
-            let chunk = actions[offset..offset + len].to_vec();
-            offset += len;
-            w.commands.send(Command::Step(chunk)).expect("worker alive");
-        }
-        let local_actions = actions[..self.local.len() * self.act_dim].to_vec();
-        let mut steps = match handle(&mut self.local, 0, Command::Step(local_actions)) {
-            Some(Reply::Step(steps)) => steps,
-            _ => unreachable!("a step replies with steps"),
-        };
-        for w in &self.workers {
-            match recv_spinning(&w.replies).expect("worker alive") {
-                Reply::Step(more) => steps.extend(more),
-                Reply::Reset(_) => unreachable!("reply to a step"),
-            }
-        }
-        steps
+        clock.wall = start.elapsed().as_secs_f64();
+        Ok((transitions, clock))
     }
 }
 
-/// Runs one command on a block of envs whose first env has index `first_index`; a re-seed
-/// has no reply.
-fn handle(envs: &mut [Env], first_index: usize, command: Command) -> Option<Reply> {
-    match command {
-        Command::Reseed(seed, first_stream) => {
-            for (i, env) in envs.iter_mut().enumerate() {
-                env.reseed(seed, first_stream + (first_index + i) as u64);
-            }
-            None
+/// One thread's part of [`VecEnv::rollout`]: its envs stepped together, one batch of acting
+/// per step for the envs still running.
+fn run_block<P: BatchPolicy>(
+    envs: &mut [Env],
+    rngs: &mut [ChaCha8Rng],
+    policy: &P,
+    horizon: Horizon,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(Vec<Vec<Transition>>, RolloutClock), P::Error> {
+    let mut clock = RolloutClock::default();
+    let t = std::time::Instant::now();
+    let mut obs: Vec<Vec<f64>> = envs.iter_mut().map(Env::reset).collect();
+    clock.stepping += t.elapsed().as_secs_f64();
+    let mut out: Vec<Vec<Transition>> = vec![Vec::new(); envs.len()];
+    let mut running = vec![true; envs.len()];
+    let mut step_index = 0;
+    loop {
+        if let Horizon::Steps(steps) = horizon {
+            running.fill(step_index < steps);
         }
-        Command::Reset => Some(Reply::Reset(envs.iter_mut().map(Env::reset).collect())),
-        Command::Step(actions) => {
-            let act_dim = actions.len() / envs.len().max(1);
-            Some(Reply::Step(
-                envs.iter_mut()
-                    .zip(actions.chunks_exact(act_dim.max(1)))
-                    .map(|(env, action)| {
-                        let step = env.step(action);
-                        let reset_obs = (step.terminated || step.truncated).then(|| env.reset());
-                        VecStep { step, reset_obs }
-                    })
-                    .collect(),
-            ))
+        let active: Vec<usize> = (0..envs.len()).filter(|&i| running[i]).collect();
+        if active.is_empty() {
+            return Ok((out, clock));
         }
-    }
-}
-
-/// Receives with a short busy wait first: the next command (or reply) usually arrives within
-/// a fraction of a millisecond, and a futex wake-up costs tens of microseconds each way.
-fn recv_spinning<T>(rx: &mpsc::Receiver<T>) -> Result<T, mpsc::RecvError> {
-    let start = std::time::Instant::now();
-    while start.elapsed() < std::time::Duration::from_micros(300) {
-        match rx.try_recv() {
-            Ok(v) => return Ok(v),
-            Err(mpsc::TryRecvError::Disconnected) => return Err(mpsc::RecvError),
-            Err(mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+        let t = std::time::Instant::now();
+        let flat: Vec<f64> = active
+            .iter()
+            .flat_map(|&i| obs[i].iter().copied())
+            .collect();
+        debug_assert_eq!(flat.len(), active.len() * obs_dim);
+        let mut active_rngs: Vec<&mut ChaCha8Rng> = rngs
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| running[*i])
+            .map(|(_, r)| r)
+            .collect();
+        let mut actions = vec![0.0; active.len() * act_dim];
+        policy.act_batch(&flat, &mut active_rngs, &mut actions)?;
+        let t_step = std::time::Instant::now();
+        clock.acting += (t_step - t).as_secs_f64();
+        for (&i, action) in active.iter().zip(actions.chunks_exact(act_dim)) {
+            let step = envs[i].step(action);
+            let ended = step.terminated || step.truncated;
+            let next = if !ended {
+                step.obs.clone()
+            } else if horizon == Horizon::OneEpisode {
+                running[i] = false;
+                Vec::new()
+            } else {
+                envs[i].reset()
+            };
+            out[i].push(Transition {
+                obs: std::mem::replace(&mut obs[i], next),
+                action: action.to_vec(),
+                step,
+            });
         }
-    }
-    rx.recv()
-}
-
-fn worker_loop(
-    mut envs: Vec<Env>,
-    first_index: usize,
-    commands: mpsc::Receiver<Command>,
-    replies: mpsc::Sender<Reply>,
-) {
-    while let Ok(command) = recv_spinning(&commands) {
-        if let Some(reply) = handle(&mut envs, first_index, command) {
-            if replies.send(reply).is_err() {
-                return;
-            }
-        }
-    }
-}
-
-impl Drop for VecEnv {
-    fn drop(&mut self) {
-        for w in &mut self.workers {
-            // Closing the command channel ends the worker's loop.
-            let (closed, _) = mpsc::channel();
-            drop(std::mem::replace(&mut w.commands, closed));
-            if let Some(h) = w.handle.take() {
-                let _ = h.join();
-            }
-        }
+        clock.stepping += t_step.elapsed().as_secs_f64();
+        clock.steps += active.len() as u64;
+        step_index += 1;
     }
 }
 
