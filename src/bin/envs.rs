@@ -2,9 +2,10 @@
 //! benchmark the environments against a bare MuJoCo loop.
 
 use clap::{Parser, Subcommand, ValueEnum};
+use costa::algo::collect::{CollectSettings, Learner};
 use costa::env::rollout::{
-    read_actions_csv, read_state_json, replay, run_episodes, step_csv_header, step_csv_row, Policy,
-    SimplePolicy,
+    read_actions_csv, read_state_json, replay, run_episodes, step_csv_header, step_csv_row,
+    Horizon, Policy, SimplePolicy, VecEnv,
 };
 use costa::env::{spec::env_names, EnvError, MetaEnv, State};
 use costa::mujoco::Data;
@@ -389,8 +390,11 @@ fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<()
     let mut ratios = vec![Vec::new(); counts.len()];
     let mut per_thread: Vec<Vec<Vec<f64>>> = counts.iter().map(|&k| vec![Vec::new(); k]).collect();
     let mut scaling = Vec::new();
+    let mut collection = CollectionBench::new(&meta, threads, steps)?;
+    let mut collection_rates = [Vec::new(), Vec::new()];
+    let mut collection_ratios = [Vec::new(), Vec::new()];
     // Every round measures every configuration, so slow drifts of the machine cancel in ratios.
-    for _ in 0..rounds {
+    for round in 0..rounds {
         for (c, &k) in counts.iter().enumerate() {
             let (_, b) = measure(k, steps, |t| bare_loop(&meta, &traces[t]));
             let (per, e) = measure(k, steps, |t| env_loop(&meta, t as u64, steps, None));
@@ -403,6 +407,11 @@ fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<()
         }
         if counts.len() == 2 {
             scaling.push(ours[1].last().unwrap() / ours[0].last().unwrap());
+        }
+        let env_rate = *ours[counts.len() - 1].last().unwrap();
+        for (i, rate) in collection.round(round as u64)?.into_iter().enumerate() {
+            collection_rates[i].push(rate);
+            collection_ratios[i].push(rate / env_rate);
         }
     }
     println!(
@@ -428,5 +437,76 @@ fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<()
             median(&mut scaling)
         );
     }
+    println!(
+        "collection rollouts ({} envs over {threads} threads, batched acting included), measured in the same rounds:",
+        collection.num_envs
+    );
+    println!("{:>18} {:>14} {:>9}", "policy", "steps/s", "vs env");
+    for (i, name) in ["random", "cpo initial"].into_iter().enumerate() {
+        println!(
+            "{name:>18} {:>14.0} {:>9.3}",
+            median(&mut collection_rates[i]),
+            median(&mut collection_ratios[i])
+        );
+    }
     Ok(())
+}
+
+/// The collection's rollout path (`VecEnv::rollout`: `num_envs` envs in one block per thread,
+/// batched acting, acting included), with the random policy (the same physics as the env
+/// loop) and with CPO's initial Gaussian policy (collect's actions at its first epoch; a
+/// trained policy moves, and so costs, differently).
+struct CollectionBench {
+    policy: costa::algo::cpo::GaussianPolicy,
+    venv: VecEnv,
+    horizon: Horizon,
+    num_envs: usize,
+}
+
+impl CollectionBench {
+    /// `steps` env steps per thread per rollout, collect's paper-profile CPO sizes.
+    fn new(meta: &MetaEnv, threads: usize, steps: usize) -> Result<Self, EnvError> {
+        let input_error = |path: &str, message: String| EnvError::Input {
+            path: path.into(),
+            message,
+        };
+        let cfg = CollectSettings::resolve(meta, "paper", 0, threads)
+            .map_err(|e| input_error("assets", e.to_string()))?
+            .cpo;
+        let policy = Learner::new(meta.obs_dim(), meta.act_dim(), &cfg, 0)
+            .map_err(|e| input_error("assets/algos/cpo.toml", e.to_string()))?
+            .policy;
+        Ok(CollectionBench {
+            policy,
+            venv: VecEnv::new(meta, 0, cfg.num_envs, threads, 0)?,
+            horizon: Horizon::Steps((steps * threads).div_ceil(cfg.num_envs)),
+            num_envs: cfg.num_envs,
+        })
+    }
+
+    /// Env steps/s of one rollout with the random and one with the CPO policy.
+    fn round(&mut self, round: u64) -> Result<[f64; 2], EnvError> {
+        let mut rngs: Vec<ChaCha8Rng> = (0..self.num_envs as u64)
+            .map(|i| {
+                let mut rng = ChaCha8Rng::seed_from_u64(round);
+                rng.set_stream(i);
+                rng
+            })
+            .collect();
+        let random = match self
+            .venv
+            .rollout(&SimplePolicy::Random, &mut rngs, self.horizon)
+        {
+            Ok((_, clock)) => clock.steps_per_s(),
+            Err(never) => match never {},
+        };
+        let (_, clock) = self
+            .venv
+            .rollout(&self.policy, &mut rngs, self.horizon)
+            .map_err(|e| EnvError::Input {
+                path: "<cpo policy>".into(),
+                message: e.to_string(),
+            })?;
+        Ok([random, clock.steps_per_s()])
+    }
 }

@@ -34,6 +34,26 @@ impl Policy for SimplePolicy {
     }
 }
 
+impl BatchPolicy for SimplePolicy {
+    type Error = std::convert::Infallible;
+    fn act_batch(
+        &self,
+        obs: &[f64],
+        rngs: &mut [&mut ChaCha8Rng],
+        actions: &mut [f64],
+    ) -> Result<(), Self::Error> {
+        let (obs_dim, act_dim) = (obs.len() / rngs.len(), actions.len() / rngs.len());
+        for ((row, o), rng) in actions
+            .chunks_exact_mut(act_dim)
+            .zip(obs.chunks_exact(obs_dim))
+            .zip(rngs.iter_mut())
+        {
+            self.act(o, rng, row);
+        }
+        Ok(())
+    }
+}
+
 /// One finished episode.
 #[derive(Debug, Clone)]
 pub struct Episode {
