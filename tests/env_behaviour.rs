@@ -346,4 +346,17 @@ fn random_and_zero_policies() {
     SimplePolicy::Random.act(&[], &mut rng, &mut a);
     assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)));
     assert!(a.iter().any(|v| *v != 0.0));
+
+    // Batched: row i is what `act` gives with row i's rng.
+    let (mut r0, mut r1) = (noise(2).remove(0), noise(2).remove(1));
+    let mut rows = [0.0; 16];
+    SimplePolicy::Random
+        .act_batch(&[0.0; 4], &mut [&mut r0, &mut r1], &mut rows)
+        .unwrap();
+    for (row, mut rng) in rows.chunks(8).zip(noise(2)) {
+        let mut single = [0.0; 8];
+        SimplePolicy::Random.act(&[0.0; 2], &mut rng, &mut single);
+        assert_eq!(row, single);
+    }
+    assert_ne!(rows[..8], rows[8..], "each row draws from its own stream");
 }
