@@ -1,5 +1,6 @@
 //! `envs`: list the meta-environments, roll out simple policies, replay recorded actions, and
-//! benchmark the environments against a bare MuJoCo loop.
+//! benchmark the environments against a bare MuJoCo loop (and the collection's rollout path
+//! against the environments).
 
 use clap::{Parser, Subcommand, ValueEnum};
 use costa::algo::collect::{CollectSettings, Learner};
@@ -60,7 +61,8 @@ enum Command {
         #[arg(long)]
         actions: PathBuf,
     },
-    /// Env steps per second of our environment and of a bare mj_step loop on the same model.
+    /// Env steps per second of our environment, of a bare mj_step loop on the same model, and of
+    /// the collection's batched rollouts (random and initial CPO policy).
     Bench {
         #[arg(long, value_enum)]
         robot: Robot,
