@@ -8,7 +8,9 @@
 pub mod plot;
 
 use crate::online::{AdaptFile, Mode};
-use crate::train::{mean, read_json, read_text, run_error, EvalFile, TrainError, TrainSettings};
+use crate::train::{
+    mean, read_json, read_text, run_error, EvalFile, RunPaths, TrainError, TrainSettings,
+};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -25,7 +27,7 @@ pub struct CurvePoint {
 /// What one run directory holds.
 #[derive(Debug, Clone)]
 pub struct RunResults {
-    pub dir: PathBuf,
+    pub paths: RunPaths,
     pub settings: TrainSettings,
     pub eval: EvalFile,
     /// `adapt.json` first, then the variants, by file name.
@@ -77,10 +79,11 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, TrainError> {
 impl RunResults {
     /// Reads a run directory; `eval.json`, `adapt.json` and `cpq.progress.csv` must be there.
     pub fn load(dir: &Path) -> Result<Self, TrainError> {
-        let settings = TrainSettings::read(&crate::train::RunPaths {
+        let paths = RunPaths {
             root: dir.to_path_buf(),
-        })?;
-        let eval_path = dir.join("eval.json");
+        };
+        let settings = TrainSettings::read(&paths)?;
+        let eval_path = paths.eval();
         let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
         let main = dir.join(AdaptFile::file_name(Mode::Sids, true, "train"));
         let hint = format!("run `adapt --run {}` first", dir.display());
@@ -102,9 +105,9 @@ impl RunResults {
             adaptations.push(adapt);
         }
         check_run(&eval_path, &eval.env, eval.seed, &settings)?;
-        let curve = read_curve(&dir.join("cpq.progress.csv"))?;
+        let curve = read_curve(&paths.progress("cpq"))?;
         Ok(RunResults {
-            dir: dir.to_path_buf(),
+            paths,
             settings,
             eval,
             adaptations,
@@ -281,7 +284,7 @@ impl Report {
                 method.to_uppercase(),
                 "Training".into(),
                 (best.mean_reward, best.mean_normalised_cost, None),
-                run.dir.join("eval.json"),
+                run.paths.eval(),
             )?;
             for adapt in &run.adaptations {
                 let (row, phase) = variant_row(method, adapt);
@@ -295,7 +298,7 @@ impl Report {
                         task_mean(t.iter().map(|t| t.eval.normalised_cost)),
                         Some(task_mean(t.iter().map(|t| t.adaptation_cost))),
                     ),
-                    run.dir.join(AdaptFile::file_name(
+                    run.paths.root.join(AdaptFile::file_name(
                         adapt.mode,
                         adapt.truncate,
                         &adapt.tasks_kind,
@@ -528,7 +531,8 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
         } else {
             format!("{env}-{method}")
         };
-        let spec = crate::env::spec::EnvSpec::load(env).map_err(|e| run_error(&runs[0].dir, e))?;
+        let spec =
+            crate::env::spec::EnvSpec::load(env).map_err(|e| run_error(&runs[0].paths.root, e))?;
         let path = out.join(format!("curves-{stem}.png"));
         let curves: Vec<(u64, &[CurvePoint])> = runs
             .iter()
@@ -545,7 +549,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
             let description = &spec
                 .tasks
                 .get(task)
-                .ok_or_else(|| run_error(&runs[0].dir, format!("{env} has no task {task}")))?
+                .ok_or_else(|| run_error(&runs[0].paths.root, format!("{env} has no task {task}")))?
                 .description;
             let traces: Vec<(u64, &[crate::online::Trace])> = runs
                 .iter()
