@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the built-in default: CheetahWalk end to end on the `demo` budget (CPO dataset
 # collection, offline training, online adaptation with the ts and no-trunc ablations beside
-# COSTA, report), about 20 minutes on 2 cores. Every stage resumes where it stopped and a
+# COSTA, report), about 26 minutes on 2 cores. Every stage resumes where it stopped and a
 # finished stage is skipped, so a second run takes seconds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
