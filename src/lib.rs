@@ -11,4 +11,6 @@ pub mod mujoco;
 pub mod nn;
 pub mod online;
 pub mod report;
+pub mod rng;
+pub mod run;
 pub mod train;

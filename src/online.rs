@@ -3,13 +3,13 @@
 //! ranking, the top-l rollouts as the context of z*, then deterministic evaluation with z*.
 
 use crate::algo::adapt::{self, AdaptConfig};
-use crate::algo::cpo::derived_rng;
 use crate::algo::cpq::TanhGaussianActor;
 use crate::algo::encoder::{transition_width, AttentionEncoder, ContextEncoder};
 use crate::env::region::Kinematics;
 use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::nn::checkpoint;
+use crate::rng::{self, derived_rng};
 use crate::train::{self, embed, ContextPolicy, RunPaths, TaskEval, TrainError, TrainSettings};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -54,7 +54,7 @@ impl TrainedRun {
             a,
             &cpq.hidden,
             cpq.log_std_range,
-            &mut derived_rng(0, 0, 0),
+            &mut rng::unused(),
         )?;
         let policy = paths.policy_best();
         checkpoint::restore(
@@ -186,7 +186,7 @@ struct Trajectory {
 fn rollout(env: &mut Env, policy: &dyn Policy, stop_at: Option<f64>) -> Trajectory {
     let mut obs = env.reset();
     let mut action = vec![0.0; env.meta().act_dim()];
-    let mut rng = derived_rng(0, 0, 0); // deterministic policies draw nothing
+    let mut rng = rng::unused(); // deterministic policies draw nothing
     let (mut rows, mut rewards, mut costs) = (Vec::new(), Vec::new(), Vec::new());
     let mut total = 0.0;
     loop {
@@ -247,7 +247,7 @@ pub fn adapt_task(
         Mode::Sids | Mode::Avg => {
             let mut trajectories = Vec::new();
             for (entry, z) in run.bank.embeddings.iter().enumerate() {
-                env.reseed(seed, 1000 + entry as u64);
+                env.reseed(seed, rng::reset::BANK_ROLLOUT + entry as u64);
                 let t = rollout(&mut env, &policy_for(z.clone()), limit);
                 let (score, _) = adapt::sids_trunc(&t.rewards, &t.costs, budget, cfg, truncate);
                 rollouts.push(summary(&t, entry, run.bank.tasks[entry], Some(score)));
@@ -275,12 +275,12 @@ pub fn adapt_task(
             }
         }
         Mode::Ts => {
-            let mut rng: ChaCha8Rng = derived_rng(seed, 500, task as u64);
+            let mut rng: ChaCha8Rng = derived_rng(seed, rng::purpose::ADAPT_THOMPSON, task as u64);
             let first = rng.random_range(0..run.bank.embeddings.len());
             let mut z = run.bank.embeddings[first].clone();
             let mut context = Vec::new();
             for episode in 0..cfg.eval_episodes {
-                env.reseed(seed, 2000 + episode as u64);
+                env.reseed(seed, rng::reset::EXPLORATION + episode as u64);
                 let t = rollout(&mut env, &policy_for(z.clone()), limit);
                 rollouts.push(summary(&t, episode, run.bank.tasks[first], None));
                 context.extend_from_slice(&t.rows);
@@ -294,7 +294,7 @@ pub fn adapt_task(
     let episodes = run_episodes(
         &run.meta,
         task,
-        seed.wrapping_add(77),
+        rng::episodes::adapted_eval(seed),
         cfg.eval_episodes,
         threads,
         &policy_for(z.clone()),

@@ -3,6 +3,7 @@
 use candle_core::{DType, Device, Tensor};
 use costa::algo::cpo::*;
 use costa::nn;
+use costa::rng::derived_rng;
 
 #[test]
 fn gae_matches_a_hand_computed_sequence() {

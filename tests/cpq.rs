@@ -1,9 +1,9 @@
 //! CPQ's pieces (SPEC section 7) against hand computations, and the OOD penalty moving Q_c.
 
 use candle_core::{DType, Device, Tensor, Var};
-use costa::algo::cpo::derived_rng;
 use costa::algo::cpq::*;
 use costa::nn::{adam::Adam, Activation, Mlp};
+use costa::rng::derived_rng;
 
 fn col(v: &[f32]) -> Tensor {
     Tensor::from_slice(v, (v.len(), 1), &Device::Cpu).unwrap()

@@ -1,9 +1,9 @@
 //! The context encoder of SPEC section 6: attention pooling and the Eq. 4 / Eq. 5 losses.
 
 use candle_core::{Device, Tensor};
-use costa::algo::cpo::derived_rng;
 use costa::algo::encoder::*;
 use costa::data::Transitions;
+use costa::rng::derived_rng;
 use rand::seq::SliceRandom;
 
 fn context_tensor(rows: &[f32], b: usize, n: usize, width: usize) -> Tensor {

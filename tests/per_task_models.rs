@@ -2,9 +2,9 @@
 
 use candle_core::{Device, Tensor};
 use costa::algo::cost_model::{self, bce_with_logits, CostModelConfig};
-use costa::algo::cpo::derived_rng;
 use costa::algo::cvae::{self, Cvae, CvaeConfig};
 use costa::data::Transitions;
+use costa::rng::derived_rng;
 use rand::Rng;
 
 #[test]

@@ -3,12 +3,13 @@
 //! Resumable: after every epoch the learner (networks, optimiser moments, counters) is saved
 //! atomically, and the dataset is cut back to what that state had committed.
 
-use crate::algo::cpo::{self, derived_rng, Batch, CpoConfig, GaussianPolicy, ValueNet};
+use crate::algo::cpo::{self, Batch, CpoConfig, GaussianPolicy, ValueNet};
 use crate::config::{self, ConfigError};
 use crate::data::{self, DatasetInfo, Transitions};
 use crate::env::rollout::{Horizon, RolloutClock, VecEnv};
 use crate::env::MetaEnv;
 use crate::nn;
+use crate::rng::{self, derived_rng};
 use candle_core::{DType, Device, Tensor};
 use rand_chacha::ChaCha8Rng;
 use std::collections::HashMap;
@@ -217,7 +218,7 @@ impl Learner {
         cfg: &CpoConfig,
         seed: u64,
     ) -> candle_core::Result<Self> {
-        let mut rng = derived_rng(seed, 1, 0);
+        let mut rng = derived_rng(seed, rng::purpose::CPO_INIT, 0);
         let policy = GaussianPolicy::new(
             obs_dim,
             act_dim,
@@ -282,12 +283,11 @@ impl Learner {
             "settings".into(),
             Tensor::from_vec(key.clone(), key.len(), &Device::Cpu)?,
         );
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&tensors, &tmp)?;
-        std::fs::rename(&tmp, path).map_err(|e| CollectError::State {
-            path: path.to_path_buf(),
-            message: format!("rename: {e}"),
-        })
+        crate::run::write_atomic_with(
+            path,
+            |tmp| candle_core::safetensors::save(&tensors, tmp).map_err(CollectError::from),
+            state_io,
+        )
     }
 
     /// Restores a state saved by [`Learner::save`] with the same settings.
@@ -656,8 +656,16 @@ pub fn collect_task(
         let epoch = learner.counters.epoch;
         let epoch_start = Instant::now();
         let mut clock = RolloutClock::default();
-        venv.reseed(settings.seed, 2 + epoch * cfg.num_envs as u64);
-        let mut rngs = noise_rngs(settings.seed, 2, epoch, cfg.num_envs);
+        venv.reseed(
+            settings.seed,
+            rng::reset::CPO_TRAINING + epoch * cfg.num_envs as u64,
+        );
+        let mut rngs = noise_rngs(
+            settings.seed,
+            rng::purpose::CPO_TRAINING_NOISE,
+            epoch,
+            cfg.num_envs,
+        );
         let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) = rollout_epoch(
             &learner,
             &mut venv,
@@ -683,9 +691,14 @@ pub fn collect_task(
         if settings.schedule.is_checkpoint(learner.counters.env_steps) {
             dataset_venv.reseed(
                 settings.seed,
-                1_000_000_000 + epoch * settings.trajectories as u64,
+                rng::reset::CPO_DATASET + epoch * settings.trajectories as u64,
             );
-            let mut rngs = noise_rngs(settings.seed, 3, epoch, settings.trajectories);
+            let mut rngs = noise_rngs(
+                settings.seed,
+                rng::purpose::CPO_DATASET_NOISE,
+                epoch,
+                settings.trajectories,
+            );
             let trajectories = rollout_trajectories(
                 &learner.policy,
                 &mut dataset_venv,
@@ -761,7 +774,5 @@ fn truncate_progress(path: &Path, epoch: u64) -> Result<(), CollectError> {
             kept.push('\n');
         }
     }
-    let tmp = path.with_extension("csv.tmp");
-    std::fs::write(&tmp, kept).map_err(|e| state_io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| state_io(path, e))
+    crate::run::write_atomic(path, kept.as_bytes()).map_err(|e| state_io(path, e))
 }

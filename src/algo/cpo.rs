@@ -5,7 +5,6 @@
 
 use crate::nn::{self, adam::Adam, Activation, Mlp};
 use candle_core::{DType, Device, Result, Tensor, Var, D};
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::Deserialize;
@@ -529,11 +528,4 @@ impl ValueNet {
         }
         Ok(loss_value)
     }
-}
-
-/// A deterministic RNG for one purpose and index under a run's seed.
-pub fn derived_rng(seed: u64, purpose: u64, index: u64) -> ChaCha8Rng {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-    rng.set_stream(index);
-    rng
 }

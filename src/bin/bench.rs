@@ -6,9 +6,9 @@
 
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand, ValueEnum};
-use costa::algo::cpo::derived_rng;
 use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
 use costa::algo::cvae::{Cvae, CvaeConfig};
+use costa::rng::derived_rng;
 use rand::Rng;
 use std::process::ExitCode;
 use std::time::Instant;

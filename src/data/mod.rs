@@ -191,9 +191,17 @@ fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::D
 /// Creates an empty dataset file with its attributes (replacing any file there). Written to a
 /// temporary name and renamed, so a crash never leaves a half-made file.
 pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
-    let tmp = path.with_extension("hdf5.tmp");
+    crate::run::write_atomic_with(
+        path,
+        |tmp| create_at(tmp, path, info),
+        |path, e| data_error(path, format!("rename: {e}")),
+    )
+}
+
+/// Writes the empty file of [`create`] at `tmp`; errors name `path`.
+fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
     {
-        let file = h5(path, "create", hdf5::File::create(&tmp))?;
+        let file = h5(path, "create", hdf5::File::create(tmp))?;
         let (o, a) = (info.obs_dim, info.act_dim);
         for (key, cols) in [
             ("observations", o),
@@ -239,7 +247,7 @@ pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
         let attr = h5(path, "budget", file.new_attr::<f64>().create("budget"))?;
         h5(path, "budget", attr.write_scalar(&info.budget))?;
     }
-    std::fs::rename(&tmp, path).map_err(|e| data_error(path, format!("rename: {e}")))
+    Ok(())
 }
 
 /// Appends transitions at the end of an existing file (opened, extended, closed).
@@ -442,8 +450,12 @@ fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
 
 /// Writes a whole set to a new file (temporary name, then renamed).
 pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), DataError> {
-    let tmp = path.with_extension("hdf5.part");
-    create(&tmp, info)?;
-    append(&tmp, data)?;
-    std::fs::rename(&tmp, path).map_err(|e| data_error(path, format!("rename: {e}")))
+    crate::run::write_atomic_with(
+        path,
+        |tmp| {
+            create_at(tmp, path, info)?;
+            append(tmp, data).map(|_| ())
+        },
+        |path, e| data_error(path, format!("rename: {e}")),
+    )
 }

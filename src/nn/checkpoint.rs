@@ -30,9 +30,11 @@ pub fn named(prefix: &str, vars: &[Var]) -> Vec<(String, Var)> {
 
 /// Writes `tensors` to `path` atomically.
 pub fn save(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), CheckpointError> {
-    let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(tensors, &tmp).map_err(|e| error(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| error(path, format!("rename: {e}")))
+    crate::run::write_atomic_with(
+        path,
+        |tmp| candle_core::safetensors::save(tensors, tmp).map_err(|e| error(path, e)),
+        |path, e| error(path, format!("rename: {e}")),
+    )
 }
 
 /// The tensors of the named vars, plus `extra`.

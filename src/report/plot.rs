@@ -9,7 +9,7 @@ use crate::online::Trace;
 use crate::train::{run_error, TrainError};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::OnceLock;
 
 /// The TrueType font the labels are drawn with (Debian's `fonts-dejavu-core`).
@@ -46,15 +46,16 @@ fn draw_png(
     draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
 ) -> Result<(), TrainError> {
     ensure_font()?;
-    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("plot");
-    let tmp: PathBuf = path.with_file_name(format!(".{stem}.tmp.png"));
-    {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| run_error(path, e))?;
-        draw(&root).map_err(|e| run_error(path, format!("plot: {e}")))?;
-        root.present().map_err(|e| run_error(path, e))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| run_error(path, e))
+    crate::run::write_atomic_with(
+        path,
+        |tmp| {
+            let root = BitMapBackend::new(tmp, size).into_drawing_area();
+            root.fill(&WHITE).map_err(|e| run_error(path, e))?;
+            draw(&root).map_err(|e| run_error(path, format!("plot: {e}")))?;
+            root.present().map_err(|e| run_error(path, e))
+        },
+        run_error,
+    )
 }
 
 /// `[low, high]` of `values` padded by a tenth of the span, at least `min_span` wide.

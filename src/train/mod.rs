@@ -13,7 +13,6 @@ pub mod progress;
 
 use crate::algo::adapt::AdaptConfig;
 use crate::algo::cost_model::{self, CostModel, CostModelConfig, CostModelEpoch};
-use crate::algo::cpo::derived_rng;
 use crate::algo::cpq::{CpqBatch, CpqConfig, CpqLearner, CpqMetrics};
 use crate::algo::cvae::{self, Cvae, CvaeConfig, CvaeEpoch, KlFigures};
 use crate::algo::encoder::{
@@ -26,6 +25,7 @@ use crate::env::rollout::{run_episodes, Policy};
 use crate::env::{EnvError, MetaEnv};
 use crate::nn::adam::Adam;
 use crate::nn::checkpoint::{self, CheckpointError};
+use crate::rng::{self, derived_rng, purpose as stream};
 use candle_core::{Device, Tensor};
 use progress::{ProgressCsv, StageBar};
 use rand::Rng;
@@ -58,21 +58,6 @@ pub fn run_error(path: &Path, message: impl std::fmt::Display) -> TrainError {
         path: path.to_path_buf(),
         message: message.to_string(),
     }
-}
-
-/// Random streams, one per purpose (see the module doc).
-mod stream {
-    pub const COST_MODEL: u64 = 100;
-    pub const CVAE: u64 = 101;
-    pub const KL_FIGURES: u64 = 102;
-    pub const ENCODER_INIT: u64 = 200;
-    pub const ENCODER_EPOCH: u64 = 201;
-    pub const ENCODER_FIGURES: u64 = 202;
-    pub const CPQ_INIT: u64 = 300;
-    pub const CPQ_EPOCH: u64 = 301;
-    pub const CPQ_EVAL_CONTEXT: u64 = 302;
-    pub const CPQ_EVAL_EPISODES: u64 = 303;
-    pub const BANK: u64 = 400;
 }
 
 /// What a run is: env, profile, seed and every resolved hyper-parameter. Saved as the run's
@@ -370,7 +355,7 @@ impl From<&CostModelEpoch> for CostModelRow {
 
 /// Builds empty models of the right shapes (their values come from the files).
 fn blank_models(settings: &TrainSettings, data: &Transitions) -> Result<TaskModels, TrainError> {
-    let mut rng = derived_rng(0, 0, 0);
+    let mut rng = rng::unused();
     Ok(TaskModels {
         cost_model: CostModel::new(
             &settings.cost_model,
@@ -972,7 +957,7 @@ pub fn evaluate<E: ContextEncoder + ?Sized>(
     let (o, a) = (datasets[0].obs_dim, datasets[0].act_dim);
     let width = transition_width(o, a);
     let tasks = datasets.len();
-    let episode_seed = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ stream::CPQ_EVAL_EPISODES;
+    let episode_seed = rng::episodes::training_eval(seed);
     let mut per_task = Vec::with_capacity(tasks);
     for (task, data) in datasets.iter().enumerate() {
         let index = (epoch * tasks + task) as u64;
