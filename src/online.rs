@@ -4,7 +4,8 @@
 
 use crate::algo::adapt::{self, AdaptConfig};
 use crate::algo::cpq::TanhGaussianActor;
-use crate::algo::encoder::{transition_width, AttentionEncoder, ContextEncoder};
+use crate::algo::encoder::{AttentionEncoder, ContextEncoder};
+use crate::data::context::{self, transition_width};
 use crate::env::region::Kinematics;
 use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
@@ -192,10 +193,7 @@ fn rollout(env: &mut Env, policy: &dyn Policy, stop_at: Option<f64>) -> Trajecto
     loop {
         policy.act(&obs, &mut rng, &mut action);
         let step = env.step(&action);
-        rows.extend(obs.iter().map(|&v| v as f32));
-        rows.extend(action.iter().map(|&v| v as f32));
-        rows.push(step.cost as f32);
-        rows.extend(step.obs.iter().map(|&v| v as f32));
+        context::push_row(&mut rows, &obs, &action, step.cost, &step.obs);
         rewards.push(step.reward);
         costs.push(step.cost);
         total += step.cost;

@@ -2,6 +2,7 @@
 
 use candle_core::{Device, Tensor};
 use costa::algo::encoder::*;
+use costa::data::context::{sample_context, transition_width};
 use costa::data::Transitions;
 use costa::rng::derived_rng;
 use rand::seq::SliceRandom;

@@ -2,41 +2,11 @@
 //! transitions (s, a, c, s'), an attention encoder with separate value and weight networks,
 //! and the distance-metric (Eq. 4) and cost-contrastive (Eq. 5) losses.
 
-use crate::data::Transitions;
+use crate::data::context::transition_width;
+use crate::data::context::{set_costs, split_rows};
 use crate::nn::{Activation, Mlp};
 use candle_core::{DType, Device, Result, Tensor, Var, D};
-use rand::Rng;
 use rand_chacha::ChaCha8Rng;
-
-/// Width of one context row `[s, a, c, s']`.
-pub fn transition_width(obs_dim: usize, act_dim: usize) -> usize {
-    2 * obs_dim + act_dim + 1
-}
-
-/// Indices of a context of `n` transitions drawn i.i.d. (with replacement) from `len` rows.
-pub fn sample_indices(len: usize, n: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    (0..n).map(|_| rng.random_range(0..len)).collect()
-}
-
-/// Context rows `[s, a, c, s']` (n x width, row-major) of transitions `indices`, their cost
-/// column taken from `costs` (the data's own costs, or another task's model's labels).
-pub fn context_rows(data: &Transitions, indices: &[usize], costs: &[f32]) -> Vec<f32> {
-    let (o, a) = (data.obs_dim, data.act_dim);
-    let mut rows = Vec::with_capacity(indices.len() * transition_width(o, a));
-    for &r in indices {
-        rows.extend_from_slice(&data.observations[r * o..(r + 1) * o]);
-        rows.extend_from_slice(&data.actions[r * a..(r + 1) * a]);
-        rows.push(costs[r]);
-        rows.extend_from_slice(&data.next_observations[r * o..(r + 1) * o]);
-    }
-    rows
-}
-
-/// A context of `n` transitions drawn i.i.d. (with replacement) from `data`, as rows
-/// `[s, a, c, s']` (n x width, row-major). The reward is not part of a context.
-pub fn sample_context(data: &Transitions, n: usize, rng: &mut ChaCha8Rng) -> Vec<f32> {
-    context_rows(data, &sample_indices(data.len(), n, rng), &data.costs)
-}
 
 /// What the policy and the trainer need of a context encoder, so that other encoders (the
 /// baselines' mean pooling, probabilistic or per-transition encoders) plug into the same
@@ -233,20 +203,6 @@ pub struct EncoderLossConfig {
     pub alpha_dec: f64,
 }
 
-/// Splits context rows (.., width) into the `[s, a, s']` inputs and the cost column.
-fn split_rows(rows: &[f32], obs_dim: usize, act_dim: usize) -> (Vec<f32>, Vec<f32>) {
-    let width = transition_width(obs_dim, act_dim);
-    let sa = obs_dim + act_dim;
-    let mut inputs = Vec::with_capacity(rows.len() / width * (width - 1));
-    let mut costs = Vec::with_capacity(rows.len() / width);
-    for row in rows.chunks(width) {
-        inputs.extend_from_slice(&row[..sa]);
-        inputs.extend_from_slice(&row[sa + 1..]);
-        costs.push(row[sa]);
-    }
-    (inputs, costs)
-}
-
 /// The same context rows with their cost column replaced by `model`'s labels (Eq. 5's
 /// relabelling of another task's transitions).
 pub fn relabel(
@@ -260,9 +216,7 @@ pub fn relabel(
     let n = rows.len() / width;
     let labels = model.labels(&crate::nn::matrix(inputs, n, width - 1)?)?;
     let mut out = rows.to_vec();
-    for (row, label) in out.chunks_mut(width).zip(labels) {
-        row[obs_dim + act_dim] = label;
-    }
+    set_costs(&mut out, obs_dim, act_dim, &labels);
     Ok(out)
 }
 

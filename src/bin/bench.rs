@@ -102,7 +102,8 @@ fn msg(e: String) -> candle_core::Error {
 }
 
 fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Result<()> {
-    use costa::algo::encoder::{transition_width, ContextEncoder, CostDecoder, EncoderConfig};
+    use costa::algo::encoder::{ContextEncoder, CostDecoder, EncoderConfig};
+    use costa::data::context::transition_width;
     let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;

@@ -2,6 +2,7 @@
 //! datasets `observations`, `next_observations`, `actions`, `rewards`, `costs` as float32,
 //! `terminals`, `timeouts` as bool), written incrementally.
 
+pub mod context;
 pub mod npz;
 
 use hdf5::types::{TypeDescriptor, VarLenUnicode};

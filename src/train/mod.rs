@@ -16,10 +16,10 @@ use crate::algo::cost_model::{self, CostModel, CostModelConfig, CostModelEpoch};
 use crate::algo::cpq::{CpqBatch, CpqConfig, CpqLearner, CpqMetrics};
 use crate::algo::cvae::{self, Cvae, CvaeConfig, CvaeEpoch, KlFigures};
 use crate::algo::encoder::{
-    self, transition_width, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig,
-    MetaBatchShape,
+    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape,
 };
 use crate::config::{self, ConfigError, Profile};
+use crate::data::context::{self, transition_width};
 use crate::data::{self, Transitions};
 use crate::env::rollout::{run_episodes, Policy};
 use crate::env::{EnvError, MetaEnv};
@@ -588,14 +588,14 @@ pub fn encoder_step(
         .iter()
         .map(|d| {
             (0..cfg.meta_batch)
-                .map(|_| encoder::sample_indices(d.len(), cfg.context_size, rng))
+                .map(|_| context::sample_indices(d.len(), cfg.context_size, rng))
                 .collect()
         })
         .collect();
     let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
         indices[task]
             .iter()
-            .flat_map(|ix| encoder::context_rows(&datasets[task], ix, costs))
+            .flat_map(|ix| context::context_rows(&datasets[task], ix, costs))
             .collect()
     };
     let contexts: Vec<Vec<f32>> = (0..datasets.len())
@@ -651,7 +651,7 @@ fn meta_batch(
         .iter()
         .map(|d| {
             (0..count)
-                .flat_map(|_| encoder::sample_context(d, n, rng))
+                .flat_map(|_| context::sample_context(d, n, rng))
                 .collect()
         })
         .collect()
@@ -962,7 +962,7 @@ pub fn evaluate<E: ContextEncoder + ?Sized>(
     for (task, data) in datasets.iter().enumerate() {
         let index = (epoch * tasks + task) as u64;
         let mut rng = derived_rng(seed, stream::CPQ_EVAL_CONTEXT, index);
-        let context = encoder::sample_context(data, settings.encoder.context_size, &mut rng);
+        let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
         let policy = ContextPolicy {
             actor,
             z: embed(encoder, &context, width)?,
@@ -1069,7 +1069,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
                     .map(|_| rng.random_range(0..data.len()))
                     .collect();
                 let context =
-                    encoder::sample_context(data, settings.encoder.context_size, &mut rng);
+                    context::sample_context(data, settings.encoder.context_size, &mut rng);
                 let z = embed(encoder, &context, width)?;
                 let batch = cpq_batch(data, &rows, &z)?;
                 let m = learner.update(&batch, &models[task].cvae, &mut rng)?;
@@ -1185,7 +1185,7 @@ pub fn make_bank<E: ContextEncoder + ?Sized>(
     let (mut embeddings, mut tasks) = (Vec::new(), Vec::new());
     for (task, data) in datasets.iter().enumerate() {
         for _ in 0..settings.adapt.bank_per_task {
-            let context = encoder::sample_context(data, settings.encoder.context_size, &mut rng);
+            let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
             embeddings.push(embed(encoder, &context, width)?);
             tasks.push(task);
         }
