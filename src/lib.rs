@@ -3,13 +3,14 @@
 //! `mujoco` wraps the C library (the crate's only unsafe code); `env` builds the robots and the
 //! six meta-environments on it; `config` reads the TOML files under `assets/`.
 
+pub mod adapt;
 pub mod algo;
 pub mod config;
 pub mod data;
 pub mod env;
+pub mod eval;
 pub mod mujoco;
 pub mod nn;
-pub mod online;
 pub mod report;
 pub mod rng;
 pub mod run;

@@ -1,8 +1,235 @@
 //! A run directory and the one way files are written into it (or anywhere else): to a
 //! temporary sibling, then renamed into place, so an interrupted process never leaves a
 //! half-written file under the final name.
+//!
+//! A run directory (`runs/<env>/<method>/seed<S>/` by default) holds the resolved settings
+//! (`config.toml`), each stage's checkpoints and learning curves, and the JSON results that
+//! `adapt` and `report` read; [`RunPaths`] names every file.
 
+use crate::algo::cost_model::CostModelConfig;
+use crate::algo::cpq::CpqConfig;
+use crate::algo::cvae::CvaeConfig;
+use crate::algo::encoder::EncoderConfig;
+use crate::algo::sids::AdaptConfig;
+use crate::config::{self, ConfigError, Profile};
+use crate::env::{EnvError, MetaEnv};
+use crate::nn::checkpoint::CheckpointError;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+
+/// Errors of the stages that read and write run directories (train, adapt, report).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// A run-directory file that cannot be written or does not fit this run.
+    #[error("{}: {message}", path.display())]
+    Run { path: PathBuf, message: String },
+    #[error("neural network: {0}")]
+    Nn(#[from] candle_core::Error),
+}
+
+/// A run-directory error naming `path`.
+pub fn run_error(path: &Path, message: impl std::fmt::Display) -> RunError {
+    RunError::Run {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// What a run is: env, profile, seed and every resolved hyper-parameter. Saved as the run's
+/// `config.toml`; a run directory only continues with the same settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainSettings {
+    pub run: RunRecord,
+    pub cost_model: CostModelConfig,
+    pub cvae: CvaeConfig,
+    pub encoder: EncoderConfig,
+    pub cpq: CpqConfig,
+    /// The online adaptation's settings (the bank size m is fixed at training time).
+    pub adapt: AdaptConfig,
+}
+
+/// The identity of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunRecord {
+    pub env: String,
+    pub method: String,
+    pub profile: String,
+    pub seed: u64,
+    /// Transitions of each training task's dataset (identifies the data it was trained on).
+    pub dataset_sizes: Vec<usize>,
+}
+
+impl TrainSettings {
+    /// The settings a run directory was trained with (its `config.toml`).
+    pub fn read(paths: &RunPaths) -> Result<Self, RunError> {
+        let config = paths.config();
+        let text = read_text(&config, "not a run directory written by `train`")?;
+        toml::from_str(&text).map_err(|e| run_error(&config, format!("malformed: {}", e.message())))
+    }
+
+    /// Resolves each algorithm file < the env file's section < the profile's section.
+    pub fn resolve(meta: &MetaEnv, profile: &str, seed: u64) -> Result<Self, RunError> {
+        let profile = Profile::load(profile)?;
+        fn section<T: serde::de::DeserializeOwned>(
+            name: &str,
+            meta: &MetaEnv,
+            profile: &Profile,
+            validate: impl Fn(&T) -> Result<(), (String, String)>,
+        ) -> Result<T, ConfigError> {
+            let (env_layer, profile_layer) = (meta.spec.overrides(name), profile.section(name));
+            let (value, _): (T, _) = config::layered(
+                name,
+                &[(&meta.spec.path, env_layer), (&profile.path, profile_layer)],
+            )?;
+            validate(&value).map_err(|(key, message)| {
+                let path = if profile_layer.is_some_and(|t| t.contains_key(&key)) {
+                    profile.path.clone()
+                } else if env_layer.is_some_and(|t| t.contains_key(&key)) {
+                    meta.spec.path.clone()
+                } else {
+                    config::assets_dir().join(format!("algos/{name}.toml"))
+                };
+                ConfigError::invalid(&path, format!("{name}.{key}"), message)
+            })?;
+            Ok(value)
+        }
+        Ok(TrainSettings {
+            run: RunRecord {
+                env: meta.spec.name.clone(),
+                method: "costa".into(),
+                profile: profile.name.clone(),
+                seed,
+                dataset_sizes: Vec::new(),
+            },
+            cost_model: section("cost_model", meta, &profile, CostModelConfig::validate)?,
+            cvae: section("cvae", meta, &profile, CvaeConfig::validate)?,
+            encoder: section("encoder", meta, &profile, EncoderConfig::validate)?,
+            cpq: section("cpq", meta, &profile, CpqConfig::validate)?,
+            adapt: section("adapt", meta, &profile, AdaptConfig::validate)?,
+        })
+    }
+
+    /// The TOML text of `config.toml`.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("settings serialise")
+    }
+}
+
+/// The files of a run directory.
+#[derive(Debug, Clone)]
+pub struct RunPaths {
+    pub root: PathBuf,
+}
+
+impl RunPaths {
+    /// The default run directory `runs/<env>/<method>/seed<S>/`.
+    pub fn default_for(env: &str, method: &str, seed: u64) -> PathBuf {
+        PathBuf::from("runs")
+            .join(env)
+            .join(method)
+            .join(format!("seed{seed}"))
+    }
+    fn file(&self, name: &str) -> PathBuf {
+        self.root.join(name)
+    }
+    /// The resolved settings.
+    pub fn config(&self) -> PathBuf {
+        self.file("config.toml")
+    }
+    /// Task `i`'s cost-model ensemble.
+    pub fn cost_model(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.cost_model.safetensors"))
+    }
+    /// Task `i`'s CVAE.
+    pub fn cvae(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.cvae.safetensors"))
+    }
+    /// Task `i`'s validation figures (JSON).
+    pub fn task_figures(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.json"))
+    }
+    /// The per-task stage's summary; its presence marks the stage done.
+    pub fn per_task(&self) -> PathBuf {
+        self.file("per_task.json")
+    }
+    /// The trained encoder; its presence marks the stage done.
+    pub fn encoder(&self) -> PathBuf {
+        self.file("encoder.safetensors")
+    }
+    /// The encoder stage's resumable state.
+    pub fn encoder_checkpoint(&self) -> PathBuf {
+        self.file("encoder.checkpoint.safetensors")
+    }
+    /// The CPQ stage's resumable state (learner, optimisers, counters, evaluations).
+    pub fn cpq_checkpoint(&self) -> PathBuf {
+        self.file("cpq.checkpoint.safetensors")
+    }
+    /// The actor after the latest epoch and after the best one.
+    pub fn policy_latest(&self) -> PathBuf {
+        self.file("policy.latest.safetensors")
+    }
+    pub fn policy_best(&self) -> PathBuf {
+        self.file("policy.best.safetensors")
+    }
+    /// Evaluation results of the latest and the best epoch.
+    pub fn eval(&self) -> PathBuf {
+        self.file("eval.json")
+    }
+    /// The embedding bank of the adaptation (m embeddings per training task).
+    pub fn bank(&self) -> PathBuf {
+        self.file("bank.safetensors")
+    }
+    /// The per-stage learning curves.
+    pub fn progress(&self, stage: &str) -> PathBuf {
+        self.file(&format!("{stage}.progress.csv"))
+    }
+}
+
+/// Writes `value` as pretty JSON to `path`, atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), RunError> {
+    let text = serde_json::to_string_pretty(value).expect("figures serialise");
+    write_atomic(path, text.as_bytes()).map_err(|e| run_error(path, e))
+}
+
+/// Reads a run-directory text file; when it is missing, the error adds `missing_hint`.
+pub fn read_text(path: &Path, missing_hint: &str) -> Result<String, RunError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::NotFound && !missing_hint.is_empty() {
+            format!(" ({missing_hint})")
+        } else {
+            String::new()
+        };
+        run_error(path, format!("cannot read: {e}{hint}"))
+    })
+}
+
+/// Reads a run-directory JSON file; a malformed one's error names the key where it fails.
+pub fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    missing_hint: &str,
+) -> Result<T, RunError> {
+    let text = read_text(path, missing_hint)?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        let at = if at == "." {
+            String::new()
+        } else {
+            format!(" at `{at}`")
+        };
+        run_error(path, format!("malformed{at}: {}", e.inner()))
+    })
+}
 
 /// The temporary sibling of `path` used while it is written: `.<stem>.tmp.<ext>` (hidden from
 /// globs such as `task*.hdf5`, and keeping the extension, which tells some writers the format).
@@ -39,4 +266,30 @@ pub fn write_atomic_with<E>(
 /// Writes `bytes` to `path` all or nothing (see [`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomic_with(path, |tmp| std::fs::write(tmp, bytes), |_, e| e)
+}
+
+/// What every stage of a training run reads: the env, the run directory, the resolved
+/// settings, the datasets (one per training task, in task order) and the threads for
+/// independent work (per-task models, the losses of a CPQ update, evaluation episodes).
+pub struct RunContext<'a> {
+    pub meta: &'a MetaEnv,
+    pub paths: RunPaths,
+    pub settings: TrainSettings,
+    pub datasets: Vec<crate::data::Transitions>,
+    pub threads: usize,
+}
+
+impl RunContext<'_> {
+    /// Values in an observation.
+    pub fn obs_dim(&self) -> usize {
+        self.meta.obs_dim()
+    }
+    /// Values in an action.
+    pub fn act_dim(&self) -> usize {
+        self.meta.act_dim()
+    }
+    /// The run's seed.
+    pub fn seed(&self) -> u64 {
+        self.settings.run.seed
+    }
 }

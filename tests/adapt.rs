@@ -2,7 +2,7 @@
 
 mod common;
 
-use costa::algo::adapt::*;
+use costa::algo::sids::*;
 use std::path::Path;
 use std::process::Command;
 
@@ -100,7 +100,7 @@ fn adapt(run: &Path, extra: &[&str]) -> std::process::Output {
         .unwrap()
 }
 
-fn read(path: &Path) -> costa::online::AdaptFile {
+fn read(path: &Path) -> costa::adapt::AdaptFile {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
@@ -108,7 +108,7 @@ fn read(path: &Path) -> costa::online::AdaptFile {
 fn adapt_on_a_smoke_run_writes_every_mode_and_is_deterministic() {
     let run = common::temp_dir("adapt-run").join("run");
     common::smoke_cheetah_run(&run);
-    let bank = costa::train::load_bank(&costa::train::RunPaths { root: run.clone() }).unwrap();
+    let bank = costa::train::load_bank(&costa::run::RunPaths { root: run.clone() }).unwrap();
     assert_eq!(
         bank.tasks,
         vec![0, 0, 0, 0, 0, 1, 1, 1, 1, 1],

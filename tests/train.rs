@@ -102,12 +102,12 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
     assert_eq!(csv_rows(&out.join("cpq.progress.csv")), 2);
     assert_eq!(csv_rows(&out.join("cost_model.progress.csv")), 4);
     let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
-    let settings: costa::train::TrainSettings = toml::from_str(&config).unwrap();
+    let settings: costa::run::TrainSettings = toml::from_str(&config).unwrap();
     assert_eq!(settings.run.seed, 3);
     assert_eq!(settings.cpq.batch_size, 64);
     assert_eq!(settings.cpq.kl_threshold, 12.0, "CheetahWalk's d (Table 6)");
     assert_eq!(settings.encoder.alpha_cc, 0.1, "CheetahWalk's alpha_cc");
-    let eval: costa::train::EvalFile =
+    let eval: costa::eval::EvalFile =
         serde_json::from_str(&std::fs::read_to_string(out.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval.latest.epoch, 2);
     assert_eq!(eval.latest.tasks.len(), 2);

@@ -2,8 +2,8 @@
 //! unseen tasks, with the ablation modes; writes `adapt*.json` into the run and prints a table.
 
 use clap::{Parser, ValueEnum};
-use costa::online::{adapt_task, chosen_label, AdaptFile, Mode, TrainedRun};
-use costa::train::{run_error, TrainError};
+use costa::adapt::{adapt_task, chosen_label, AdaptFile, Mode, TrainedRun};
+use costa::run::{run_error, RunError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -51,7 +51,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), TrainError> {
+fn run(cli: Cli) -> Result<(), RunError> {
     let threads = cli
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -84,8 +84,7 @@ fn run(cli: Cli) -> Result<(), TrainError> {
     };
     let path = cli.run.join(AdaptFile::file_name(cli.mode, truncate, kind));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
-    costa::train::progress::write_atomic(&path, text.as_bytes())
-        .map_err(|e| run_error(&path, e))?;
+    costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     println!(
         "{} seed {} mode {:?}{} ({} tasks) -> {}",
         file.env,

@@ -102,8 +102,9 @@ fn msg(e: String) -> candle_core::Error {
 }
 
 fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Result<()> {
-    use costa::algo::encoder::{ContextEncoder, CostDecoder, EncoderConfig};
+    use costa::algo::encoder::{CostDecoder, EncoderConfig};
     use costa::data::context::transition_width;
+    use costa::train::encoder::{encoder_step, EncoderData, EncoderNets};
     let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
@@ -139,17 +140,17 @@ fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Res
                 .collect()
         })
         .collect();
-    let encoder = cfg.build(transition_width(o, a), &mut rng)?;
-    let decoder = CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?;
-    let vars: Vec<candle_core::Var> = encoder
-        .vars()
-        .into_iter()
-        .chain(decoder.net.vars())
-        .collect();
-    let mut opt = costa::nn::adam::Adam::with_weight_decay(&vars, cfg.lr, cfg.weight_decay);
+    let nets = EncoderNets {
+        encoder: cfg.build(transition_width(o, a), &mut rng)?,
+        decoder: CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
+    };
+    let mut opt = costa::nn::adam::Adam::with_weight_decay(&nets.vars(), cfg.lr, cfg.weight_decay);
+    let data = EncoderData {
+        datasets: &datasets,
+        table: &table,
+    };
     let step = |opt: &mut costa::nn::adam::Adam, rng: &mut rand_chacha::ChaCha8Rng| {
-        costa::train::encoder_step(&encoder, &decoder, &vars, opt, &datasets, &table, &cfg, rng)
-            .map_err(|e| msg(e.to_string()))
+        encoder_step(&nets, opt, &data, &cfg, rng).map_err(|e| msg(e.to_string()))
     };
     for _ in 0..3 {
         step(&mut opt, &mut rng)?;

@@ -3,7 +3,7 @@
 
 use clap::Parser;
 use costa::report::{self, Report, RunResults};
-use costa::train::TrainError;
+use costa::run::RunError;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -31,7 +31,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cli: Cli) -> Result<(), TrainError> {
+fn run(cli: Cli) -> Result<(), RunError> {
     let runs = cli
         .runs
         .iter()

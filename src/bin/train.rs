@@ -3,7 +3,8 @@
 
 use clap::Parser;
 use costa::env::{EnvError, MetaEnv};
-use costa::train::{self, RunPaths, TrainError, TrainReport, TrainSettings};
+use costa::run::{RunError, RunPaths, TrainSettings};
+use costa::train::{self, TrainReport};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -42,7 +43,7 @@ enum CliError {
     #[error("{0}")]
     Usage(String),
     #[error(transparent)]
-    Train(#[from] TrainError),
+    Train(#[from] RunError),
 }
 
 impl From<EnvError> for CliError {

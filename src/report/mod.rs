@@ -7,10 +7,9 @@
 
 pub mod plot;
 
-use crate::online::{AdaptFile, Mode};
-use crate::train::{
-    mean, read_json, read_text, run_error, EvalFile, RunPaths, TrainError, TrainSettings,
-};
+use crate::adapt::{AdaptFile, Mode};
+use crate::eval::{mean, EvalFile};
+use crate::run::{read_json, read_text, run_error, RunError, RunPaths, TrainSettings};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -37,7 +36,7 @@ pub struct RunResults {
 
 /// Reads `cpq.progress.csv`: the columns `epoch`, `reward_task<i>` and
 /// `normalised_cost_task<i>` for every task i.
-pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, TrainError> {
+pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, RunError> {
     let text = read_text(path, "written by `train`")?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
@@ -58,7 +57,7 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, TrainError> {
         .map(|(i, line)| {
             let fields: Vec<&str> = line.split(',').collect();
             let bad = || run_error(path, format!("line {}: malformed row `{line}`", i + 2));
-            let numbers = |columns: &[usize]| -> Result<Vec<f64>, TrainError> {
+            let numbers = |columns: &[usize]| -> Result<Vec<f64>, RunError> {
                 columns
                     .iter()
                     .map(|&k| fields.get(k).and_then(|f| f.parse().ok()).ok_or_else(bad))
@@ -78,7 +77,7 @@ pub fn read_curve(path: &Path) -> Result<Vec<CurvePoint>, TrainError> {
 
 impl RunResults {
     /// Reads a run directory; `eval.json`, `adapt.json` and `cpq.progress.csv` must be there.
-    pub fn load(dir: &Path) -> Result<Self, TrainError> {
+    pub fn load(dir: &Path) -> Result<Self, RunError> {
         let paths = RunPaths {
             root: dir.to_path_buf(),
         };
@@ -117,12 +116,7 @@ impl RunResults {
 }
 
 /// A result file must belong to the run its directory's `config.toml` describes.
-fn check_run(
-    path: &Path,
-    env: &str,
-    seed: u64,
-    settings: &TrainSettings,
-) -> Result<(), TrainError> {
+fn check_run(path: &Path, env: &str, seed: u64, settings: &TrainSettings) -> Result<(), RunError> {
     if env == settings.run.env && seed == settings.run.seed {
         return Ok(());
     }
@@ -232,7 +226,7 @@ fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
 
 impl Report {
     /// Groups the runs by env, row and profile; a seed given twice for a group is an error.
-    pub fn new(runs: &[RunResults]) -> Result<Self, TrainError> {
+    pub fn new(runs: &[RunResults]) -> Result<Self, RunError> {
         let mut cells: Vec<Cell> = Vec::new();
         let mut tasks = Vec::new();
         let mut add = |run: &RunResults,
@@ -240,7 +234,7 @@ impl Report {
                        phase: String,
                        figures: (f64, f64, Option<f64>),
                        file: PathBuf|
-         -> Result<(), TrainError> {
+         -> Result<(), RunError> {
             let r = &run.settings.run;
             let index = match cells.iter().position(|c| {
                 c.env == r.env && c.row == row && c.phase == phase && c.profile == r.profile
@@ -407,7 +401,7 @@ impl Report {
                 t.row,
                 t.seed,
                 t.task,
-                crate::online::chosen_label(&t.chosen, &t.chosen_source_tasks),
+                crate::adapt::chosen_label(&t.chosen, &t.chosen_source_tasks),
                 match t.true_task_chosen {
                     Some(true) => "yes",
                     Some(false) => "no",
@@ -498,7 +492,7 @@ pub struct Written {
 /// Writes `table.md`, `table.csv`, `adaptation.csv` and the plots into `out`: per env and
 /// method the CPQ learning curves of every task and seed, and per env, method and task the adapted
 /// policy's evaluation paths over the task's unsafe region.
-pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, TrainError> {
+pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, RunError> {
     std::fs::create_dir_all(out).map_err(|e| run_error(out, e))?;
     let mut written = Written::default();
     for (name, text) in [
@@ -507,8 +501,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
         ("adaptation.csv", report.tasks_csv()),
     ] {
         let path = out.join(name);
-        crate::train::progress::write_atomic(&path, text.as_bytes())
-            .map_err(|e| run_error(&path, e))?;
+        crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
         written.tables.push(path);
     }
     let mut groups: BTreeMap<(String, String, String), Vec<&RunResults>> = BTreeMap::new();
@@ -551,7 +544,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
                 .get(task)
                 .ok_or_else(|| run_error(&runs[0].paths.root, format!("{env} has no task {task}")))?
                 .description;
-            let traces: Vec<(u64, &[crate::online::Trace])> = runs
+            let traces: Vec<(u64, &[crate::adapt::Trace])> = runs
                 .iter()
                 .filter_map(|r| {
                     r.adaptations[0]

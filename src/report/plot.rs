@@ -3,10 +3,10 @@
 //! costs, so the picture cannot drift from the cost function.
 
 use super::CurvePoint;
+use crate::adapt::Trace;
 use crate::env::region::{Kinematics, Region};
 use crate::env::spec::{EnvSpec, PositionSource};
-use crate::online::Trace;
-use crate::train::{run_error, TrainError};
+use crate::run::{run_error, RunError};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use std::path::Path;
@@ -22,7 +22,7 @@ const RASTER: usize = 150;
 const BOUNDARY_SEARCH: f64 = 20.0;
 
 /// Registers the font once per process; its absence is an error naming the file.
-fn ensure_font() -> Result<(), TrainError> {
+fn ensure_font() -> Result<(), RunError> {
     static LOADED: OnceLock<Result<(), String>> = OnceLock::new();
     LOADED
         .get_or_init(|| {
@@ -44,7 +44,7 @@ fn draw_png(
     path: &Path,
     size: (u32, u32),
     draw: impl FnOnce(&DrawingArea<BitMapBackend, plotters::coord::Shift>) -> Result<(), String>,
-) -> Result<(), TrainError> {
+) -> Result<(), RunError> {
     ensure_font()?;
     crate::run::write_atomic_with(
         path,
@@ -112,7 +112,7 @@ pub fn learning_curves(
     path: &Path,
     title: &str,
     runs: &[(u64, &[CurvePoint])],
-) -> Result<(), TrainError> {
+) -> Result<(), RunError> {
     let epochs = runs
         .iter()
         .flat_map(|(_, c)| c.iter().map(|p| p.epoch))
@@ -280,7 +280,7 @@ pub fn task_paths(
     spec: &EnvSpec,
     task: usize,
     runs: &[(u64, &[Trace])],
-) -> Result<(), TrainError> {
+) -> Result<(), RunError> {
     let region = &spec.tasks[task].cost;
     let view = View::of(spec, region);
     let series: Vec<Series> = runs

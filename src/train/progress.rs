@@ -1,6 +1,6 @@
 //! Progress reporting of the training stages: resumable CSV learning curves and progress bars.
 
-use super::{run_error, TrainError};
+use super::{run_error, RunError};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -16,7 +16,7 @@ pub struct ProgressCsv {
 
 impl ProgressCsv {
     /// Opens (or creates) `path` with `header`, keeping the rows of epochs <= `kept`.
-    pub fn open(path: &Path, header: &str, kept: usize) -> Result<Self, TrainError> {
+    pub fn open(path: &Path, header: &str, kept: usize) -> Result<Self, RunError> {
         let old = std::fs::read_to_string(path).unwrap_or_default();
         let mut text = format!("{header}\n");
         for line in old.lines().skip(1) {
@@ -38,7 +38,7 @@ impl ProgressCsv {
     }
 
     /// Appends one row (without its newline) and flushes it.
-    pub fn row(&mut self, line: &str) -> Result<(), TrainError> {
+    pub fn row(&mut self, line: &str) -> Result<(), RunError> {
         writeln!(self.file, "{line}")
             .and_then(|_| self.file.flush())
             .map_err(|e| run_error(&self.path, e))

@@ -2,16 +2,18 @@
 //! its ablations: one rollout per bank embedding with truncation at `b + epsilon_2`, SIDS
 //! ranking, the top-l rollouts as the context of z*, then deterministic evaluation with z*.
 
-use crate::algo::adapt::{self, AdaptConfig};
 use crate::algo::cpq::TanhGaussianActor;
 use crate::algo::encoder::{AttentionEncoder, ContextEncoder};
+use crate::algo::sids::{self, AdaptConfig};
 use crate::data::context::{self, transition_width};
 use crate::env::region::Kinematics;
 use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
+use crate::eval::{embed, ContextPolicy, TaskEval};
 use crate::nn::checkpoint;
 use crate::rng::{self, derived_rng};
-use crate::train::{self, embed, ContextPolicy, RunPaths, TaskEval, TrainError, TrainSettings};
+use crate::run::{RunError, RunPaths, TrainSettings};
+use crate::train::{self, encoder::load_encoder};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -41,14 +43,14 @@ pub struct TrainedRun {
 
 impl TrainedRun {
     /// Loads a run directory written by `train` (its best policy).
-    pub fn load(root: &std::path::Path) -> Result<Self, TrainError> {
+    pub fn load(root: &std::path::Path) -> Result<Self, RunError> {
         let paths = RunPaths {
             root: root.to_path_buf(),
         };
         let settings = TrainSettings::read(&paths)?;
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
-        let encoder = train::load_encoder(&paths, &settings, o, a)?;
+        let encoder = load_encoder(&paths, &settings, o, a)?;
         let cpq = &settings.cpq;
         let actor = TanhGaussianActor::new(
             o + encoder.latent(),
@@ -229,7 +231,7 @@ pub fn adapt_task(
     mode: Mode,
     truncate: bool,
     threads: usize,
-) -> Result<TaskAdaptation, TrainError> {
+) -> Result<TaskAdaptation, RunError> {
     let cfg = &run.settings.adapt;
     let budget = run.meta.spec.budget;
     let seed = run.settings.run.seed;
@@ -247,7 +249,7 @@ pub fn adapt_task(
             for (entry, z) in run.bank.embeddings.iter().enumerate() {
                 env.reseed(seed, rng::reset::BANK_ROLLOUT + entry as u64);
                 let t = rollout(&mut env, &policy_for(z.clone()), limit);
-                let (score, _) = adapt::sids_trunc(&t.rewards, &t.costs, budget, cfg, truncate);
+                let (score, _) = sids::sids_trunc(&t.rewards, &t.costs, budget, cfg, truncate);
                 rollouts.push(summary(&t, entry, run.bank.tasks[entry], Some(score)));
                 trajectories.push(t);
             }
@@ -256,7 +258,7 @@ pub fn adapt_task(
                     .iter()
                     .map(|r| r.sids.unwrap_or(f64::MIN))
                     .collect();
-                let chosen = adapt::top_l(&scores, cfg.top_l);
+                let chosen = sids::top_l(&scores, cfg.top_l);
                 let context: Vec<f32> = chosen
                     .iter()
                     .flat_map(|&i| trajectories[i].rows.iter().copied())

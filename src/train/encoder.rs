@@ -1,0 +1,266 @@
+//! Stage 2 of `train`: the cost-aware context encoder (SPEC section 6), trained with Eq. 7,
+//! each task's cost model relabelling the other tasks' contexts; resumable per epoch.
+
+use super::per_task::TaskModels;
+use super::progress::{ProgressCsv, StageBar};
+use crate::algo::cost_model;
+use crate::algo::encoder::{
+    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape,
+};
+use crate::data::context::{self, transition_width};
+use crate::data::Transitions;
+use crate::nn::adam::Adam;
+use crate::nn::checkpoint;
+use crate::rng::{derived_rng, purpose};
+use crate::run::{run_error, RunContext, RunError, RunPaths, TrainSettings};
+use candle_core::{Device, Tensor, Var};
+use rand_chacha::ChaCha8Rng;
+
+/// A fresh encoder and cost decoder of the run's configuration (initialised from its seed).
+fn fresh_encoder(
+    settings: &TrainSettings,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<EncoderNets, RunError> {
+    let cfg = &settings.encoder;
+    let mut rng = derived_rng(settings.run.seed, purpose::ENCODER_INIT, 0);
+    let encoder = cfg.build(transition_width(obs_dim, act_dim), &mut rng)?;
+    let decoder = CostDecoder::new(obs_dim, act_dim, cfg.latent, &cfg.decoder_hidden, &mut rng)?;
+    Ok(EncoderNets { encoder, decoder })
+}
+
+/// The networks the encoder stage trains: the context encoder and its cost decoder (Eq. 6).
+pub struct EncoderNets {
+    pub encoder: AttentionEncoder,
+    pub decoder: CostDecoder,
+}
+
+impl EncoderNets {
+    /// The encoder's variables, then the decoder's: the optimiser's and the checkpoint's order.
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let mut named = checkpoint::named("encoder", &self.encoder.vars());
+        named.extend(checkpoint::named("decoder", &self.decoder.net.vars()));
+        named
+    }
+    /// [`EncoderNets::named_vars`] without the names.
+    pub fn vars(&self) -> Vec<Var> {
+        self.named_vars().into_iter().map(|(_, v)| v).collect()
+    }
+}
+
+/// What the encoder's meta-batches are drawn from: the datasets (one per training task) and
+/// [`label_table`]'s relabelling of them.
+pub struct EncoderData<'a> {
+    pub datasets: &'a [Transitions],
+    pub table: &'a [Vec<Vec<f32>>],
+}
+
+/// Reads the trained encoder of a run.
+pub fn load_encoder(
+    paths: &RunPaths,
+    settings: &TrainSettings,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<AttentionEncoder, RunError> {
+    let encoder = fresh_encoder(settings, obs_dim, act_dim)?.encoder;
+    let path = paths.encoder();
+    checkpoint::restore(
+        &path,
+        &checkpoint::load(&path)?,
+        &checkpoint::named("encoder", &encoder.vars()),
+    )?;
+    Ok(encoder)
+}
+
+/// One AdamW step of the encoder and its cost decoder on a fresh meta-batch (Eq. 7);
+/// `opt` holds [`EncoderNets::vars`]. Returns the losses of the step.
+pub fn encoder_step(
+    nets: &EncoderNets,
+    opt: &mut Adam,
+    data: &EncoderData,
+    cfg: &EncoderConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<encoder::EncoderLosses, RunError> {
+    let (datasets, table) = (data.datasets, data.table);
+    let shape = MetaBatchShape {
+        per_task: cfg.meta_batch,
+        obs_dim: datasets[0].obs_dim,
+        act_dim: datasets[0].act_dim,
+    };
+    let indices: Vec<Vec<Vec<usize>>> = datasets
+        .iter()
+        .map(|d| {
+            (0..cfg.meta_batch)
+                .map(|_| context::sample_indices(d.len(), cfg.context_size, rng))
+                .collect()
+        })
+        .collect();
+    let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
+        indices[task]
+            .iter()
+            .flat_map(|ix| context::context_rows(&datasets[task], ix, costs))
+            .collect()
+    };
+    let contexts: Vec<Vec<f32>> = (0..datasets.len())
+        .map(|t| rows(t, &datasets[t].costs))
+        .collect();
+    let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
+    let losses = encoder::encoder_losses(
+        &nets.encoder,
+        &nets.decoder,
+        &contexts,
+        shape,
+        &relabelled,
+        &cfg.losses(),
+    )?;
+    opt.step(&nets.vars(), &losses.total.backward()?)?;
+    Ok(losses)
+}
+
+/// `table[i][j]`: task i's cost-model labels of every transition of task j (the data's own
+/// costs when i == j), computed once: the encoder's relabelling is then a lookup.
+pub fn label_table(
+    datasets: &[Transitions],
+    models: &[TaskModels],
+) -> Result<Vec<Vec<Vec<f32>>>, RunError> {
+    let mut table = Vec::with_capacity(models.len());
+    for (i, model) in models.iter().enumerate() {
+        let mut per_task = Vec::with_capacity(datasets.len());
+        for (j, data) in datasets.iter().enumerate() {
+            if i == j {
+                per_task.push(data.costs.clone());
+                continue;
+            }
+            let mut labels = Vec::with_capacity(data.len());
+            let all: Vec<usize> = (0..data.len()).collect();
+            for chunk in all.chunks(8192) {
+                labels.extend(model.cost_model.labels(&cost_model::inputs(data, chunk)?)?);
+            }
+            per_task.push(labels);
+        }
+        table.push(per_task);
+    }
+    Ok(table)
+}
+
+/// `count` contexts of each task (task-major, each `count x n x width` row-major).
+fn meta_batch(
+    datasets: &[Transitions],
+    count: usize,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Vec<f32>> {
+    datasets
+        .iter()
+        .map(|d| {
+            (0..count)
+                .flat_map(|_| context::sample_context(d, n, rng))
+                .collect()
+        })
+        .collect()
+}
+
+/// Between/within distance ratios of embeddings of offline contexts, and of contexts of task
+/// `(i + 1) mod T` relabelled by task i's cost model (which should embed like task i).
+pub fn separation<E: ContextEncoder + ?Sized>(
+    encoder: &E,
+    datasets: &[Transitions],
+    models: &[TaskModels],
+    cfg: &EncoderConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<(f64, f64), RunError> {
+    let (o, a) = (datasets[0].obs_dim, datasets[0].act_dim);
+    let (m, n, width) = (cfg.meta_batch, cfg.context_size, transition_width(o, a));
+    let tasks = datasets.len();
+    let labels: Vec<usize> = (0..tasks).flat_map(|t| std::iter::repeat_n(t, m)).collect();
+    let embed = |contexts: &[Vec<f32>]| -> Result<Tensor, RunError> {
+        let z = contexts
+            .iter()
+            .map(|c| encoder.encode(&Tensor::from_slice(c, (m, n, width), &Device::Cpu)?))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&z, 0)?)
+    };
+    let offline = meta_batch(datasets, m, n, rng);
+    let ratio_offline = encoder::between_within_ratio(&embed(&offline)?, &labels)?;
+    let relabelled = (0..tasks)
+        .map(|i| encoder::relabel(&offline[(i + 1) % tasks], o, a, &models[i].cost_model))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let ratio_relabelled = encoder::between_within_ratio(&embed(&relabelled)?, &labels)?;
+    Ok((ratio_offline, ratio_relabelled))
+}
+
+/// Stage 2: trains (or loads) the cost-aware context encoder, resuming from its checkpoint.
+pub fn train_encoder(
+    ctx: &RunContext,
+    models: &[TaskModels],
+) -> Result<AttentionEncoder, RunError> {
+    let (paths, settings, datasets) = (&ctx.paths, &ctx.settings, &ctx.datasets);
+    let (o, a) = (ctx.obs_dim(), ctx.act_dim());
+    if paths.encoder().is_file() {
+        return load_encoder(paths, settings, o, a);
+    }
+    let cfg = &settings.encoder;
+    let seed = settings.run.seed;
+    let nets = fresh_encoder(settings, o, a)?;
+    let named = nets.named_vars();
+    let mut opt = Adam::with_weight_decay(&nets.vars(), cfg.lr, cfg.weight_decay);
+    let ckpt = paths.encoder_checkpoint();
+    let mut start = 0usize;
+    if ckpt.is_file() {
+        let tensors = checkpoint::load(&ckpt)?;
+        checkpoint::restore(&ckpt, &tensors, &named)?;
+        opt.restore("adam", &tensors)
+            .ok_or_else(|| run_error(&ckpt, "optimiser state missing or of another size"))?;
+        start = checkpoint::read_values(&ckpt, &tensors, "epoch", 1)?[0] as usize;
+    }
+    let header = "epoch,steps,lr,dml,cc,dec,total,ratio_offline,ratio_relabelled";
+    let mut csv = ProgressCsv::open(&paths.progress("encoder"), header, start)?;
+    let bar = StageBar::new("encoder", cfg.epochs as u64);
+    bar.set_position(start as u64);
+    let schedule = cfg.schedule();
+    let table = label_table(datasets, models)?;
+    let data = EncoderData {
+        datasets,
+        table: &table,
+    };
+    for epoch in start + 1..=cfg.epochs {
+        let mut rng = derived_rng(seed, purpose::ENCODER_EPOCH, epoch as u64);
+        let (mut dml, mut cc, mut dec, mut total) = (0.0, 0.0, 0.0, 0.0);
+        for _ in 0..cfg.steps_per_epoch {
+            opt.lr = schedule.at(opt.steps());
+            let l = encoder_step(&nets, &mut opt, &data, cfg, &mut rng)?;
+            dml += l.dml;
+            cc += l.cc;
+            dec += l.dec;
+            total += l.total.to_scalar::<f32>()? as f64;
+        }
+        let steps = cfg.steps_per_epoch as f64;
+        let mut fig_rng = derived_rng(seed, purpose::ENCODER_FIGURES, epoch as u64);
+        let (r_off, r_rel) = separation(&nets.encoder, datasets, models, cfg, &mut fig_rng)?;
+        let mut extra = vec![checkpoint::values("epoch", &[epoch as f64])];
+        extra.extend(opt.state("adam")?);
+        checkpoint::save(&ckpt, &checkpoint::collect(&named, extra))?;
+        csv.row(&format!(
+            "{epoch},{},{},{},{},{},{},{r_off},{r_rel}",
+            opt.steps(),
+            opt.lr,
+            dml / steps,
+            cc / steps,
+            dec / steps,
+            total / steps
+        ))?;
+        bar.inc();
+        bar.message(&format!(
+            "dml {:.3} cc {:.3} dec {:.3} ratio {r_off:.2}/{r_rel:.2}",
+            dml / steps,
+            cc / steps,
+            dec / steps
+        ));
+    }
+    checkpoint::save(
+        &paths.encoder(),
+        &checkpoint::collect(&checkpoint::named("encoder", &nets.encoder.vars()), vec![]),
+    )?;
+    bar.finish();
+    Ok(nets.encoder)
+}
