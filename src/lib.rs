@@ -5,6 +5,7 @@
 
 pub mod adapt;
 pub mod algo;
+pub mod collect;
 pub mod config;
 pub mod data;
 pub mod env;

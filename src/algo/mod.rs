@@ -1,7 +1,6 @@
 //! Learning algorithms: CPO for dataset collection, the per-task models, the context encoder,
 //! context CPQ and the safe in-distribution adaptation.
 
-pub mod collect;
 pub mod cost_model;
 pub mod cpo;
 pub mod cpq;

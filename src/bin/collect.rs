@@ -2,7 +2,7 @@
 //! summarises and validates a file.
 
 use clap::{Args, Parser, Subcommand};
-use costa::algo::collect::{
+use costa::collect::{
     collect_task, CollectError, CollectSettings, EpochStats, Progress, TaskFiles,
 };
 use costa::data;

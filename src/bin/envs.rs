@@ -3,7 +3,7 @@
 //! against the environments).
 
 use clap::{Parser, Subcommand, ValueEnum};
-use costa::algo::collect::{CollectSettings, Learner};
+use costa::collect::{CollectSettings, Learner};
 use costa::env::rollout::{
     read_actions_csv, read_state_json, replay, run_episodes, step_csv_header, step_csv_row,
     Horizon, Policy, SimplePolicy, VecEnv,
