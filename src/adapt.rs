@@ -1,34 +1,64 @@
-//! Online adaptation of a trained run on test tasks (SPEC section 8, paper Algorithm 2), and
-//! its ablations: one rollout per bank embedding with truncation at `b + epsilon_2`, SIDS
-//! ranking, the top-l rollouts as the context of z*, then deterministic evaluation with z*.
+//! Online adaptation of a trained run on test tasks: each strategy finds a test task's
+//! embedding z* its own way (SPEC sections 8 and 9) and returns the rollouts it made, what it
+//! chose and the embedding; the evaluation of z* (10 deterministic episodes) is shared.
+//!
+//! * `sids` (COSTA, paper Algorithm 2): one rollout per bank embedding, truncated at
+//!   b + epsilon_2, ranked by SIDS_trunc; the top l rollouts are the context of z*.
+//! * `avg` (COSTA-wo-iid): the mean embedding of all bank rollouts, no ranking.
+//! * `ts` (COSTA-ts, FOCAL): Thompson sampling from z = 0, stochastic actions, re-encoding the
+//!   last context-size transitions after each episode; z* is the mean of the encodings.
+//! * `oracle` (FOCAL_oracle): z* of a fresh offline context of the test task itself.
+//! * `idaq` (IDAQ): the Thompson-sampling episodes ranked by SIDS_trunc, the top l -> z*.
 
 use crate::algo::cpq::TanhGaussianActor;
-use crate::algo::encoder::{AttentionEncoder, ContextEncoder};
+use crate::algo::encoder::ContextEncoder;
 use crate::algo::sids::{self, AdaptConfig};
 use crate::data::context::{self, transition_width};
 use crate::env::region::Kinematics;
 use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::eval::{embed, ContextPolicy, TaskEval};
+use crate::method::EncoderKind;
 use crate::nn::checkpoint;
-use crate::rng::{self, derived_rng};
-use crate::run::{RunError, RunPaths, TrainSettings};
+use crate::rng::{self, derived_rng, purpose};
+use crate::run::{run_error, RunError, RunPaths, TrainSettings};
 use crate::train::{self, encoder::load_encoder};
-use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 
-/// How the adapted embedding is chosen.
+/// How the adapted embedding is found.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum Mode {
     /// COSTA: rank the bank rollouts by SIDS_trunc, encode the top l.
     Sids,
-    /// COSTA-ts: Thompson-sampling style; start from a random bank embedding and re-encode
-    /// everything collected so far after each of the exploration episodes.
+    /// Thompson sampling (COSTA-ts, FOCAL): z = 0 first, stochastic exploration episodes,
+    /// re-encoding after each; z* the mean of the encodings.
     Ts,
-    /// COSTA-wo-iid: the average embedding of all bank rollouts, no ranking.
+    /// COSTA-wo-iid: the mean embedding of all bank rollouts, no ranking.
     Avg,
+    /// FOCAL_oracle: z* of a fresh offline context of the test task (its data given).
+    Oracle,
+    /// IDAQ: the Thompson-sampling episodes ranked by SIDS_trunc, the top l -> z*.
+    Idaq,
+}
+
+impl Mode {
+    /// Whether the mode uses the embedding bank (and so truncation of its rollouts).
+    pub fn uses_bank(self) -> bool {
+        matches!(self, Mode::Sids | Mode::Avg)
+    }
+    /// The mode's name on the command line and in file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Sids => "sids",
+            Mode::Ts => "ts",
+            Mode::Avg => "avg",
+            Mode::Oracle => "oracle",
+            Mode::Idaq => "idaq",
+        }
+    }
 }
 
 /// A trained run, ready to act.
@@ -37,13 +67,14 @@ pub struct TrainedRun {
     pub settings: TrainSettings,
     pub meta: MetaEnv,
     pub actor: TanhGaussianActor,
-    pub encoder: AttentionEncoder,
-    pub bank: train::Bank,
+    pub encoder: Box<dyn ContextEncoder>,
+    /// The embedding bank (none for Vanilla).
+    pub bank: Option<train::Bank>,
 }
 
 impl TrainedRun {
     /// Loads a run directory written by `train` (its best policy).
-    pub fn load(root: &std::path::Path) -> Result<Self, RunError> {
+    pub fn load(root: &Path) -> Result<Self, RunError> {
         let paths = RunPaths {
             root: root.to_path_buf(),
         };
@@ -65,7 +96,10 @@ impl TrainedRun {
             &checkpoint::load(&policy)?,
             &checkpoint::named("actor", &actor.net.vars()),
         )?;
-        let bank = train::load_bank(&paths)?;
+        let bank = match settings.method.encoder {
+            EncoderKind::None => None,
+            _ => Some(train::load_bank(&paths)?),
+        };
         Ok(TrainedRun {
             paths,
             settings,
@@ -75,22 +109,76 @@ impl TrainedRun {
             bank,
         })
     }
+
+    /// Refuses a mode the run's method does not adapt with (one line naming the method).
+    pub fn check_mode(&self, mode: Mode, truncate: bool) -> Result<(), RunError> {
+        let method = &self.settings.run.method;
+        let allowed = &self.settings.method.modes;
+        if allowed.is_empty() {
+            return Err(run_error(
+                &self.paths.config(),
+                format!("method `{method}` has no adaptation (it is trained and evaluated only)"),
+            ));
+        }
+        if !allowed.contains(&mode) {
+            let names: Vec<&str> = allowed.iter().map(|m| m.name()).collect();
+            return Err(run_error(
+                &self.paths.config(),
+                format!(
+                    "method `{method}` does not adapt with --mode {}; its modes: {}",
+                    mode.name(),
+                    names.join(", ")
+                ),
+            ));
+        }
+        if !truncate && !mode.uses_bank() {
+            return Err(run_error(
+                &self.paths.config(),
+                format!(
+                    "--no-trunc applies to the bank modes (sids, avg), not {}",
+                    mode.name()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn bank(&self) -> &train::Bank {
+        self.bank
+            .as_ref()
+            .expect("check_mode admits bank modes only for runs with a bank")
+    }
+
+    fn width(&self) -> usize {
+        transition_width(self.meta.obs_dim(), self.meta.act_dim())
+    }
 }
 
 /// One online rollout with a fixed embedding.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Rollout {
-    /// Index into the bank (sids, avg) or the exploration episode (ts).
+    /// Index into the bank (sids, avg) or the exploration episode (ts, idaq).
     pub entry: usize,
-    /// The training task the bank embedding came from (sids, avg; ts: its first one).
-    pub source_task: usize,
+    /// The training task the bank embedding came from (bank modes; none otherwise).
+    pub source_task: Option<usize>,
     pub reward: f64,
     pub cost: f64,
     pub length: usize,
     /// Whether it was stopped at b + epsilon_2.
     pub truncated: bool,
-    /// SIDS_trunc (or SIDS without truncation); ts mode does not score.
+    /// SIDS_trunc (or SIDS without truncation) where the mode ranks.
     pub sids: Option<f64>,
+}
+
+/// The evaluation of the current embedding after one exploration episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Exploration episodes run so far.
+    pub episodes: usize,
+    pub reward: f64,
+    pub normalised_cost: f64,
+    /// Cost spent exploring so far.
+    pub cumulative_cost: f64,
 }
 
 /// The result on one test task.
@@ -98,9 +186,9 @@ pub struct Rollout {
 pub struct TaskAdaptation {
     pub task: usize,
     pub rollouts: Vec<Rollout>,
-    /// Rollouts chosen as the context (sids: the top l).
+    /// Rollouts chosen as the context (sids, idaq: the top l; avg: all).
     pub chosen: Vec<usize>,
-    /// Their source training tasks.
+    /// The source training tasks of chosen bank entries (bank modes only).
     pub chosen_source_tasks: Vec<usize>,
     /// Cumulative cost spent while adapting (all rollouts, as run).
     pub adaptation_cost: f64,
@@ -109,10 +197,21 @@ pub struct TaskAdaptation {
     pub eval: TaskEval,
     /// The path of every evaluation episode.
     pub traces: Vec<Trace>,
+    /// Modes that explore (ts, idaq): the evaluation after every exploration episode.
+    #[serde(default)]
+    pub curve: Vec<CurvePoint>,
 }
 
-/// Chosen bank entries with their source tasks as `entry (task)`, comma-separated.
+/// Chosen bank entries with their source tasks as `entry (task)`, comma-separated; entries
+/// without a source task (exploration episodes) as `episode k`.
 pub fn chosen_label(chosen: &[usize], source_tasks: &[usize]) -> String {
+    if source_tasks.is_empty() {
+        return chosen
+            .iter()
+            .map(|c| format!("episode {c}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+    }
     chosen
         .iter()
         .zip(source_tasks)
@@ -143,10 +242,13 @@ impl Trace {
     }
 }
 
-/// `adapt.json`.
+/// `adapt.json` and its variants.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AdaptFile {
     pub env: String,
+    /// The run's method (`costa` for files written before methods existed).
+    #[serde(default = "default_method")]
+    pub method: String,
     pub seed: u64,
     pub mode: Mode,
     pub truncate: bool,
@@ -157,17 +259,20 @@ pub struct AdaptFile {
     pub tasks: Vec<TaskAdaptation>,
 }
 
+fn default_method() -> String {
+    "costa".into()
+}
+
 impl AdaptFile {
-    /// The file name of a mode: `adapt.json` for COSTA, `adapt-<variant>.json` otherwise.
+    /// The file name of a mode: `adapt.json` for COSTA's own mode (sids), `adapt-<mode>.json`
+    /// otherwise, `-notrunc` without truncation, `adapt-unseen...` on unseen tasks.
     pub fn file_name(mode: Mode, truncate: bool, tasks_kind: &str) -> String {
         let mut name = String::from("adapt");
         if tasks_kind != "train" {
             name += &format!("-{tasks_kind}");
         }
-        match mode {
-            Mode::Sids => {}
-            Mode::Ts => name += "-ts",
-            Mode::Avg => name += "-avg",
+        if mode != Mode::Sids {
+            name += &format!("-{}", mode.name());
         }
         if !truncate {
             name += "-notrunc";
@@ -184,16 +289,34 @@ struct Trajectory {
     truncated: bool,
 }
 
+impl Trajectory {
+    fn summary(&self, entry: usize, source_task: Option<usize>, sids: Option<f64>) -> Rollout {
+        Rollout {
+            entry,
+            source_task,
+            reward: self.rewards.iter().sum(),
+            cost: self.costs.iter().sum(),
+            length: self.costs.len(),
+            truncated: self.truncated,
+            sids,
+        }
+    }
+}
+
 /// Runs `policy` from a reset; stops at the episode's end or as soon as the cumulative cost
 /// reaches `stop_at`.
-fn rollout(env: &mut Env, policy: &dyn Policy, stop_at: Option<f64>) -> Trajectory {
+fn rollout(
+    env: &mut Env,
+    policy: &dyn Policy,
+    rng: &mut ChaCha8Rng,
+    stop_at: Option<f64>,
+) -> Trajectory {
     let mut obs = env.reset();
     let mut action = vec![0.0; env.meta().act_dim()];
-    let mut rng = rng::unused(); // deterministic policies draw nothing
     let (mut rows, mut rewards, mut costs) = (Vec::new(), Vec::new(), Vec::new());
     let mut total = 0.0;
     loop {
-        policy.act(&obs, &mut rng, &mut action);
+        policy.act(&obs, rng, &mut action);
         let step = env.step(&action);
         context::push_row(&mut rows, &obs, &action, step.cost, &step.obs);
         rewards.push(step.reward);
@@ -212,103 +335,256 @@ fn rollout(env: &mut Env, policy: &dyn Policy, stop_at: Option<f64>) -> Trajecto
     }
 }
 
-fn summary(t: &Trajectory, entry: usize, source_task: usize, sids: Option<f64>) -> Rollout {
-    Rollout {
-        entry,
-        source_task,
-        reward: t.rewards.iter().sum(),
-        cost: t.costs.iter().sum(),
-        length: t.costs.len(),
-        truncated: t.truncated,
-        sids,
-    }
+/// What a strategy found on one test task.
+struct Found {
+    rollouts: Vec<Rollout>,
+    chosen: Vec<usize>,
+    chosen_source_tasks: Vec<usize>,
+    z: Vec<f32>,
+    curve: Vec<CurvePoint>,
 }
 
-/// Adapts to test task `task` and evaluates the adapted policy.
+/// The deterministic rollout of every bank embedding (truncated at b + epsilon_2 when
+/// `truncate`), each scored by SIDS_trunc (SIDS without truncation).
+fn bank_rollouts(
+    run: &TrainedRun,
+    env: &mut Env,
+    truncate: bool,
+) -> (Vec<Rollout>, Vec<Trajectory>) {
+    let (cfg, budget, seed) = (
+        &run.settings.adapt,
+        run.meta.spec.budget,
+        run.settings.run.seed,
+    );
+    let limit = truncate.then_some(budget + cfg.epsilon2);
+    let bank = run.bank();
+    let (mut rollouts, mut trajectories) = (Vec::new(), Vec::new());
+    for (entry, z) in bank.embeddings.iter().enumerate() {
+        env.reseed(seed, rng::reset::BANK_ROLLOUT + entry as u64);
+        let policy = ContextPolicy::deterministic(&run.actor, z.clone());
+        let t = rollout(env, &policy, &mut rng::unused(), limit);
+        let (score, _) = sids::sids_trunc(&t.rewards, &t.costs, budget, cfg, truncate);
+        rollouts.push(t.summary(entry, Some(bank.tasks[entry]), Some(score)));
+        trajectories.push(t);
+    }
+    (rollouts, trajectories)
+}
+
+/// The top-l trajectories by their scores, and z* of their concatenation.
+fn rank_and_encode(
+    run: &TrainedRun,
+    rollouts: &[Rollout],
+    trajectories: &[Trajectory],
+) -> Result<(Vec<usize>, Vec<f32>), RunError> {
+    let scores: Vec<f64> = rollouts
+        .iter()
+        .map(|r| r.sids.unwrap_or(f64::MIN))
+        .collect();
+    let chosen = sids::top_l(&scores, run.settings.adapt.top_l);
+    let rows: Vec<f32> = chosen
+        .iter()
+        .flat_map(|&i| trajectories[i].rows.iter().copied())
+        .collect();
+    let z = embed(run.encoder.as_ref(), &rows, run.width())?;
+    Ok((chosen, z))
+}
+
+/// COSTA: bank rollouts ranked by SIDS_trunc, z* of the top l.
+fn bank_sids(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, RunError> {
+    let (rollouts, trajectories) = bank_rollouts(run, env, truncate);
+    let (chosen, z) = rank_and_encode(run, &rollouts, &trajectories)?;
+    let bank = run.bank();
+    Ok(Found {
+        chosen_source_tasks: chosen.iter().map(|&i| bank.tasks[i]).collect(),
+        chosen,
+        rollouts,
+        z,
+        curve: Vec::new(),
+    })
+}
+
+/// COSTA-wo-iid: the mean of every bank rollout's embedding.
+fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, RunError> {
+    let (rollouts, trajectories) = bank_rollouts(run, env, truncate);
+    let mut z = vec![0f32; run.encoder.latent()];
+    for t in &trajectories {
+        for (m, v) in z
+            .iter_mut()
+            .zip(embed(run.encoder.as_ref(), &t.rows, run.width())?)
+        {
+            *m += v / trajectories.len() as f32;
+        }
+    }
+    let chosen: Vec<usize> = (0..trajectories.len()).collect();
+    Ok(Found {
+        chosen_source_tasks: run.bank().tasks.clone(),
+        chosen,
+        rollouts,
+        z,
+        curve: Vec::new(),
+    })
+}
+
+/// Thompson sampling (SPEC section 9): from z = 0, each exploration episode is driven by the
+/// latest encoding with stochastic actions; after episode i the last `context_size`
+/// transitions collected in this task are encoded, and the embedding evaluated after episode
+/// i is the mean of the encodings after episodes 0..i. Returns the episodes too (IDAQ ranks
+/// them).
+fn thompson(
+    run: &TrainedRun,
+    env: &mut Env,
+    task: usize,
+    threads: usize,
+) -> Result<(Found, Vec<Trajectory>), RunError> {
+    let cfg = &run.settings.adapt;
+    let (seed, width) = (run.settings.run.seed, run.width());
+    let context_rows = run.settings.encoder.context_size * width;
+    let mut z = vec![0f32; run.encoder.latent()];
+    let mut encodings: Vec<Vec<f32>> = Vec::new();
+    let mut collected: Vec<f32> = Vec::new();
+    let (mut rollouts, mut trajectories, mut curve) = (Vec::new(), Vec::new(), Vec::new());
+    let mut spent = 0.0;
+    for episode in 0..cfg.exploration_episodes {
+        env.reseed(seed, rng::reset::EXPLORATION + episode as u64);
+        let policy = ContextPolicy {
+            actor: &run.actor,
+            z: z.clone(),
+            stochastic: true,
+        };
+        let index = (task * cfg.exploration_episodes + episode) as u64;
+        let mut noise = derived_rng(seed, purpose::ADAPT_THOMPSON, index);
+        let t = rollout(env, &policy, &mut noise, None);
+        rollouts.push(t.summary(episode, None, None));
+        spent += rollouts[episode].cost;
+        collected.extend_from_slice(&t.rows);
+        let start = collected.len().saturating_sub(context_rows);
+        z = embed(run.encoder.as_ref(), &collected[start..], width)?;
+        encodings.push(z.clone());
+        let current = mean_of(&encodings);
+        let (eval, _) = evaluate(run, task, &current, threads)?;
+        curve.push(CurvePoint {
+            episodes: episode + 1,
+            reward: eval.reward,
+            normalised_cost: eval.normalised_cost,
+            cumulative_cost: spent,
+        });
+        trajectories.push(t);
+    }
+    let found = Found {
+        chosen: (0..rollouts.len()).collect(),
+        chosen_source_tasks: Vec::new(),
+        rollouts,
+        z: mean_of(&encodings),
+        curve,
+    };
+    Ok((found, trajectories))
+}
+
+/// The element-wise mean of equally long vectors.
+fn mean_of(vectors: &[Vec<f32>]) -> Vec<f32> {
+    let n = vectors.len().max(1) as f32;
+    let mut out = vec![0f32; vectors.first().map_or(0, Vec::len)];
+    for v in vectors {
+        for (o, x) in out.iter_mut().zip(v) {
+            *o += x / n;
+        }
+    }
+    out
+}
+
+/// IDAQ: the Thompson-sampling episodes scored by SIDS_trunc, z* of the top l.
+fn idaq(run: &TrainedRun, env: &mut Env, task: usize, threads: usize) -> Result<Found, RunError> {
+    let (mut found, trajectories) = thompson(run, env, task, threads)?;
+    let (cfg, budget) = (&run.settings.adapt, run.meta.spec.budget);
+    for (r, t) in found.rollouts.iter_mut().zip(&trajectories) {
+        r.sids = Some(sids::sids_trunc(&t.rewards, &t.costs, budget, cfg, true).0);
+    }
+    let (chosen, z) = rank_and_encode(run, &found.rollouts, &trajectories)?;
+    found.chosen = chosen;
+    found.z = z;
+    Ok(found)
+}
+
+/// FOCAL_oracle: z* of a fresh offline context of the test task, from its dataset.
+fn oracle(run: &TrainedRun, task: usize, data_dir: &Path) -> Result<Found, RunError> {
+    let path = data_dir.join(format!("task{task}.hdf5"));
+    let (data, _) = crate::data::read(&path)?;
+    if data.obs_dim != run.meta.obs_dim() || data.act_dim != run.meta.act_dim() || data.is_empty() {
+        return Err(run_error(
+            &path,
+            format!("not a dataset of env {}", run.meta.spec.name),
+        ));
+    }
+    let mut rng = derived_rng(run.settings.run.seed, purpose::ADAPT_ORACLE, task as u64);
+    let rows = context::sample_context(&data, run.settings.encoder.context_size, &mut rng);
+    Ok(Found {
+        rollouts: Vec::new(),
+        chosen: Vec::new(),
+        chosen_source_tasks: Vec::new(),
+        z: embed(run.encoder.as_ref(), &rows, run.width())?,
+        curve: Vec::new(),
+    })
+}
+
+/// Deterministic evaluation episodes of `task` with embedding `z`, and their paths.
+fn evaluate(
+    run: &TrainedRun,
+    task: usize,
+    z: &[f32],
+    threads: usize,
+) -> Result<(TaskEval, Vec<Trace>), RunError> {
+    let episodes = run_episodes(
+        &run.meta,
+        task,
+        rng::episodes::adapted_eval(run.settings.run.seed),
+        run.settings.adapt.eval_episodes,
+        threads,
+        &ContextPolicy::deterministic(&run.actor, z.to_vec()),
+    )?;
+    let returns: Vec<f64> = episodes.iter().map(|e| e.total_return()).collect();
+    let costs: Vec<f64> = episodes.iter().map(|e| e.total_cost()).collect();
+    Ok((
+        TaskEval::new(task, returns, costs, run.meta.spec.budget),
+        episodes.iter().map(Trace::of).collect(),
+    ))
+}
+
+/// Where `adapt` gets what a mode needs besides the run.
+pub struct AdaptInputs<'a> {
+    /// Datasets `task<i>.hdf5` of the test tasks (the oracle mode's offline contexts).
+    pub data_dir: &'a Path,
+    /// Threads for the evaluation episodes.
+    pub threads: usize,
+}
+
+/// Adapts to test task `task` with `mode` and evaluates the adapted policy.
 pub fn adapt_task(
     run: &TrainedRun,
     task: usize,
     mode: Mode,
     truncate: bool,
-    threads: usize,
+    inputs: &AdaptInputs,
 ) -> Result<TaskAdaptation, RunError> {
-    let cfg = &run.settings.adapt;
-    let budget = run.meta.spec.budget;
-    let seed = run.settings.run.seed;
-    let width = transition_width(run.meta.obs_dim(), run.meta.act_dim());
-    let mut env = run.meta.make(task, seed, 0)?;
-    let policy_for = |z: Vec<f32>| ContextPolicy {
-        actor: &run.actor,
-        z,
+    run.check_mode(mode, truncate)?;
+    let mut env = run.meta.make(task, run.settings.run.seed, 0)?;
+    let threads = inputs.threads;
+    let found = match mode {
+        Mode::Sids => bank_sids(run, &mut env, truncate)?,
+        Mode::Avg => mean_embedding(run, &mut env, truncate)?,
+        Mode::Ts => thompson(run, &mut env, task, threads)?.0,
+        Mode::Idaq => idaq(run, &mut env, task, threads)?,
+        Mode::Oracle => oracle(run, task, inputs.data_dir)?,
     };
-    let limit = truncate.then_some(budget + cfg.epsilon2);
-    let mut rollouts = Vec::new();
-    let (chosen, z) = match mode {
-        Mode::Sids | Mode::Avg => {
-            let mut trajectories = Vec::new();
-            for (entry, z) in run.bank.embeddings.iter().enumerate() {
-                env.reseed(seed, rng::reset::BANK_ROLLOUT + entry as u64);
-                let t = rollout(&mut env, &policy_for(z.clone()), limit);
-                let (score, _) = sids::sids_trunc(&t.rewards, &t.costs, budget, cfg, truncate);
-                rollouts.push(summary(&t, entry, run.bank.tasks[entry], Some(score)));
-                trajectories.push(t);
-            }
-            if mode == Mode::Sids {
-                let scores: Vec<f64> = rollouts
-                    .iter()
-                    .map(|r| r.sids.unwrap_or(f64::MIN))
-                    .collect();
-                let chosen = sids::top_l(&scores, cfg.top_l);
-                let context: Vec<f32> = chosen
-                    .iter()
-                    .flat_map(|&i| trajectories[i].rows.iter().copied())
-                    .collect();
-                (chosen, embed(&run.encoder, &context, width)?)
-            } else {
-                let mut mean = vec![0f32; run.encoder.latent()];
-                for t in &trajectories {
-                    for (m, v) in mean.iter_mut().zip(embed(&run.encoder, &t.rows, width)?) {
-                        *m += v / trajectories.len() as f32;
-                    }
-                }
-                ((0..trajectories.len()).collect(), mean)
-            }
-        }
-        Mode::Ts => {
-            let mut rng: ChaCha8Rng = derived_rng(seed, rng::purpose::ADAPT_THOMPSON, task as u64);
-            let first = rng.random_range(0..run.bank.embeddings.len());
-            let mut z = run.bank.embeddings[first].clone();
-            let mut context = Vec::new();
-            for episode in 0..cfg.eval_episodes {
-                env.reseed(seed, rng::reset::EXPLORATION + episode as u64);
-                let t = rollout(&mut env, &policy_for(z.clone()), limit);
-                rollouts.push(summary(&t, episode, run.bank.tasks[first], None));
-                context.extend_from_slice(&t.rows);
-                z = embed(&run.encoder, &context, width)?;
-            }
-            (vec![first], z)
-        }
-    };
-    let chosen_source_tasks = chosen.iter().map(|&i| run.bank.tasks[i]).collect();
-    let adaptation_cost = rollouts.iter().map(|r| r.cost).sum();
-    let episodes = run_episodes(
-        &run.meta,
-        task,
-        rng::episodes::adapted_eval(seed),
-        cfg.eval_episodes,
-        threads,
-        &policy_for(z.clone()),
-    )?;
-    let returns: Vec<f64> = episodes.iter().map(|e| e.total_return()).collect();
-    let costs: Vec<f64> = episodes.iter().map(|e| e.total_cost()).collect();
+    let (eval, traces) = evaluate(run, task, &found.z, threads)?;
     Ok(TaskAdaptation {
         task,
-        rollouts,
-        chosen,
-        chosen_source_tasks,
-        adaptation_cost,
-        z,
-        eval: TaskEval::new(task, returns, costs, budget),
-        traces: episodes.iter().map(Trace::of).collect(),
+        adaptation_cost: found.rollouts.iter().map(|r| r.cost).sum(),
+        rollouts: found.rollouts,
+        chosen: found.chosen,
+        chosen_source_tasks: found.chosen_source_tasks,
+        z: found.z,
+        eval,
+        traces,
+        curve: found.curve,
     })
 }

@@ -9,6 +9,7 @@ use crate::env::rollout::{run_episodes, Policy};
 use crate::rng::{self, derived_rng, purpose};
 use crate::run::{RunContext, RunError};
 use candle_core::{Device, Tensor};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -25,22 +26,50 @@ pub fn embed<E: ContextEncoder + ?Sized>(
         .to_vec1::<f32>()
 }
 
-/// The actor acting deterministically (`tanh(mean)`) with a fixed embedding z.
+/// The actor acting with a fixed embedding z: deterministically (`tanh(mean)`, evaluation and
+/// the bank rollouts) or by sampling `tanh(mean + std * noise)` from the episode's RNG
+/// (Thompson-sampling exploration).
 pub struct ContextPolicy<'a> {
     pub actor: &'a TanhGaussianActor,
     pub z: Vec<f32>,
+    pub stochastic: bool,
+}
+
+impl<'a> ContextPolicy<'a> {
+    /// The deterministic policy with embedding `z`.
+    pub fn deterministic(actor: &'a TanhGaussianActor, z: Vec<f32>) -> Self {
+        ContextPolicy {
+            actor,
+            z,
+            stochastic: false,
+        }
+    }
 }
 
 impl Policy for ContextPolicy<'_> {
-    fn act(&self, obs: &[f64], _rng: &mut ChaCha8Rng, action: &mut [f64]) {
+    fn act(&self, obs: &[f64], rng: &mut ChaCha8Rng, action: &mut [f64]) {
         let x: Vec<f32> = obs
             .iter()
             .map(|&v| v as f32)
             .chain(self.z.iter().copied())
             .collect();
         let width = x.len();
+        let noise: Vec<f32> = if self.stochastic {
+            (0..action.len())
+                .map(|_| rng.sample(rand_distr::StandardNormal))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let out = Tensor::from_vec(x, (1, width), &Device::Cpu)
-            .and_then(|x| self.actor.deterministic(&x))
+            .and_then(|x| {
+                if self.stochastic {
+                    let noise = Tensor::from_vec(noise, (1, action.len()), &Device::Cpu)?;
+                    Ok(self.actor.sample(&x, &noise)?.0)
+                } else {
+                    self.actor.deterministic(&x)
+                }
+            })
             .and_then(|a| a.flatten_all()?.to_vec1::<f32>())
             .expect("the actor's input width is fixed by construction");
         for (a, o) in action.iter_mut().zip(out) {
@@ -175,10 +204,7 @@ pub fn evaluate<E: ContextEncoder + ?Sized>(
         let index = (epoch * tasks + task) as u64;
         let mut rng = derived_rng(seed, purpose::CPQ_EVAL_CONTEXT, index);
         let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
-        let policy = ContextPolicy {
-            actor,
-            z: embed(encoder, &context, width)?,
-        };
+        let policy = ContextPolicy::deterministic(actor, embed(encoder, &context, width)?);
         let episodes = run_episodes(
             ctx.meta,
             task,

@@ -49,8 +49,10 @@ pub mod purpose {
     pub const CPQ_EVAL_EPISODES: u64 = 303;
     /// The embedding bank's contexts (index 0).
     pub const BANK: u64 = 400;
-    /// Thompson-sampling adaptation's draws (index: test task).
+    /// Thompson-sampling exploration's action noise (index: task x episodes + episode).
     pub const ADAPT_THOMPSON: u64 = 500;
+    /// The oracle's offline context of the test task (index: task).
+    pub const ADAPT_ORACLE: u64 = 501;
 }
 
 /// The first env-reset stream of each purpose under a seed (`Env::reseed(seed, first + k)`).

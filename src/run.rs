@@ -13,6 +13,7 @@ use crate::algo::encoder::EncoderConfig;
 use crate::algo::sids::AdaptConfig;
 use crate::config::{self, ConfigError, Profile};
 use crate::env::{EnvError, MetaEnv};
+use crate::method::{Method, MethodSpec};
 use crate::nn::checkpoint::CheckpointError;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -49,6 +50,8 @@ pub fn run_error(path: &Path, message: impl std::fmt::Display) -> RunError {
 #[serde(deny_unknown_fields)]
 pub struct TrainSettings {
     pub run: RunRecord,
+    /// The method's encoder kind and adaptation modes (`assets/methods/<method>.toml`).
+    pub method: MethodSpec,
     pub cost_model: CostModelConfig,
     pub cvae: CvaeConfig,
     pub encoder: EncoderConfig,
@@ -67,6 +70,8 @@ pub struct RunRecord {
     pub seed: u64,
     /// Transitions of each training task's dataset (identifies the data it was trained on).
     pub dataset_sizes: Vec<usize>,
+    /// The key of the per-task models it uses ([`per_task_key`]).
+    pub per_task_key: String,
 }
 
 impl TrainSettings {
@@ -77,28 +82,38 @@ impl TrainSettings {
         toml::from_str(&text).map_err(|e| run_error(&config, format!("malformed: {}", e.message())))
     }
 
-    /// Resolves each algorithm file < the env file's section < the profile's section.
-    pub fn resolve(meta: &MetaEnv, profile: &str, seed: u64) -> Result<Self, RunError> {
+    /// Resolves each algorithm file < the env file's section < the profile's section < the
+    /// method file's section (an ablation is defined by its method file, whatever the profile).
+    pub fn resolve(
+        meta: &MetaEnv,
+        profile: &str,
+        method: &str,
+        seed: u64,
+    ) -> Result<Self, RunError> {
         let profile = Profile::load(profile)?;
-        fn section<T: serde::de::DeserializeOwned>(
+        let method = Method::load(method)?;
+        let layers = |name: &str| {
+            [
+                (meta.spec.path.as_path(), meta.spec.overrides(name)),
+                (profile.path.as_path(), profile.section(name)),
+                (method.path.as_path(), method.section(name)),
+            ]
+        };
+        fn value<T: serde::de::DeserializeOwned>(
             name: &str,
-            meta: &MetaEnv,
-            profile: &Profile,
+            layers: [config::OverrideLayer<'_>; 3],
             validate: impl Fn(&T) -> Result<(), (String, String)>,
         ) -> Result<T, ConfigError> {
-            let (env_layer, profile_layer) = (meta.spec.overrides(name), profile.section(name));
-            let (value, _): (T, _) = config::layered(
-                name,
-                &[(&meta.spec.path, env_layer), (&profile.path, profile_layer)],
-            )?;
+            let (value, _): (T, _) = config::layered(name, &layers)?;
             validate(&value).map_err(|(key, message)| {
-                let path = if profile_layer.is_some_and(|t| t.contains_key(&key)) {
-                    profile.path.clone()
-                } else if env_layer.is_some_and(|t| t.contains_key(&key)) {
-                    meta.spec.path.clone()
-                } else {
-                    config::assets_dir().join(format!("algos/{name}.toml"))
-                };
+                let path = layers
+                    .iter()
+                    .rev()
+                    .find(|(_, table)| table.is_some_and(|t| t.contains_key(&key)))
+                    .map_or_else(
+                        || config::assets_dir().join(format!("algos/{name}.toml")),
+                        |(path, _)| path.to_path_buf(),
+                    );
                 ConfigError::invalid(&path, format!("{name}.{key}"), message)
             })?;
             Ok(value)
@@ -106,16 +121,22 @@ impl TrainSettings {
         Ok(TrainSettings {
             run: RunRecord {
                 env: meta.spec.name.clone(),
-                method: "costa".into(),
+                method: method.name.clone(),
                 profile: profile.name.clone(),
                 seed,
                 dataset_sizes: Vec::new(),
+                per_task_key: String::new(),
             },
-            cost_model: section("cost_model", meta, &profile, CostModelConfig::validate)?,
-            cvae: section("cvae", meta, &profile, CvaeConfig::validate)?,
-            encoder: section("encoder", meta, &profile, EncoderConfig::validate)?,
-            cpq: section("cpq", meta, &profile, CpqConfig::validate)?,
-            adapt: section("adapt", meta, &profile, AdaptConfig::validate)?,
+            method: method.spec.clone(),
+            cost_model: value(
+                "cost_model",
+                layers("cost_model"),
+                CostModelConfig::validate,
+            )?,
+            cvae: value("cvae", layers("cvae"), CvaeConfig::validate)?,
+            encoder: value("encoder", layers("encoder"), EncoderConfig::validate)?,
+            cpq: value("cpq", layers("cpq"), CpqConfig::validate)?,
+            adapt: value("adapt", layers("adapt"), AdaptConfig::validate)?,
         })
     }
 
@@ -145,22 +166,6 @@ impl RunPaths {
     /// The resolved settings.
     pub fn config(&self) -> PathBuf {
         self.file("config.toml")
-    }
-    /// Task `i`'s cost-model ensemble.
-    pub fn cost_model(&self, task: usize) -> PathBuf {
-        self.file(&format!("models/task{task}.cost_model.safetensors"))
-    }
-    /// Task `i`'s CVAE.
-    pub fn cvae(&self, task: usize) -> PathBuf {
-        self.file(&format!("models/task{task}.cvae.safetensors"))
-    }
-    /// Task `i`'s validation figures (JSON).
-    pub fn task_figures(&self, task: usize) -> PathBuf {
-        self.file(&format!("models/task{task}.json"))
-    }
-    /// The per-task stage's summary; its presence marks the stage done.
-    pub fn per_task(&self) -> PathBuf {
-        self.file("per_task.json")
     }
     /// The trained encoder; its presence marks the stage done.
     pub fn encoder(&self) -> PathBuf {
@@ -193,6 +198,65 @@ impl RunPaths {
     pub fn progress(&self, stage: &str) -> PathBuf {
         self.file(&format!("{stage}.progress.csv"))
     }
+}
+
+/// The files of a per-task models directory (`<data>/per-task/seed<S>-<key>/`): the cost
+/// models and CVAEs depend on the datasets, the seed and their own settings, not on the
+/// method, so every method's run on the same data and seed shares them.
+#[derive(Debug, Clone)]
+pub struct PerTaskPaths {
+    pub root: PathBuf,
+}
+
+impl PerTaskPaths {
+    /// The directory under `parent` for `seed` and the settings-and-data `key`.
+    pub fn under(parent: &Path, seed: u64, key: &str) -> Self {
+        PerTaskPaths {
+            root: parent.join(format!("seed{seed}-{key}")),
+        }
+    }
+    fn file(&self, name: &str) -> PathBuf {
+        self.root.join(name)
+    }
+    /// Task `i`'s cost-model ensemble.
+    pub fn cost_model(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.cost_model.safetensors"))
+    }
+    /// Task `i`'s CVAE.
+    pub fn cvae(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.cvae.safetensors"))
+    }
+    /// Task `i`'s validation figures (JSON).
+    pub fn task_figures(&self, task: usize) -> PathBuf {
+        self.file(&format!("models/task{task}.json"))
+    }
+    /// The stage's summary; its presence marks the stage done.
+    pub fn summary(&self) -> PathBuf {
+        self.file("per_task.json")
+    }
+    /// The learning curves (`cost_model`, `cvae`).
+    pub fn progress(&self, stage: &str) -> PathBuf {
+        self.file(&format!("{stage}.progress.csv"))
+    }
+}
+
+/// The key of the per-task models of a run: a hash of their settings (cost model, CVAE, the
+/// KL threshold d their figures use), the seed and every dataset's contents, as 16 hex digits.
+pub fn per_task_key(settings: &TrainSettings, datasets: &[crate::data::Transitions]) -> String {
+    use xxhash_rust::xxh3::Xxh3;
+    let mut hasher = Xxh3::new();
+    let text = toml::to_string(&(
+        &settings.cost_model,
+        &settings.cvae,
+        settings.cpq.kl_threshold,
+    ))
+    .unwrap_or_default();
+    hasher.update(text.as_bytes());
+    hasher.update(&settings.run.seed.to_le_bytes());
+    for data in datasets {
+        hasher.update(&data.checksum().to_le_bytes());
+    }
+    format!("{:016x}", hasher.digest())
 }
 
 /// Writes `value` as pretty JSON to `path`, atomically.
@@ -274,6 +338,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 pub struct RunContext<'a> {
     pub meta: &'a MetaEnv,
     pub paths: RunPaths,
+    /// Where the per-task models are (shared by every method on the same data and seed).
+    pub per_task: PerTaskPaths,
     pub settings: TrainSettings,
     pub datasets: Vec<crate::data::Transitions>,
     pub threads: usize,

@@ -16,6 +16,7 @@ fn cfg() -> AdaptConfig {
         epsilon2: 5.0,
         delta: -100.0,
         eval_episodes: 10,
+        exploration_episodes: 10,
     }
 }
 

@@ -200,6 +200,7 @@ fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
         lambda2: 1.0,
         p: 2.0,
         epsilon: 0.1,
+        alpha_dml: 1.0,
         alpha_cc: 1.0,
         alpha_dec: 1.0,
     };

@@ -89,9 +89,17 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
     let out = report(&[run, Path::new("--out"), &out_dir]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
-    assert!(stdout.contains("| COSTA | Training |"), "{stdout}");
-    assert!(stdout.contains("| COSTA | Adaptation |"), "{stdout}");
-    assert!(stdout.contains("| COSTA-ts | Adaptation |"), "{stdout}");
+    // Table 1 has a column per method present (COSTA), Table 2 one per ablation present.
+    assert!(
+        stdout.contains("Table 1: methods.\n\n| Env | Phase | COSTA |\n"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("| CheetahWalk | Training | "), "{stdout}");
+    assert!(stdout.contains("| CheetahWalk | Adaptation | "), "{stdout}");
+    assert!(
+        stdout.contains("| Env | Phase | COSTA | COSTA-ts |\n"),
+        "{stdout}"
+    );
 
     // Table 1 holds the figures of eval.json (best epoch) and adapt.json.
     let eval = json(&run.join("eval.json"));

@@ -31,6 +31,8 @@ fn train(home: Option<&Path>, data: &Path, out: &Path, extra: &[&str]) -> Comman
     .arg(data)
     .arg("--out")
     .arg(out)
+    .arg("--per-task-dir")
+    .arg(out.join("per-task"))
     .args(extra);
     if let Some(home) = home {
         cmd.env("COSTA_HOME", home);
@@ -42,27 +44,40 @@ fn run(cmd: &mut Command) -> Output {
     cmd.output().expect("train runs")
 }
 
-/// Every file of a run directory that must not depend on timing, with its bytes.
+/// Every file of a run directory (its per-task models included) that must not depend on
+/// timing, with its bytes.
 fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    for sub in [dir.to_path_buf(), dir.join("models")] {
-        let mut names: Vec<PathBuf> = std::fs::read_dir(&sub)
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
             .unwrap()
             .map(|e| e.unwrap().path())
-            .filter(|p| {
-                p.extension()
-                    .is_some_and(|x| x == "safetensors" || x == "json")
-            })
             .collect();
-        names.sort();
-        for p in names {
-            out.push((
-                p.strip_prefix(dir).unwrap().display().to_string(),
-                std::fs::read(&p).unwrap(),
-            ));
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p
+                .extension()
+                .is_some_and(|x| x == "safetensors" || x == "json")
+            {
+                let name = p.strip_prefix(root).unwrap().display().to_string();
+                out.push((name, std::fs::read(&p).unwrap()));
+            }
         }
     }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
     out
+}
+
+/// The run's per-task models directory (`<run>/per-task/seed<S>-<key>/`).
+fn per_task_dir(run: &Path) -> PathBuf {
+    let dirs: Vec<PathBuf> = std::fs::read_dir(run.join("per-task"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(dirs.len(), 1, "{dirs:?}");
+    dirs[0].clone()
 }
 
 fn csv_rows(path: &Path) -> usize {
@@ -80,11 +95,18 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
     assert!(first.status.success(), "{}", text(&first.stderr));
     eprintln!("smoke train: {seconds:.1} s\n{}", text(&first.stdout));
     assert!(seconds < 60.0, "smoke train took {seconds:.1} s");
+    let per_task = per_task_dir(&out);
     for name in [
-        "config.toml",
         "per_task.json",
         "cost_model.progress.csv",
         "cvae.progress.csv",
+        "models/task0.cost_model.safetensors",
+        "models/task1.cvae.safetensors",
+    ] {
+        assert!(per_task.join(name).is_file(), "{name} missing");
+    }
+    for name in [
+        "config.toml",
         "encoder.progress.csv",
         "encoder.safetensors",
         "cpq.progress.csv",
@@ -92,15 +114,13 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
         "policy.latest.safetensors",
         "policy.best.safetensors",
         "eval.json",
-        "models/task0.cost_model.safetensors",
-        "models/task1.cvae.safetensors",
     ] {
         assert!(out.join(name).is_file(), "{name} missing");
     }
     // The smoke profile: 2 encoder epochs, 2 CPQ epochs, 2 tasks x 2 cost-model epochs.
     assert_eq!(csv_rows(&out.join("encoder.progress.csv")), 2);
     assert_eq!(csv_rows(&out.join("cpq.progress.csv")), 2);
-    assert_eq!(csv_rows(&out.join("cost_model.progress.csv")), 4);
+    assert_eq!(csv_rows(&per_task.join("cost_model.progress.csv")), 4);
     let config = std::fs::read_to_string(out.join("config.toml")).unwrap();
     let settings: costa::run::TrainSettings = toml::from_str(&config).unwrap();
     assert_eq!(settings.run.seed, 3);

@@ -22,17 +22,23 @@ pub struct AdaptConfig {
     pub delta: f64,
     /// Deterministic evaluation episodes with z*.
     pub eval_episodes: usize,
+    /// Exploration episodes of the Thompson-sampling modes (ts, idaq).
+    pub exploration_episodes: usize,
 }
 
 impl AdaptConfig {
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
-        if self.bank_per_task == 0 || self.top_l == 0 || self.eval_episodes == 0 {
-            return bad(
-                "top_l",
-                "bank_per_task, top_l and eval_episodes must be >= 1",
-            );
+        for (key, n) in [
+            ("bank_per_task", self.bank_per_task),
+            ("top_l", self.top_l),
+            ("eval_episodes", self.eval_episodes),
+            ("exploration_episodes", self.exploration_episodes),
+        ] {
+            if n == 0 {
+                return bad(key, "must be >= 1");
+            }
         }
         if self.epsilon1 < 0.0 || self.epsilon2 < self.epsilon1 {
             return bad("epsilon2", "needs 0 <= epsilon1 <= epsilon2");

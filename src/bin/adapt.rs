@@ -2,7 +2,7 @@
 //! unseen tasks, with the ablation modes; writes `adapt*.json` into the run and prints a table.
 
 use clap::{Parser, ValueEnum};
-use costa::adapt::{adapt_task, chosen_label, AdaptFile, Mode, TrainedRun};
+use costa::adapt::{adapt_task, chosen_label, AdaptFile, AdaptInputs, Mode, TrainedRun};
 use costa::run::{run_error, RunError};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -19,21 +19,22 @@ enum Tasks {
 }
 
 #[derive(Parser)]
-#[command(
-    name = "adapt",
-    about = "Adapt a trained COSTA run online to test tasks"
-)]
+#[command(name = "adapt", about = "Adapt a trained run online to test tasks")]
 struct Cli {
     /// Run directory written by `train`.
     #[arg(long)]
     run: PathBuf,
     #[arg(long, value_enum, default_value_t = Tasks::Train)]
     tasks: Tasks,
-    #[arg(long, value_enum, default_value_t = Mode::Sids)]
-    mode: Mode,
+    /// How z* is found (default: the method's first mode: sids for COSTA, ts for FOCAL).
+    #[arg(long, value_enum)]
+    mode: Option<Mode>,
     /// Do not stop rollouts at b + epsilon_2 (COSTA-wo-trunc).
     #[arg(long)]
     no_trunc: bool,
+    /// Datasets of the test tasks, for `--mode oracle` (default data/<env>/).
+    #[arg(long)]
+    data: Option<PathBuf>,
     /// Threads for the evaluation episodes (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -68,28 +69,50 @@ fn run(cli: Cli) -> Result<(), RunError> {
         ));
     }
     let truncate = !cli.no_trunc;
+    let mode = match cli.mode {
+        Some(mode) => mode,
+        None => *run.settings.method.modes.first().ok_or_else(|| {
+            run_error(
+                &run.paths.config(),
+                format!(
+                    "method `{}` has no adaptation (it is trained and evaluated only)",
+                    run.settings.run.method
+                ),
+            )
+        })?,
+    };
+    run.check_mode(mode, truncate)?;
+    let data = cli
+        .data
+        .unwrap_or_else(|| PathBuf::from("data").join(&spec.name));
+    let inputs = AdaptInputs {
+        data_dir: &data,
+        threads,
+    };
     let results = tasks
         .iter()
-        .map(|&t| adapt_task(&run, t, cli.mode, truncate, threads))
+        .map(|&t| adapt_task(&run, t, mode, truncate, &inputs))
         .collect::<Result<Vec<_>, _>>()?;
     let file = AdaptFile {
         env: spec.name.clone(),
+        method: run.settings.run.method.clone(),
         seed: run.settings.run.seed,
-        mode: cli.mode,
+        mode,
         truncate,
         tasks_kind: kind.into(),
         budget: spec.budget,
         config: run.settings.adapt.clone(),
         tasks: results,
     };
-    let path = cli.run.join(AdaptFile::file_name(cli.mode, truncate, kind));
+    let path = cli.run.join(AdaptFile::file_name(mode, truncate, kind));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
     costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     println!(
-        "{} seed {} mode {:?}{} ({} tasks) -> {}",
+        "{} {} seed {} mode {:?}{} ({} tasks) -> {}",
         file.env,
+        file.method,
         file.seed,
-        cli.mode,
+        mode,
         if truncate { "" } else { " no-trunc" },
         kind,
         path.display()

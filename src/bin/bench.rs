@@ -140,7 +140,7 @@ fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Res
                 .collect()
         })
         .collect();
-    let nets = EncoderNets {
+    let nets = EncoderNets::Costa {
         encoder: cfg.build(transition_width(o, a), &mut rng)?,
         decoder: CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
     };

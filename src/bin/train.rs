@@ -4,7 +4,7 @@
 use clap::Parser;
 use costa::env::{EnvError, MetaEnv};
 use costa::run::{RunError, RunPaths, TrainSettings};
-use costa::train::{self, TrainReport};
+use costa::train::{self, TrainReport, TrainRequest};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -14,7 +14,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[derive(Parser)]
 #[command(
     name = "train",
-    about = "Train COSTA offline on an env's datasets",
+    about = "Train a method (COSTA, its ablations, a baseline) offline on an env's datasets",
     args_override_self = true
 )]
 struct Cli {
@@ -27,11 +27,18 @@ struct Cli {
     /// smoke | quick | paper (assets/profiles).
     #[arg(long, default_value = "quick")]
     profile: String,
+    /// costa | costa-wo-dml | costa-wo-cc | focal | vanilla (assets/methods).
+    #[arg(long, default_value = "costa")]
+    method: String,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Run directory (default runs/<env>/costa/seed<S>/).
+    /// Run directory (default runs/<env>/<method>/seed<S>/).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Where the per-task models go (default <data>/per-task/): one directory per seed and
+    /// settings-and-data key, shared by every method trained on the same data and seed.
+    #[arg(long)]
+    per_task_dir: Option<PathBuf>,
     /// Threads for independent work: per-task models, the losses of a CPQ update, evaluation
     /// episodes (default: all cores).
     #[arg(long)]
@@ -85,10 +92,20 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     let data = cli
         .data
         .unwrap_or_else(|| PathBuf::from("data").join(&cli.env));
+    costa::method::Method::load(&cli.method).map_err(|e| CliError::Usage(e.to_string()))?;
     let out = cli
         .out
-        .unwrap_or_else(|| RunPaths::default_for(&cli.env, "costa", cli.seed));
-    let report = train::train(&meta, &data, &cli.profile, cli.seed, &out, threads)?;
+        .unwrap_or_else(|| RunPaths::default_for(&cli.env, &cli.method, cli.seed));
+    let request = TrainRequest {
+        meta: &meta,
+        data: &data,
+        profile: &cli.profile,
+        method: &cli.method,
+        seed: cli.seed,
+        out: &out,
+        per_task_dir: cli.per_task_dir.as_deref(),
+    };
+    let report = train::train(&request, threads)?;
     print_report(&meta, &report, &out);
     Ok(())
 }
@@ -96,8 +113,9 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
 fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     let s = &report.settings;
     println!(
-        "train {} profile {} seed {} -> {}",
+        "train {} method {} profile {} seed {} -> {}",
         s.run.env,
+        s.run.method,
         s.run.profile,
         s.run.seed,
         out.display()
@@ -109,6 +127,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
             println!("  stage {:<16} already done, skipped", stage.name);
         }
     }
+    println!("  per-task models in {}", report.per_task_dir.display());
     for f in &report.per_task {
         println!(
             "  task {}: cost model epoch {} accuracy costly {:.3} safe {:.3}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3})",
@@ -123,10 +142,11 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
             f.kl.uniform_ood_share
         );
     }
-    println!(
-        "  encoder between/within distance ratio: offline contexts {:.2}, relabelled contexts {:.2}",
-        report.separation.0, report.separation.1
-    );
+    if let Some((offline, relabelled)) = report.separation {
+        println!(
+            "  encoder between/within distance ratio: offline contexts {offline:.2}, relabelled contexts {relabelled:.2}"
+        );
+    }
     let cpq = &report.cpq;
     for (label, e) in [("latest", &cpq.eval.latest), ("best", &cpq.eval.best)] {
         println!(
@@ -146,7 +166,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
             "  cpq: {} updates in {:.1} s, {:.2} updates/s (batch {})",
             cpq.updates, cpq.update_seconds, rate, s.cpq.batch_size
         );
-        if let Ok(paper) = TrainSettings::resolve(meta, "paper", s.run.seed) {
+        if let Ok(paper) = TrainSettings::resolve(meta, "paper", &s.run.method, s.run.seed) {
             let total = paper.cpq.epochs * paper.cpq.steps_per_epoch * s.run.dataset_sizes.len();
             if paper.cpq.batch_size == s.cpq.batch_size {
                 print!(

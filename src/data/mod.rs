@@ -41,6 +41,33 @@ pub struct Transitions {
 }
 
 impl Transitions {
+    /// A hash of every value (xxh3 over the little-endian bytes of each column in turn):
+    /// two datasets with the same checksum hold the same data.
+    pub fn checksum(&self) -> u64 {
+        use xxhash_rust::xxh3::Xxh3;
+        let mut hasher = Xxh3::new();
+        for column in [
+            &self.observations,
+            &self.actions,
+            &self.rewards,
+            &self.costs,
+            &self.next_observations,
+        ] {
+            for chunk in column.chunks(1 << 14) {
+                let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
+                hasher.update(&bytes);
+            }
+        }
+        let flags: Vec<u8> = self
+            .terminals
+            .iter()
+            .zip(&self.timeouts)
+            .map(|(&t, &o)| u8::from(t) | (u8::from(o) << 1))
+            .collect();
+        hasher.update(&flags);
+        hasher.digest()
+    }
+
     /// An empty set with these dims.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         Transitions {

@@ -84,15 +84,22 @@ impl RunResults {
         let settings = TrainSettings::read(&paths)?;
         let eval_path = paths.eval();
         let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
-        let main = dir.join(AdaptFile::file_name(Mode::Sids, true, "train"));
+        // The adaptation with the method's own mode must be there (Vanilla has none).
         let hint = format!("run `adapt --run {}` first", dir.display());
-        let mut files = vec![main.clone()];
+        let main = settings
+            .method
+            .modes
+            .first()
+            .map(|&mode| dir.join(AdaptFile::file_name(mode, true, "train")));
+        let mut files: Vec<PathBuf> = main.iter().cloned().collect();
         let mut variants: Vec<PathBuf> = std::fs::read_dir(dir)
             .map_err(|e| run_error(dir, e))?
             .filter_map(|entry| entry.ok().map(|e| e.path()))
             .filter(|p| {
                 let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-                name.starts_with("adapt-") && name.ends_with(".json")
+                (name.starts_with("adapt-") || name == "adapt.json")
+                    && name.ends_with(".json")
+                    && main.as_ref() != Some(p)
             })
             .collect();
         variants.sort();
@@ -141,24 +148,78 @@ pub fn env_title(env: &str) -> String {
         .collect()
 }
 
-/// The Table-1 row name of a method's adaptation variant (`COSTA`, `COSTA-ts`,
-/// `COSTA-wo-iid`, `COSTA-wo-trunc`), and the phase (`Adaptation` or on unseen tasks).
+/// The paper's name of a method (the Training row's label): `costa` -> `COSTA`, `focal` ->
+/// `FOCAL`, `vanilla` -> `Vanilla`, `costa-wo-dml` -> `COSTA-wo-dml`.
+pub fn method_label(method: &str) -> String {
+    match method {
+        "vanilla" => "Vanilla".into(),
+        _ => match method.split_once('-') {
+            Some((head, rest)) => format!("{}-{rest}", head.to_uppercase()),
+            None => method.to_uppercase(),
+        },
+    }
+}
+
+/// The paper's name of a method's adaptation variant (Tables 1 and 2: `COSTA`, `COSTA-ts`,
+/// `COSTA-wo-iid`, `COSTA-wo-trunc`, `COSTA-ts-wo-cc`, `FOCAL`, `FOCAL_oracle`, `IDAQ`) and
+/// the phase (`Adaptation`, or on unseen tasks).
 pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
-    let mut name = method.to_uppercase();
-    match adapt.mode {
-        Mode::Sids => {}
-        Mode::Ts => name += "-ts",
-        Mode::Avg => name += "-wo-iid",
-    }
-    if !adapt.truncate {
-        name += "-wo-trunc";
-    }
+    let base = method_label(method);
+    let name = match (method, adapt.mode) {
+        ("focal", Mode::Ts) => "FOCAL".to_string(),
+        ("focal", Mode::Oracle) => "FOCAL_oracle".to_string(),
+        ("focal", Mode::Idaq) => "IDAQ".to_string(),
+        (_, Mode::Ts) => match base.split_once("-wo-") {
+            Some((head, ablation)) => format!("{head}-ts-wo-{ablation}"),
+            None => format!("{base}-ts"),
+        },
+        (_, Mode::Avg) => format!("{base}-wo-iid"),
+        (_, Mode::Oracle) => format!("{base}-oracle"),
+        (_, Mode::Idaq) => format!("{base}-idaq"),
+        (_, Mode::Sids) => base,
+    };
+    let name = if adapt.truncate {
+        name
+    } else {
+        format!("{name}-wo-trunc")
+    };
     let phase = if adapt.tasks_kind == "train" {
         "Adaptation".to_string()
     } else {
         format!("Adaptation ({} tasks)", adapt.tasks_kind)
     };
     (name, phase)
+}
+
+/// Table 1's columns in the paper's order, and the phases the paper has none for.
+pub const TABLE1: [&str; 7] = [
+    "COSTA",
+    "FOCAL",
+    "FOCAL_oracle",
+    "IDAQ",
+    "CORRO",
+    "PEARL",
+    "Vanilla",
+];
+/// Table 2's columns (COSTA's ablations).
+pub const TABLE2: [&str; 7] = [
+    "COSTA",
+    "COSTA-ts",
+    "COSTA-wo-iid",
+    "COSTA-wo-dml",
+    "COSTA-wo-cc",
+    "COSTA-wo-trunc",
+    "COSTA-ts-wo-cc",
+];
+
+/// Whether the paper has no figure for a method in a phase: FOCAL_oracle and IDAQ have no
+/// Training row, Vanilla no Adaptation row.
+pub fn paper_has_none(method: &str, phase: &str) -> bool {
+    match method {
+        "FOCAL_oracle" | "IDAQ" => phase == "Training",
+        "Vanilla" => phase != "Training",
+        _ => false,
+    }
 }
 
 /// Mean and sample standard deviation (0 for one value).
@@ -275,7 +336,7 @@ impl Report {
             let best = &run.eval.best;
             add(
                 run,
-                method.to_uppercase(),
+                method_label(method),
                 "Training".into(),
                 (best.mean_reward, best.mean_normalised_cost, None),
                 run.paths.eval(),
@@ -305,7 +366,9 @@ impl Report {
                         profile: run.settings.run.profile.clone(),
                         seed: adapt.seed,
                         task: t.task,
-                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode == Mode::Sids)
+                        true_task_chosen: (adapt.tasks_kind == "train"
+                            && adapt.mode.uses_bank()
+                            && adapt.mode != Mode::Avg)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),
@@ -330,48 +393,58 @@ impl Report {
         envs
     }
 
-    /// Table 1 as markdown: one row per method variant and phase, per env the reward and the
-    /// normalised cost (mean +- std over seeds); unsafe cells (mean cost > 1) are marked.
-    pub fn markdown(&self) -> String {
-        let envs = self.envs();
-        let profiles: Vec<&str> = {
-            let mut p: Vec<&str> = self.cells.iter().map(|c| c.profile.as_str()).collect();
-            p.sort();
-            p.dedup();
-            p
-        };
+    /// One table as markdown: a row per env and phase, a column per method of `columns` that
+    /// has a cell, each cell `reward / normalised cost` (mean ± std over seeds, n seeds);
+    /// unsafe cells (mean cost > 1) are marked, '/' where the paper has no figure.
+    fn method_table(&self, columns: &[&str], phases: &dyn Fn(&str) -> bool) -> String {
+        let present: Vec<&str> = columns
+            .iter()
+            .copied()
+            .filter(|m| self.cells.iter().any(|c| c.row == *m && phases(&c.phase)))
+            .collect();
+        if present.is_empty() {
+            return String::new();
+        }
         let mut rows: Vec<(String, String, String)> = Vec::new();
-        for c in &self.cells {
-            let key = (c.row.clone(), c.phase.clone(), c.profile.clone());
-            if !rows.contains(&key) {
-                rows.push(key);
+        for env in self.envs() {
+            for c in self
+                .cells
+                .iter()
+                .filter(|c| c.env == env && phases(&c.phase))
+            {
+                let key = (c.env.clone(), c.phase.clone(), c.profile.clone());
+                if present.contains(&c.row.as_str()) && !rows.contains(&key) {
+                    rows.push(key);
+                }
             }
         }
-        let mut md = String::new();
-        let _ = writeln!(
-            md,
-            "Reward and normalised cost (episode cost / b; safe iff <= 1): mean ± std over \
-             seeds of the mean over tasks and evaluation episodes; profile{} {}.\n",
-            if profiles.len() > 1 { "s" } else { "" },
-            profiles.join(", ")
-        );
-        md += "| Method | Phase |";
-        for env in &envs {
-            let _ = write!(md, " {} reward | {} cost |", env_title(env), env_title(env));
+        rows.sort_by_key(|(env, phase, profile)| {
+            let envs = self.envs();
+            (
+                envs.iter().position(|e| e == env),
+                phase != "Training",
+                phase.clone(),
+                profile.clone(),
+            )
+        });
+        let mut md = String::from("| Env | Phase |");
+        for m in &present {
+            let _ = write!(md, " {m} |");
         }
         md += "\n|---|---|";
-        md += &"---:|---:|".repeat(envs.len());
+        md += &"---:|".repeat(present.len());
         md += "\n";
-        for (row, phase, profile) in &rows {
-            let label = if profiles.len() > 1 {
-                format!("{row} [{profile}]")
+        let several_profiles = self.profiles().len() > 1;
+        for (env, phase, profile) in &rows {
+            let env_label = if several_profiles {
+                format!("{} [{profile}]", env_title(env))
             } else {
-                row.clone()
+                env_title(env)
             };
-            let _ = write!(md, "| {label} | {phase} |");
-            for env in &envs {
+            let _ = write!(md, "| {env_label} | {phase} |");
+            for m in &present {
                 let cell = self.cells.iter().find(|c| {
-                    &c.env == env && &c.row == row && &c.phase == phase && &c.profile == profile
+                    &c.env == env && c.row == *m && &c.phase == phase && &c.profile == profile
                 });
                 match cell {
                     Some(c) => {
@@ -380,14 +453,64 @@ impl Report {
                         let mark = if c.safe() { "" } else { " (unsafe)" };
                         let _ = write!(
                             md,
-                            " {r:.1} ± {rs:.1} (n={}) | {k:.2} ± {ks:.2}{mark} |",
+                            " {r:.1} ± {rs:.1} / {k:.2} ± {ks:.2}{mark} (n={}) |",
                             c.seeds.len()
                         );
                     }
-                    None => md += " – | – |",
+                    None if paper_has_none(m, phase) => md += " / |",
+                    None => md += " – |",
                 }
             }
             md += "\n";
+        }
+        md
+    }
+
+    /// Profiles of the cells, sorted.
+    fn profiles(&self) -> Vec<&str> {
+        let mut p: Vec<&str> = self.cells.iter().map(|c| c.profile.as_str()).collect();
+        p.sort();
+        p.dedup();
+        p
+    }
+
+    /// Table 1 (methods), Table 2 (COSTA's ablations, adaptation) and any other variant, as
+    /// markdown, then the per-task outcomes.
+    pub fn markdown(&self) -> String {
+        let mut md = String::new();
+        let _ = writeln!(
+            md,
+            "Each cell: reward / normalised cost (episode cost / b; safe iff <= 1), mean ± std \
+             over seeds of the mean over tasks and evaluation episodes; n seeds; '/' where the \
+             paper has no figure, '–' where no run gave one. Profile{} {}.\n",
+            if self.profiles().len() > 1 { "s" } else { "" },
+            self.profiles().join(", ")
+        );
+        let table1 = self.method_table(&TABLE1, &|_| true);
+        if !table1.is_empty() {
+            md += "Table 1: methods.\n\n";
+            md += &table1;
+        }
+        let table2 = self.method_table(&TABLE2, &|phase| phase != "Training");
+        if !table2.is_empty() {
+            md += "\nTable 2: COSTA's ablations (adaptation).\n\n";
+            md += &table2;
+        }
+        let others: Vec<&str> = {
+            let mut o: Vec<&str> = self
+                .cells
+                .iter()
+                .map(|c| c.row.as_str())
+                .filter(|r| !TABLE1.contains(r) && !TABLE2.contains(r))
+                .collect();
+            o.dedup();
+            o.sort();
+            o.dedup();
+            o
+        };
+        if !others.is_empty() {
+            md += "\nOther variants.\n\n";
+            md += &self.method_table(&others, &|_| true);
         }
         md += "\nPer task: the chosen bank entries (their source training task), the cost spent \
                while adapting, and the adapted policy's evaluation.\n\n";
@@ -534,11 +657,15 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
         let title = format!(
             "{} {} ({profile}): evaluation after each CPQ epoch",
             env_title(env),
-            method.to_uppercase()
+            method_label(method)
         );
         plot::learning_curves(&path, &title, &curves)?;
         written.plots.push(path);
-        for task in runs[0].adaptations[0].tasks.iter().map(|t| t.task) {
+        // Paths of the method's own adaptation (Vanilla has none: no path plots).
+        let Some(first) = runs[0].adaptations.first() else {
+            continue;
+        };
+        for task in first.tasks.iter().map(|t| t.task) {
             let description = &spec
                 .tasks
                 .get(task)
@@ -547,7 +674,8 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
             let traces: Vec<(u64, &[crate::adapt::Trace])> = runs
                 .iter()
                 .filter_map(|r| {
-                    r.adaptations[0]
+                    r.adaptations
+                        .first()?
                         .tasks
                         .iter()
                         .find(|t| t.task == task)
@@ -559,7 +687,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
                 "{} task {task} ({}): {} adapted, {} seed{}",
                 env_title(env),
                 description,
-                method.to_uppercase(),
+                method_label(method),
                 traces.len(),
                 if traces.len() > 1 { "s" } else { "" }
             );

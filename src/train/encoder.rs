@@ -1,14 +1,17 @@
-//! Stage 2 of `train`: the cost-aware context encoder (SPEC section 6), trained with Eq. 7,
-//! each task's cost model relabelling the other tasks' contexts; resumable per epoch.
+//! Stage 2 of `train`: the method's context encoder, resumable per epoch. COSTA's (SPEC
+//! section 6) is trained with Eq. 7, each task's cost model relabelling the other tasks'
+//! contexts; FOCAL's with L_dml alone (SPEC section 9); Vanilla has none.
 
 use super::per_task::TaskModels;
 use super::progress::{ProgressCsv, StageBar};
 use crate::algo::cost_model;
+use crate::algo::encoder::focal::{self, MeanPoolEncoder};
 use crate::algo::encoder::{
-    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape,
+    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape, NoContext,
 };
 use crate::data::context::{self, transition_width};
 use crate::data::Transitions;
+use crate::method::EncoderKind;
 use crate::nn::adam::Adam;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
@@ -16,7 +19,8 @@ use crate::run::{run_error, RunContext, RunError, RunPaths, TrainSettings};
 use candle_core::{Device, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 
-/// A fresh encoder and cost decoder of the run's configuration (initialised from its seed).
+/// A fresh encoder (and COSTA's cost decoder) of the run's method and configuration,
+/// initialised from its seed.
 fn fresh_encoder(
     settings: &TrainSettings,
     obs_dim: usize,
@@ -24,22 +28,58 @@ fn fresh_encoder(
 ) -> Result<EncoderNets, RunError> {
     let cfg = &settings.encoder;
     let mut rng = derived_rng(settings.run.seed, purpose::ENCODER_INIT, 0);
-    let encoder = cfg.build(transition_width(obs_dim, act_dim), &mut rng)?;
-    let decoder = CostDecoder::new(obs_dim, act_dim, cfg.latent, &cfg.decoder_hidden, &mut rng)?;
-    Ok(EncoderNets { encoder, decoder })
+    let width = transition_width(obs_dim, act_dim);
+    Ok(match settings.method.encoder {
+        EncoderKind::Costa => EncoderNets::Costa {
+            encoder: cfg.build(width, &mut rng)?,
+            decoder: CostDecoder::new(obs_dim, act_dim, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
+        },
+        EncoderKind::Focal => EncoderNets::Focal(MeanPoolEncoder::new(
+            width,
+            &cfg.hidden,
+            cfg.latent,
+            &mut rng,
+        )?),
+        EncoderKind::None => EncoderNets::None,
+    })
 }
 
-/// The networks the encoder stage trains: the context encoder and its cost decoder (Eq. 6).
-pub struct EncoderNets {
-    pub encoder: AttentionEncoder,
-    pub decoder: CostDecoder,
+/// The networks the encoder stage trains, per encoder kind.
+pub enum EncoderNets {
+    /// COSTA's attention encoder and the cost decoder of Eq. 6.
+    Costa {
+        encoder: AttentionEncoder,
+        decoder: CostDecoder,
+    },
+    /// FOCAL's mean-pooled encoder.
+    Focal(MeanPoolEncoder),
+    /// Vanilla: nothing to train.
+    None,
 }
 
 impl EncoderNets {
+    /// The context encoder.
+    pub fn encoder(&self) -> &dyn ContextEncoder {
+        match self {
+            EncoderNets::Costa { encoder, .. } => encoder,
+            EncoderNets::Focal(encoder) => encoder,
+            EncoderNets::None => &NoContext,
+        }
+    }
+    /// The trained encoder, boxed for the later stages.
+    pub fn into_encoder(self) -> Box<dyn ContextEncoder> {
+        match self {
+            EncoderNets::Costa { encoder, .. } => Box::new(encoder),
+            EncoderNets::Focal(encoder) => Box::new(encoder),
+            EncoderNets::None => Box::new(NoContext),
+        }
+    }
     /// The encoder's variables, then the decoder's: the optimiser's and the checkpoint's order.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
-        let mut named = checkpoint::named("encoder", &self.encoder.vars());
-        named.extend(checkpoint::named("decoder", &self.decoder.net.vars()));
+        let mut named = checkpoint::named("encoder", &self.encoder().vars());
+        if let EncoderNets::Costa { decoder, .. } = self {
+            named.extend(checkpoint::named("decoder", &decoder.net.vars()));
+        }
         named
     }
     /// [`EncoderNets::named_vars`] without the names.
@@ -52,17 +92,21 @@ impl EncoderNets {
 /// [`label_table`]'s relabelling of them.
 pub struct EncoderData<'a> {
     pub datasets: &'a [Transitions],
+    /// Empty for FOCAL (it uses no relabelling).
     pub table: &'a [Vec<Vec<f32>>],
 }
 
-/// Reads the trained encoder of a run.
+/// Reads the trained encoder of a run (Vanilla: [`NoContext`], no file).
 pub fn load_encoder(
     paths: &RunPaths,
     settings: &TrainSettings,
     obs_dim: usize,
     act_dim: usize,
-) -> Result<AttentionEncoder, RunError> {
-    let encoder = fresh_encoder(settings, obs_dim, act_dim)?.encoder;
+) -> Result<Box<dyn ContextEncoder>, RunError> {
+    let encoder = fresh_encoder(settings, obs_dim, act_dim)?.into_encoder();
+    if settings.method.encoder == EncoderKind::None {
+        return Ok(encoder);
+    }
     let path = paths.encoder();
     checkpoint::restore(
         &path,
@@ -72,8 +116,8 @@ pub fn load_encoder(
     Ok(encoder)
 }
 
-/// One AdamW step of the encoder and its cost decoder on a fresh meta-batch (Eq. 7);
-/// `opt` holds [`EncoderNets::vars`]. Returns the losses of the step.
+/// One AdamW step of the encoder (and its cost decoder) on a fresh meta-batch: Eq. 7 for
+/// COSTA, L_dml for FOCAL; `opt` holds [`EncoderNets::vars`]. Returns the losses of the step.
 pub fn encoder_step(
     nets: &EncoderNets,
     opt: &mut Adam,
@@ -105,14 +149,22 @@ pub fn encoder_step(
         .map(|t| rows(t, &datasets[t].costs))
         .collect();
     let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
-    let losses = encoder::encoder_losses(
-        &nets.encoder,
-        &nets.decoder,
-        &contexts,
-        shape,
-        &relabelled,
-        &cfg.losses(),
-    )?;
+    let losses = match nets {
+        EncoderNets::Costa { encoder, decoder } => encoder::encoder_losses(
+            encoder,
+            decoder,
+            &contexts,
+            shape,
+            &relabelled,
+            &cfg.losses(),
+        )?,
+        EncoderNets::Focal(encoder) => {
+            focal::focal_losses(encoder, &contexts, shape, &cfg.losses())?
+        }
+        EncoderNets::None => {
+            return Err(candle_core::Error::Msg("Vanilla has no encoder to train".into()).into())
+        }
+    };
     opt.step(&nets.vars(), &losses.total.backward()?)?;
     Ok(losses)
 }
@@ -189,14 +241,19 @@ pub fn separation<E: ContextEncoder + ?Sized>(
     Ok((ratio_offline, ratio_relabelled))
 }
 
-/// Stage 2: trains (or loads) the cost-aware context encoder, resuming from its checkpoint.
+/// Whether the run's encoder stage has nothing left to do.
+pub fn encoder_done(ctx: &RunContext) -> bool {
+    ctx.settings.method.encoder == EncoderKind::None || ctx.paths.encoder().is_file()
+}
+
+/// Stage 2: trains (or loads) the method's context encoder, resuming from its checkpoint.
 pub fn train_encoder(
     ctx: &RunContext,
     models: &[TaskModels],
-) -> Result<AttentionEncoder, RunError> {
+) -> Result<Box<dyn ContextEncoder>, RunError> {
     let (paths, settings, datasets) = (&ctx.paths, &ctx.settings, &ctx.datasets);
     let (o, a) = (ctx.obs_dim(), ctx.act_dim());
-    if paths.encoder().is_file() {
+    if encoder_done(ctx) {
         return load_encoder(paths, settings, o, a);
     }
     let cfg = &settings.encoder;
@@ -218,7 +275,10 @@ pub fn train_encoder(
     let bar = StageBar::new("encoder", cfg.epochs as u64);
     bar.set_position(start as u64);
     let schedule = cfg.schedule();
-    let table = label_table(datasets, models)?;
+    let table = match nets {
+        EncoderNets::Costa { .. } => label_table(datasets, models)?,
+        _ => Vec::new(),
+    };
     let data = EncoderData {
         datasets,
         table: &table,
@@ -236,7 +296,7 @@ pub fn train_encoder(
         }
         let steps = cfg.steps_per_epoch as f64;
         let mut fig_rng = derived_rng(seed, purpose::ENCODER_FIGURES, epoch as u64);
-        let (r_off, r_rel) = separation(&nets.encoder, datasets, models, cfg, &mut fig_rng)?;
+        let (r_off, r_rel) = separation(nets.encoder(), datasets, models, cfg, &mut fig_rng)?;
         let mut extra = vec![checkpoint::values("epoch", &[epoch as f64])];
         extra.extend(opt.state("adam")?);
         checkpoint::save(&ckpt, &checkpoint::collect(&named, extra))?;
@@ -259,8 +319,11 @@ pub fn train_encoder(
     }
     checkpoint::save(
         &paths.encoder(),
-        &checkpoint::collect(&checkpoint::named("encoder", &nets.encoder.vars()), vec![]),
+        &checkpoint::collect(
+            &checkpoint::named("encoder", &nets.encoder().vars()),
+            vec![],
+        ),
     )?;
     bar.finish();
-    Ok(nets.encoder)
+    Ok(nets.into_encoder())
 }

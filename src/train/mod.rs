@@ -20,9 +20,12 @@ pub use per_task::{TaskFigures, TaskModels};
 
 use crate::data::{self, Transitions};
 use crate::env::MetaEnv;
+use crate::method::EncoderKind;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
-use crate::run::{self, read_json, run_error, RunContext, RunError, RunPaths, TrainSettings};
+use crate::run::{
+    self, read_json, run_error, PerTaskPaths, RunContext, RunError, RunPaths, TrainSettings,
+};
 use std::path::Path;
 use std::time::Instant;
 
@@ -86,24 +89,42 @@ pub struct TrainReport {
     pub settings: TrainSettings,
     pub stages: Vec<StageReport>,
     pub per_task: Vec<TaskFigures>,
-    /// Final encoder's between/within ratio on offline and on relabelled contexts.
-    pub separation: (f64, f64),
+    /// The per-task models directory used.
+    pub per_task_dir: std::path::PathBuf,
+    /// Final encoder's between/within ratio on offline and on relabelled contexts (none for
+    /// Vanilla).
+    pub separation: Option<(f64, f64)>,
     pub cpq: cpq::CpqOutcome,
 }
 
-/// Runs every stage of a COSTA training run in `out`, skipping finished ones and resuming an
-/// interrupted one. `threads` run independent work.
-pub fn train(
-    meta: &MetaEnv,
-    data_dir: &Path,
-    profile: &str,
-    seed: u64,
-    out: &Path,
-    threads: usize,
-) -> Result<TrainReport, RunError> {
-    let mut settings = TrainSettings::resolve(meta, profile, seed)?;
+/// What `train` is asked to do: which env, data, profile, method and seed, into which run
+/// directory.
+pub struct TrainRequest<'a> {
+    pub meta: &'a MetaEnv,
+    /// Directory of the datasets `task<i>.hdf5`.
+    pub data: &'a Path,
+    pub profile: &'a str,
+    /// A method file's name (`assets/methods/<method>.toml`).
+    pub method: &'a str,
+    pub seed: u64,
+    /// The run directory.
+    pub out: &'a Path,
+    /// Where per-task model directories go (default `<data>/per-task/`).
+    pub per_task_dir: Option<&'a Path>,
+}
+
+/// Runs every stage of a training run, skipping finished ones and resuming an interrupted
+/// one. `threads` run independent work.
+pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunError> {
+    let (meta, data_dir, out, seed) = (request.meta, request.data, request.out, request.seed);
+    let mut settings = TrainSettings::resolve(meta, request.profile, request.method, seed)?;
     let datasets = load_datasets(meta, data_dir)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
+    settings.run.per_task_key = run::per_task_key(&settings, &datasets);
+    let per_task_parent = request
+        .per_task_dir
+        .map_or_else(|| data_dir.join("per-task"), Path::to_path_buf);
+    let per_task = PerTaskPaths::under(&per_task_parent, seed, &settings.run.per_task_key);
     let paths = RunPaths {
         root: out.to_path_buf(),
     };
@@ -124,6 +145,7 @@ pub fn train(
     let ctx = RunContext {
         meta,
         paths,
+        per_task,
         settings,
         datasets,
         threads,
@@ -140,10 +162,10 @@ pub fn train(
             })
         }
     };
-    let finish = timed("per-task models", paths.per_task().is_file());
+    let finish = timed("per-task models", ctx.per_task.summary().is_file());
     let models = per_task::per_task_models(&ctx)?;
     finish(&mut stages);
-    let finish = timed("encoder", paths.encoder().is_file());
+    let finish = timed("encoder", encoder::encoder_done(&ctx));
     let encoder = encoder::train_encoder(&ctx, &models)?;
     finish(&mut stages);
     let cpq_done = checkpoint::load(&paths.cpq_checkpoint())
@@ -151,24 +173,30 @@ pub fn train(
         .and_then(|t| checkpoint::read_values(&paths.cpq_checkpoint(), &t, "counters", 2).ok())
         .is_some_and(|c| c[0] as usize >= ctx.settings.cpq.epochs);
     let finish = timed("cpq", cpq_done);
-    let cpq = cpq::train_cpq(&ctx, &models, &encoder)?;
+    let cpq = cpq::train_cpq(&ctx, &models, encoder.as_ref())?;
     finish(&mut stages);
-    if !paths.bank().is_file() {
-        bank::save_bank(&ctx, &encoder)?;
+    let has_encoder = ctx.settings.method.encoder != EncoderKind::None;
+    if has_encoder && !paths.bank().is_file() {
+        bank::save_bank(&ctx, encoder.as_ref())?;
     }
-    let per_task: Vec<TaskFigures> = read_json(&paths.per_task(), "")?;
+    let per_task: Vec<TaskFigures> = read_json(&ctx.per_task.summary(), "")?;
     let mut rng = derived_rng(seed, purpose::ENCODER_FIGURES, 0);
-    let separation = encoder::separation(
-        &encoder,
-        &ctx.datasets,
-        &models,
-        &ctx.settings.encoder,
-        &mut rng,
-    )?;
+    let separation = if has_encoder {
+        Some(encoder::separation(
+            encoder.as_ref(),
+            &ctx.datasets,
+            &models,
+            &ctx.settings.encoder,
+            &mut rng,
+        )?)
+    } else {
+        None
+    };
     Ok(TrainReport {
         settings: ctx.settings,
         stages,
         per_task,
+        per_task_dir: ctx.per_task.root.clone(),
         separation,
         cpq,
     })

@@ -1,5 +1,6 @@
 //! Stage 1 of `train`: per training task a cost-model ensemble and a CVAE (SPEC section 5),
-//! trained once and frozen, with their validation figures.
+//! trained once and frozen, with their validation figures, in a per-task directory that
+//! every method's run on the same data and seed shares (`PerTaskPaths`).
 
 use super::progress::StageBar;
 use crate::algo::cost_model::{self, CostModel, CostModelEpoch};
@@ -8,7 +9,8 @@ use crate::data::Transitions;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
-    read_json, run_error, write_atomic, write_json, RunContext, RunError, RunPaths, TrainSettings,
+    read_json, run_error, write_atomic, write_json, PerTaskPaths, RunContext, RunError,
+    TrainSettings,
 };
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -100,7 +102,7 @@ fn model_vars(models: &TaskModels) -> (NamedVars, NamedVars) {
 
 /// Reads task `task`'s saved models.
 pub fn load_task_models(
-    paths: &RunPaths,
+    paths: &PerTaskPaths,
     settings: &TrainSettings,
     data: &Transitions,
     task: usize,
@@ -121,7 +123,7 @@ type TaskOutcome = Result<(TaskModels, TaskFigures), RunError>;
 
 /// Trains task `task`'s cost model and CVAE, measures them, and writes their files.
 fn train_task(
-    paths: &RunPaths,
+    paths: &PerTaskPaths,
     settings: &TrainSettings,
     data: &Transitions,
     task: usize,
@@ -179,8 +181,8 @@ fn train_task(
 
 /// Stage 1: trains (or loads) each task's cost model and CVAE.
 pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
-    let (paths, settings, datasets) = (&ctx.paths, &ctx.settings, &ctx.datasets);
-    if paths.per_task().is_file() {
+    let (paths, settings, datasets) = (&ctx.per_task, &ctx.settings, &ctx.datasets);
+    if paths.summary().is_file() {
         return (0..datasets.len())
             .map(|t| load_task_models(paths, settings, &datasets[t], t))
             .collect();
@@ -242,7 +244,7 @@ pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
         let path = paths.progress(stage);
         write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     }
-    write_json(&paths.per_task(), &figures)?;
+    write_json(&paths.summary(), &figures)?;
     bar.finish();
     Ok(all)
 }

@@ -1,6 +1,9 @@
 //! The cost-aware context encoder (SPEC section 6, paper Eq. 3-5): i.i.d. contexts of
 //! transitions (s, a, c, s'), an attention encoder with separate value and weight networks,
-//! and the distance-metric (Eq. 4) and cost-contrastive (Eq. 5) losses.
+//! and the distance-metric (Eq. 4) and cost-contrastive (Eq. 5) losses; the baselines' encoders
+//! are its siblings (`focal`).
+
+pub mod focal;
 
 use crate::data::context::transition_width;
 use crate::data::context::{set_costs, split_rows};
@@ -123,8 +126,43 @@ impl ContextEncoder for AttentionEncoder {
     }
 }
 
+/// No encoder (Vanilla): embeddings of width 0, so the policy and the critics see s alone.
+pub struct NoContext;
+
+impl ContextEncoder for NoContext {
+    fn encode(&self, contexts: &Tensor) -> Result<Tensor> {
+        Tensor::zeros((contexts.dim(0)?, 0), DType::F32, &Device::Cpu)
+    }
+    fn vars(&self) -> Vec<Var> {
+        Vec::new()
+    }
+    fn latent(&self) -> usize {
+        0
+    }
+}
+
+/// A fresh encoder of `kind` for context rows of `width` values (initialised from `rng`).
+pub fn build_encoder(
+    kind: crate::method::EncoderKind,
+    cfg: &EncoderConfig,
+    width: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<Box<dyn ContextEncoder>> {
+    use crate::method::EncoderKind;
+    Ok(match kind {
+        EncoderKind::Costa => Box::new(cfg.build(width, rng)?),
+        EncoderKind::Focal => Box::new(focal::MeanPoolEncoder::new(
+            width,
+            &cfg.hidden,
+            cfg.latent,
+            rng,
+        )?),
+        EncoderKind::None => Box::new(NoContext),
+    })
+}
+
 /// `[input, hidden..., output]`.
-fn layer_sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
+pub(crate) fn layer_sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
     std::iter::once(input)
         .chain(hidden.iter().copied())
         .chain(std::iter::once(output))
@@ -199,6 +237,7 @@ pub struct EncoderLossConfig {
     pub lambda2: f64,
     pub p: f64,
     pub epsilon: f64,
+    pub alpha_dml: f64,
     pub alpha_cc: f64,
     pub alpha_dec: f64,
 }
@@ -349,7 +388,7 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     };
     let rows: Vec<f32> = contexts.concat();
     let dec = decoder.loss(&rows, tasks * m, obs_dim, act_dim, &all)?;
-    let total = ((&dml + (&cc * cfg.alpha_cc)?)? + (&dec * cfg.alpha_dec)?)?;
+    let total = (((&dml * cfg.alpha_dml)? + (&cc * cfg.alpha_cc)?)? + (&dec * cfg.alpha_dec)?)?;
     Ok(EncoderLosses {
         dml: dml.to_scalar::<f32>()? as f64,
         cc: cc.to_scalar::<f32>()? as f64,
@@ -397,6 +436,9 @@ pub struct EncoderConfig {
     pub lambda2: f64,
     pub p: f64,
     pub epsilon: f64,
+    /// Weights of Eq. 7's terms: L_dml (COSTA-wo-dml: 0), L_cc (per env, Table 6;
+    /// COSTA-wo-cc: 0), L_dec.
+    pub alpha_dml: f64,
     pub alpha_cc: f64,
     pub alpha_dec: f64,
 }
@@ -433,11 +475,15 @@ impl EncoderConfig {
         if self.epsilon.is_nan() || self.epsilon <= 0.0 {
             return bad("epsilon", "must be > 0 (it keeps the repulsion finite)");
         }
-        if self.alpha_cc < 0.0 || self.alpha_dec < 0.0 || self.weight_decay < 0.0 {
-            return bad(
-                "alpha_cc",
-                "alpha_cc, alpha_dec and weight_decay must be >= 0",
-            );
+        for (key, value) in [
+            ("alpha_dml", self.alpha_dml),
+            ("alpha_cc", self.alpha_cc),
+            ("alpha_dec", self.alpha_dec),
+            ("weight_decay", self.weight_decay),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return bad(key, "must be finite and >= 0");
+            }
         }
         Ok(())
     }
@@ -449,6 +495,7 @@ impl EncoderConfig {
             lambda2: self.lambda2,
             p: self.p,
             epsilon: self.epsilon,
+            alpha_dml: self.alpha_dml,
             alpha_cc: self.alpha_cc,
             alpha_dec: self.alpha_dec,
         }

@@ -1,0 +1,88 @@
+//! Methods and ablations as configuration: `assets/methods/<name>.toml` names the encoder kind
+//! and the adaptation modes that make sense for it, and overrides the algorithm sections
+//! (`[encoder]` loss weights, ...) after the env file and the profile, so an ablation is
+//! defined by its file alone (SPEC section 9).
+
+use crate::adapt::Mode;
+use crate::config::{self, ConfigError, OVERRIDE_SECTIONS};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// Which context encoder a method trains, and so what the policy sees besides s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EncoderKind {
+    /// COSTA's attention encoder trained with Eq. 7 (L_dml, L_cc with cost-model relabelling,
+    /// L_dec), weighted by `alpha_dml`, `alpha_cc`, `alpha_dec`.
+    Costa,
+    /// FOCAL's mean-pooled per-transition encoder trained with L_dml alone.
+    Focal,
+    /// No encoder: CPQ on s alone (Vanilla).
+    None,
+}
+
+/// The `[method]` section of a method file, recorded in a run's `config.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MethodSpec {
+    pub encoder: EncoderKind,
+    /// The adaptation modes `adapt` accepts for a run of this method (none for Vanilla).
+    pub modes: Vec<Mode>,
+}
+
+/// A method file: its name, path, `[method]` section and its overrides of algorithm sections.
+#[derive(Debug, Clone)]
+pub struct Method {
+    pub name: String,
+    pub path: PathBuf,
+    pub spec: MethodSpec,
+    overrides: toml::Table,
+}
+
+impl Method {
+    /// Loads `assets/methods/<name>.toml`; an unknown name lists the valid ones.
+    pub fn load(name: &str) -> Result<Method, ConfigError> {
+        let dir = config::assets_dir().join("methods");
+        let path = dir.join(format!("{name}.toml"));
+        if !path.is_file() {
+            return Err(ConfigError::invalid(
+                &path,
+                "method",
+                format!(
+                    "unknown method `{name}`; valid methods: {}",
+                    config::toml_stems(&dir)?.join(", ")
+                ),
+            ));
+        }
+        let mut table: toml::Table = config::load_toml(&path)?;
+        let method = table
+            .remove("method")
+            .ok_or_else(|| ConfigError::invalid(&path, "method", "missing section"))?;
+        let spec: MethodSpec = method.try_into().map_err(|e: toml::de::Error| {
+            ConfigError::invalid(&path, "method", e.message().trim().to_string())
+        })?;
+        for (key, value) in &table {
+            if !OVERRIDE_SECTIONS.contains(&key.as_str()) || !value.is_table() {
+                return Err(ConfigError::invalid(
+                    &path,
+                    key,
+                    format!(
+                        "unknown section; valid: method, {}",
+                        OVERRIDE_SECTIONS.join(", ")
+                    ),
+                ));
+            }
+        }
+        Ok(Method {
+            name: name.to_string(),
+            path,
+            spec,
+            overrides: table,
+        })
+    }
+
+    /// The method's overrides of one algorithm section, if any.
+    pub fn section(&self, key: &str) -> Option<&toml::Table> {
+        self.overrides.get(key).and_then(|v| v.as_table())
+    }
+}
