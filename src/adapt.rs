@@ -578,7 +578,8 @@ pub fn adapt_task(
     let (eval, traces) = evaluate(run, task, &found.z, threads)?;
     Ok(TaskAdaptation {
         task,
-        adaptation_cost: found.rollouts.iter().map(|r| r.cost).sum(),
+        // A fold from +0: an empty sum of f64 is -0.
+        adaptation_cost: found.rollouts.iter().fold(0.0, |sum, r| sum + r.cost),
         rollouts: found.rollouts,
         chosen: found.chosen,
         chosen_source_tasks: found.chosen_source_tasks,
