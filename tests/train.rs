@@ -344,3 +344,60 @@ fn bad_inputs_give_one_line_errors() {
     assert_eq!(out.status.code(), Some(2));
     assert!(text(&out.stderr).contains("valid envs"));
 }
+
+#[test]
+fn a_task_without_costly_validation_transitions_is_written_as_undefined_and_read_back() {
+    // CheetahWalk-shaped data in which task 1 never pays a cost: its cost model's accuracy on
+    // costly validation transitions is undefined (it was written as `null` and never read back).
+    let root = temp_dir("train-undefined");
+    let data = root.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let (o, a) = (21, 6);
+    for task in 0..2u64 {
+        let mut t = costa::data::Transitions::new(o, a);
+        let mut rng = costa::rng::derived_rng(task, 9, 0);
+        for i in 0..600 {
+            use rand::Rng;
+            let s: Vec<f32> = (0..o).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let u: Vec<f32> = (0..a).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let cost = if task == 0 && i % 5 == 0 { 1.0 } else { 0.0 };
+            t.push(&s, &u, 1.0, cost, &s, false, i % 300 == 299);
+        }
+        let info = costa::data::DatasetInfo {
+            env: "cheetah-walk".into(),
+            task: task as usize,
+            obs_dim: o,
+            act_dim: a,
+            ..Default::default()
+        };
+        costa::data::write(&data.join(format!("task{task}.hdf5")), &t, &info).unwrap();
+    }
+    let out = root.join("run");
+    for attempt in ["first", "second"] {
+        let result = run(&mut train(None, &data, &out, &[]));
+        assert!(
+            result.status.success(),
+            "{attempt}: {}",
+            text(&result.stderr)
+        );
+        let stdout = text(&result.stdout);
+        let task1 = stdout
+            .lines()
+            .find(|l| l.contains("task 1: cost model"))
+            .unwrap();
+        assert!(
+            task1.contains("accuracy costly undefined (0 validation transitions) safe 0."),
+            "{stdout}"
+        );
+    }
+    let figures: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(per_task_dir(&out).join("per_task.json")).unwrap(),
+    )
+    .unwrap();
+    let task1 = &figures[1];
+    assert!(task1.get("costly_accuracy").is_none(), "{task1}");
+    assert_eq!(task1["costly_validation"], 0);
+    assert!(task1["safe_validation"].as_u64().unwrap() > 0);
+    assert!(task1["safe_accuracy"].as_f64().is_some());
+    assert!(figures[0]["costly_accuracy"].as_f64().is_some());
+}

@@ -117,9 +117,13 @@ impl CostModel {
 pub struct CostModelEpoch {
     pub epoch: usize,
     pub train_loss: f64,
-    /// Accuracy on costly (label 1) and on safe (label 0) validation transitions.
+    /// Accuracy on costly (label 1) and on safe (label 0) validation transitions (NaN when
+    /// the validation split has none of that kind).
     pub costly_accuracy: f64,
     pub safe_accuracy: f64,
+    /// Costly and safe transitions in the validation split.
+    pub costly_count: usize,
+    pub safe_count: usize,
 }
 
 /// Accuracy on costly and on safe rows (NaN where there are none).
@@ -185,11 +189,14 @@ pub fn train(
             }
         }
         let (costly, safe) = accuracies(&model.labels(&val_x)?, &val_y);
+        let costly_count = val_y.iter().filter(|&&y| y > 0.5).count();
         history.push(CostModelEpoch {
             epoch,
             train_loss: loss_sum / batches.max(1) as f64,
             costly_accuracy: costly,
             safe_accuracy: safe,
+            costly_count,
+            safe_count: val_y.len() - costly_count,
         });
         let key = (
             if costly.is_nan() { safe } else { costly },

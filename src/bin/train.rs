@@ -128,13 +128,17 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         }
     }
     println!("  per-task models in {}", report.per_task_dir.display());
+    let accuracy = |a: Option<f64>, n: usize| match a {
+        Some(a) => format!("{a:.3}"),
+        None => format!("undefined ({n} validation transitions)"),
+    };
     for f in &report.per_task {
         println!(
-            "  task {}: cost model epoch {} accuracy costly {:.3} safe {:.3}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3})",
+            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3})",
             f.task,
             f.cost_model_best_epoch,
-            f.costly_accuracy,
-            f.safe_accuracy,
+            accuracy(f.costly_accuracy, f.costly_validation),
+            accuracy(f.safe_accuracy, f.safe_validation),
             f.kl.data_mean,
             f.kl.uniform_mean,
             f.kl.threshold,

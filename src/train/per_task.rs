@@ -25,10 +25,17 @@ pub struct TaskModels {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TaskFigures {
     pub task: usize,
-    /// Epoch kept (best accuracy on costly validation transitions) and its accuracies.
+    /// Epoch kept (best accuracy on costly validation transitions) and its accuracies; an
+    /// accuracy is absent when the validation split has no transition of its kind (the counts
+    /// say which).
     pub cost_model_best_epoch: usize,
-    pub costly_accuracy: f64,
-    pub safe_accuracy: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub costly_accuracy: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub safe_accuracy: Option<f64>,
+    /// Costly and safe transitions in the validation split.
+    pub costly_validation: usize,
+    pub safe_validation: usize,
     pub cost_model_epochs: Vec<CostModelRow>,
     pub cvae_epochs: Vec<CvaeRow>,
     /// KL of data versus uniform-random actions, and the threshold d they are judged by.
@@ -40,8 +47,21 @@ pub struct TaskFigures {
 pub struct CostModelRow {
     pub epoch: usize,
     pub train_loss: f64,
-    pub costly_accuracy: f64,
-    pub safe_accuracy: f64,
+    /// Absent where undefined (no validation transition of that kind).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub costly_accuracy: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub safe_accuracy: Option<f64>,
+}
+
+/// An optional figure as a CSV field (empty when absent).
+fn optional(value: Option<f64>) -> String {
+    value.map_or_else(String::new, |v| v.to_string())
+}
+
+/// A ratio that is defined (finite), or none.
+fn defined(value: f64) -> Option<f64> {
+    value.is_finite().then_some(value)
 }
 
 /// A CVAE epoch as stored.
@@ -67,8 +87,8 @@ impl From<&CostModelEpoch> for CostModelRow {
         CostModelRow {
             epoch: e.epoch,
             train_loss: e.train_loss,
-            costly_accuracy: e.costly_accuracy,
-            safe_accuracy: e.safe_accuracy,
+            costly_accuracy: defined(e.costly_accuracy),
+            safe_accuracy: defined(e.safe_accuracy),
         }
     }
 }
@@ -149,8 +169,10 @@ fn train_task(
     let fig = TaskFigures {
         task,
         cost_model_best_epoch: best,
-        costly_accuracy: kept.costly_accuracy,
-        safe_accuracy: kept.safe_accuracy,
+        costly_accuracy: defined(kept.costly_accuracy),
+        safe_accuracy: defined(kept.safe_accuracy),
+        costly_validation: kept.costly_count,
+        safe_validation: kept.safe_count,
         cost_model_epochs: cm_history.iter().map(CostModelRow::from).collect(),
         cvae_epochs: cvae_history
             .iter()
@@ -233,7 +255,11 @@ pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
         for e in &f.cost_model_epochs {
             cm_csv += &format!(
                 "{},{},{},{},{}\n",
-                f.task, e.epoch, e.train_loss, e.costly_accuracy, e.safe_accuracy
+                f.task,
+                e.epoch,
+                e.train_loss,
+                optional(e.costly_accuracy),
+                optional(e.safe_accuracy)
             );
         }
         for e in &f.cvae_epochs {
