@@ -37,6 +37,9 @@ fn train(home: Option<&Path>, data: &Path, out: &Path, extra: &[&str]) -> Comman
     if let Some(home) = home {
         cmd.env("COSTA_HOME", home);
     }
+    // Files this test process writes while another test thread forks a child stay open (and
+    // HDF5-locked) in that child for its life, so a reader must not wait for the lock.
+    cmd.env("HDF5_USE_FILE_LOCKING", "FALSE");
     cmd
 }
 

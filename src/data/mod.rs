@@ -221,15 +221,15 @@ fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::D
 pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
     crate::run::write_atomic_with(
         path,
-        |tmp| create_at(tmp, path, info),
+        |tmp| create_at(tmp, path, info).map(drop),
         |path, e| data_error(path, format!("rename: {e}")),
     )
 }
 
-/// Writes the empty file of [`create`] at `tmp`; errors name `path`.
-fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
+/// Writes the empty file of [`create`] at `tmp` and returns it open; errors name `path`.
+fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, DataError> {
+    let file = h5(path, "create", hdf5::File::create(tmp))?;
     {
-        let file = h5(path, "create", hdf5::File::create(tmp))?;
         let (o, a) = (info.obs_dim, info.act_dim);
         for (key, cols) in [
             ("observations", o),
@@ -275,12 +275,17 @@ fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<(), DataErro
         let attr = h5(path, "budget", file.new_attr::<f64>().create("budget"))?;
         h5(path, "budget", attr.write_scalar(&info.budget))?;
     }
-    Ok(())
+    Ok(file)
 }
 
 /// Appends transitions at the end of an existing file (opened, extended, closed).
 pub fn append(path: &Path, data: &Transitions) -> Result<usize, DataError> {
     let file = h5(path, "open for append", hdf5::File::open_rw(path))?;
+    append_to(path, &file, data)
+}
+
+/// Appends transitions at the end of the open `file` (named `path` in errors) and flushes it.
+fn append_to(path: &Path, file: &hdf5::File, data: &Transitions) -> Result<usize, DataError> {
     let start = h5(path, "rewards", file.dataset("rewards"))?.shape()[0];
     let end = start + data.len();
     let rows = |key: &str, values: &[f32], cols: usize| -> Result<(), DataError> {
@@ -294,10 +299,10 @@ pub fn append(path: &Path, data: &Transitions) -> Result<usize, DataError> {
     rows("next_observations", &data.next_observations, data.obs_dim)?;
     rows("actions", &data.actions, data.act_dim)?;
     for (key, values) in [("rewards", &data.rewards), ("costs", &data.costs)] {
-        append_column(path, &file, key, values, start)?;
+        append_column(path, file, key, values, start)?;
     }
     for (key, values) in [("terminals", &data.terminals), ("timeouts", &data.timeouts)] {
-        append_column(path, &file, key, values, start)?;
+        append_column(path, file, key, values, start)?;
     }
     h5(path, "flush", file.flush())?;
     Ok(end)
@@ -480,10 +485,8 @@ fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
 pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), DataError> {
     crate::run::write_atomic_with(
         path,
-        |tmp| {
-            create_at(tmp, path, info)?;
-            append(tmp, data).map(|_| ())
-        },
+        // One open file from creation to the last row.
+        |tmp| append_to(path, &create_at(tmp, path, info)?, data).map(drop),
         |path, e| data_error(path, format!("rename: {e}")),
     )
 }
