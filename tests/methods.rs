@@ -132,8 +132,9 @@ fn focal_loss_is_the_distance_metric_loss_by_hand() {
     );
 }
 
-/// The largest absolute gradient of COSTA's total loss over the encoder's variables.
-fn largest_gradient(cfg: &EncoderLossConfig) -> (f64, f64, f64, f64) {
+/// The gradient of COSTA's total loss (Eq. 7 with these weights) with respect to every
+/// encoder variable, flattened, and the three loss values.
+fn gradient(cfg: &EncoderLossConfig) -> (Vec<f64>, f64, f64, f64) {
     let width = transition_width(OBS, ACT);
     let mut rng = derived_rng(7, 1, 1);
     let encoder = AttentionEncoder::new(width, &[8], 4, &mut rng).unwrap();
@@ -148,40 +149,56 @@ fn largest_gradient(cfg: &EncoderLossConfig) -> (f64, f64, f64, f64) {
     };
     let out = encoder_losses(&encoder, &decoder, &contexts, shape, &relabelled, cfg).unwrap();
     let grads = out.total.backward().unwrap();
-    let mut largest = 0f64;
+    let mut flat = Vec::new();
     for var in encoder.vars() {
-        if let Some(g) = grads.get(&var) {
-            let g = g
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            largest = largest.max(g as f64);
+        match grads.get(&var) {
+            Some(g) => flat.extend(
+                g.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .into_iter()
+                    .map(f64::from),
+            ),
+            None => flat.extend(std::iter::repeat_n(0.0, var.elem_count())),
         }
     }
-    (largest, out.dml, out.cc, out.dec)
+    (flat, out.dml, out.cc, out.dec)
+}
+
+fn largest(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+/// `a == b + c` element by element, within float rounding.
+fn is_sum(a: &[f64], b: &[f64], c: &[f64]) -> bool {
+    a.iter()
+        .zip(b.iter().zip(c))
+        .all(|(a, (b, c))| (a - (b + c)).abs() <= 1e-6 * (1.0 + a.abs()))
 }
 
 #[test]
 fn a_zero_loss_weight_gives_its_term_zero_gradient() {
-    // Each term alone moves the encoder; with its weight at 0 it does not, though its value
-    // is still computed (and logged).
-    let (dml_only, dml, cc, dec) = largest_gradient(&losses(1.0, 0.0, 0.0));
-    assert!(dml_only > 1e-6 && dml > 0.0 && cc > 0.0 && dec > 0.0);
-    let (cc_only, ..) = largest_gradient(&losses(0.0, 1.0, 0.0));
-    assert!(cc_only > 1e-6);
-    let (none, dml0, cc0, _) = largest_gradient(&losses(0.0, 0.0, 0.0));
+    let (dml, dml_value, cc_value, dec_value) = gradient(&losses(1.0, 0.0, 0.0));
+    let (cc, ..) = gradient(&losses(0.0, 1.0, 0.0));
+    let (dec, ..) = gradient(&losses(0.0, 0.0, 1.0));
+    // Each term alone moves the encoder.
+    assert!(largest(&dml) > 1e-6 && largest(&cc) > 1e-6 && largest(&dec) > 1e-6);
+    assert!(dml_value > 0.0 && cc_value > 0.0 && dec_value > 0.0);
+    // COSTA-wo-dml (alpha_dml = 0): the gradient is exactly L_cc's plus L_dec's, and L_dml is
+    // still computed (and logged).
+    let (wo_dml, dml_logged, ..) = gradient(&losses(0.0, 1.0, 1.0));
+    assert!(is_sum(&wo_dml, &cc, &dec));
     assert_eq!(
-        none, 0.0,
-        "alpha_dml = alpha_cc = alpha_dec = 0: no gradient"
-    );
-    assert_eq!(
-        (dml0, cc0),
-        (dml, cc),
+        dml_logged, dml_value,
         "the values do not depend on the weights"
     );
+    // COSTA-wo-cc (alpha_cc = 0): the gradient is L_dml's plus L_dec's.
+    let (wo_cc, _, cc_logged, _) = gradient(&losses(1.0, 0.0, 1.0));
+    assert!(is_sum(&wo_cc, &dml, &dec));
+    assert_eq!(cc_logged, cc_value);
+    // And with every weight 0 nothing moves.
+    assert_eq!(largest(&gradient(&losses(0.0, 0.0, 0.0)).0), 0.0);
 }
 
 fn text(b: &[u8]) -> String {
