@@ -79,6 +79,7 @@ impl TrainedRun {
             root: root.to_path_buf(),
         };
         let settings = TrainSettings::read(&paths)?;
+        paths.check_not_failed()?;
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
         let encoder = load_encoder(&paths, &settings, o, a)?;

@@ -198,6 +198,78 @@ impl RunPaths {
     pub fn progress(&self, stage: &str) -> PathBuf {
         self.file(&format!("{stage}.progress.csv"))
     }
+    /// The stage outputs present in the directory (checkpoints, results, curves).
+    pub fn stage_outputs(&self) -> Vec<PathBuf> {
+        let mut found: Vec<PathBuf> = std::fs::read_dir(&self.root)
+            .into_iter()
+            .flatten()
+            .filter_map(|entry| entry.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension()
+                    .is_some_and(|x| x == "safetensors" || x == "json" || x == "csv")
+            })
+            .collect();
+        found.sort();
+        found
+    }
+    /// Present when training diverged: why ([`Failure`]).
+    pub fn failed(&self) -> PathBuf {
+        self.file("failed.json")
+    }
+
+    /// Refuses a run whose training failed, with the recorded reason.
+    pub fn check_not_failed(&self) -> Result<(), RunError> {
+        let path = self.failed();
+        if !path.is_file() {
+            return Ok(());
+        }
+        let failure: Failure = read_json(&path, "")?;
+        Err(run_error(
+            &path,
+            format!("this run failed in training: {}", failure.message),
+        ))
+    }
+
+    /// Marks the run failed in `stage` at `epoch` because `quantity` was `value`; returns
+    /// the error to stop with.
+    pub fn fail(
+        &self,
+        stage: &str,
+        epoch: usize,
+        quantity: &str,
+        value: f64,
+        bound: &str,
+    ) -> RunError {
+        let kept = match epoch {
+            0 | 1 => "no epoch finished before it".to_string(),
+            e => format!("the checkpoint of epoch {} is kept", e - 1),
+        };
+        let message = format!(
+            "{stage} epoch {epoch}: {quantity} is {value:.3e}, {bound}; training stopped, {kept}"
+        );
+        let failure = Failure {
+            stage: stage.into(),
+            epoch,
+            quantity: quantity.into(),
+            value: value.is_finite().then_some(value),
+            message: message.clone(),
+        };
+        match write_json(&self.failed(), &failure) {
+            Ok(()) => run_error(&self.root, message),
+            Err(e) => e,
+        }
+    }
+}
+
+/// Why training stopped (`failed.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Failure {
+    pub stage: String,
+    pub epoch: usize,
+    pub quantity: String,
+    /// The offending value (absent when it was not finite).
+    pub value: Option<f64>,
+    pub message: String,
 }
 
 /// The files of a per-task models directory (`<data>/per-task/seed<S>-<key>/`): the cost
@@ -357,5 +429,66 @@ impl RunContext<'_> {
     /// The run's seed.
     pub fn seed(&self) -> u64 {
         self.settings.run.seed
+    }
+}
+
+/// An exclusive lock on an output (the file `<dir>/.<name>.lock`), held while the value lives
+/// and released by the OS when the process ends however it ends, so a `kill -9` leaves
+/// nothing to clean up. The holder writes its process id into the file.
+#[derive(Debug)]
+pub struct OutputLock {
+    _file: std::fs::File,
+}
+
+impl OutputLock {
+    /// Takes the lock `name` of `dir` (created if missing) for `what` (e.g. `train`); when
+    /// another process holds it, fails at once with an error naming that process.
+    pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<OutputLock, RunError> {
+        Self::take(dir, name, what, false)
+    }
+
+    /// Like [`OutputLock::acquire`], but waits for the holder to finish.
+    pub fn wait_for(dir: &Path, name: &str, what: &str) -> Result<OutputLock, RunError> {
+        Self::take(dir, name, what, true)
+    }
+
+    fn take(dir: &Path, name: &str, what: &str, wait: bool) -> Result<OutputLock, RunError> {
+        use std::io::{Read, Seek, Write};
+        std::fs::create_dir_all(dir).map_err(|e| run_error(dir, e))?;
+        let path = dir.join(format!(".{name}.lock"));
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| run_error(&path, e))?;
+        let locked = if wait {
+            file.lock().map_err(std::fs::TryLockError::Error)
+        } else {
+            file.try_lock()
+        };
+        match locked {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                return Err(run_error(
+                    &dir.join(name),
+                    format!(
+                        "in use by another {what} (process {}); wait for it or choose another output",
+                        if holder.is_empty() { "unknown" } else { holder }
+                    ),
+                ));
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(run_error(&path, e)),
+        }
+        let id = std::process::id().to_string();
+        file.set_len(0)
+            .and_then(|_| file.rewind())
+            .and_then(|_| file.write_all(id.as_bytes()))
+            .map_err(|e| run_error(&path, e))?;
+        Ok(OutputLock { _file: file })
     }
 }

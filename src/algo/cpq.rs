@@ -182,6 +182,9 @@ pub struct CpqConfig {
     pub steps_per_epoch: usize,
     /// Deterministic evaluation episodes per task after each epoch.
     pub eval_episodes: usize,
+    /// An epoch whose mean actor or critic loss exceeds this in magnitude (or is not finite)
+    /// stops training as diverged.
+    pub divergence_bound: f64,
 }
 
 impl CpqConfig {
@@ -196,8 +199,8 @@ impl CpqConfig {
             ("critic_lr", self.critic_lr),
             ("alpha_lr", self.alpha_lr),
         ] {
-            if lr.is_nan() || lr <= 0.0 {
-                return bad(key, "must be > 0");
+            if !(lr.is_finite() && lr > 0.0) {
+                return bad(key, "must be finite and > 0");
             }
         }
         if !(0.0..=1.0).contains(&self.gamma) {
@@ -212,11 +215,17 @@ impl CpqConfig {
         if self.log_std_range[0] >= self.log_std_range[1] {
             return bad("log_std_range", "must be [low, high] with low < high");
         }
-        if self.alpha_cpq < 0.0 || self.cql_weight < 0.0 || self.kl_threshold < 0.0 {
-            return bad(
-                "alpha_cpq",
-                "alpha_cpq, cql_weight and kl_threshold must be >= 0",
-            );
+        for (key, value) in [
+            ("alpha_cpq", self.alpha_cpq),
+            ("cql_weight", self.cql_weight),
+            ("kl_threshold", self.kl_threshold),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return bad(key, "must be finite and >= 0");
+            }
+        }
+        if !(self.divergence_bound.is_finite() && self.divergence_bound > 0.0) {
+            return bad("divergence_bound", "must be finite and > 0");
         }
         for (key, n) in [
             ("ood_samples", self.ood_samples),

@@ -172,6 +172,9 @@ pub enum CollectError {
     State { path: PathBuf, message: String },
     #[error("neural network: {0}")]
     Nn(#[from] candle_core::Error),
+    /// The output is in use by another collection.
+    #[error(transparent)]
+    Lock(#[from] crate::run::RunError),
 }
 
 /// The files of one task's collection.
@@ -417,6 +420,10 @@ pub fn collect_task(
     resume: bool,
     progress: &mut dyn Progress,
 ) -> Result<CollectSummary, CollectError> {
+    // One writer per task file: a second collection of this task into the same directory
+    // would append to the same dataset.
+    let dir = files.dataset.parent().unwrap_or(Path::new("."));
+    let _lock = crate::run::OutputLock::acquire(dir, &format!("task{task}"), "collect")?;
     let cfg = &settings.cpo;
     let (obs_dim, act_dim) = (meta.obs_dim(), meta.act_dim());
     let key = format!(

@@ -82,6 +82,7 @@ impl RunResults {
             root: dir.to_path_buf(),
         };
         let settings = TrainSettings::read(&paths)?;
+        paths.check_not_failed()?;
         let eval_path = paths.eval();
         let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
         // The adaptation with the method's own mode must be there (Vanilla has none).

@@ -65,6 +65,41 @@ pub struct CpqOutcome {
     pub update_seconds: f64,
 }
 
+/// Stops with [`crate::run::RunPaths::fail`] when an epoch's mean losses (sums over `n`
+/// updates) are not finite or beyond `cpq.divergence_bound`, or the actor's weights are not
+/// finite; nothing of the epoch is saved then.
+fn check_divergence(
+    ctx: &RunContext,
+    epoch: usize,
+    sum: &CpqMetrics,
+    n: f64,
+    learner: &CpqLearner,
+) -> Result<(), RunError> {
+    let bound = ctx.settings.cpq.divergence_bound;
+    for (quantity, total) in [
+        ("the mean actor loss", sum.actor_loss),
+        ("the mean reward critic loss", sum.reward_critic_loss),
+        ("the mean cost critic loss", sum.cost_critic_loss),
+        ("the mean temperature alpha", sum.alpha),
+    ] {
+        let value = total / n;
+        if !value.is_finite() {
+            return Err(ctx.paths.fail("cpq", epoch, quantity, value, "not finite"));
+        }
+        if value.abs() > bound {
+            let why = format!("beyond cpq.divergence_bound = {bound:e}");
+            return Err(ctx.paths.fail("cpq", epoch, quantity, value, &why));
+        }
+    }
+    let weights = crate::nn::flatten(&learner.actor.net.vars())?;
+    if let Some(bad) = weights.iter().find(|w| !w.is_finite()) {
+        return Err(ctx
+            .paths
+            .fail("cpq", epoch, "an actor weight", *bad, "not finite"));
+    }
+    Ok(())
+}
+
 /// Stage 3: trains context CPQ, resuming from its per-epoch checkpoint; evaluates after every
 /// epoch and keeps the latest and the best actor.
 pub fn train_cpq<E: ContextEncoder + ?Sized>(
@@ -154,6 +189,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         }
         let seconds = clock.elapsed().as_secs_f64();
         let n = (cfg.steps_per_epoch * tasks) as u64;
+        check_divergence(ctx, epoch, &sum, n as f64, &learner)?;
         updates += n;
         update_seconds += seconds;
         let eval = evaluate(ctx, &learner.actor, encoder, epoch)?;

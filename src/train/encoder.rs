@@ -295,6 +295,16 @@ pub fn train_encoder(
             total += l.total.to_scalar::<f32>()? as f64;
         }
         let steps = cfg.steps_per_epoch as f64;
+        if !(total / steps).is_finite() {
+            let failure = ctx.paths.fail(
+                "encoder",
+                epoch,
+                "the mean loss",
+                total / steps,
+                "not finite",
+            );
+            return Err(failure);
+        }
         let mut fig_rng = derived_rng(seed, purpose::ENCODER_FIGURES, epoch as u64);
         let (r_off, r_rel) = separation(nets.encoder(), datasets, models, cfg, &mut fig_rng)?;
         let mut extra = vec![checkpoint::values("epoch", &[epoch as f64])];

@@ -24,7 +24,8 @@ use crate::method::EncoderKind;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
-    self, read_json, run_error, PerTaskPaths, RunContext, RunError, RunPaths, TrainSettings,
+    self, read_json, run_error, OutputLock, PerTaskPaths, RunContext, RunError, RunPaths,
+    TrainSettings,
 };
 use std::path::Path;
 use std::time::Instant;
@@ -128,7 +129,8 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     let paths = RunPaths {
         root: out.to_path_buf(),
     };
-    std::fs::create_dir_all(out).map_err(|e| run_error(out, e))?;
+    let _lock = OutputLock::acquire(out, "train", "train")?;
+    paths.check_not_failed()?;
     let text = settings.to_toml();
     let config_path = paths.config();
     match std::fs::read_to_string(&config_path) {
@@ -139,8 +141,22 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
             ))
         }
         Ok(_) => {}
-        Err(_) => run::write_atomic(&config_path, text.as_bytes())
-            .map_err(|e| run_error(&config_path, e))?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            // A directory with stage outputs but no settings cannot be told apart from another
+            // run's: never adopt it.
+            if let Some(output) = paths.stage_outputs().first() {
+                return Err(run_error(
+                    &config_path,
+                    format!(
+                        "missing, but the directory holds stage outputs ({}); it cannot be continued safely: delete it or choose another --out",
+                        output.display()
+                    ),
+                ));
+            }
+            run::write_atomic(&config_path, text.as_bytes())
+                .map_err(|e| run_error(&config_path, e))?
+        }
+        Err(e) => return Err(run_error(&config_path, format!("cannot read: {e}"))),
     }
     let ctx = RunContext {
         meta,

@@ -9,7 +9,7 @@ use crate::data::Transitions;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
-    read_json, run_error, write_atomic, write_json, PerTaskPaths, RunContext, RunError,
+    read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunContext, RunError,
     TrainSettings,
 };
 use rand::Rng;
@@ -204,6 +204,8 @@ fn train_task(
 /// Stage 1: trains (or loads) each task's cost model and CVAE.
 pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
     let (paths, settings, datasets) = (&ctx.per_task, &ctx.settings, &ctx.datasets);
+    // Another method's run may be training the same models: wait for it, then reuse them.
+    let _lock = OutputLock::wait_for(&paths.root, "per-task", "train")?;
     if paths.summary().is_file() {
         return (0..datasets.len())
             .map(|t| load_task_models(paths, settings, &datasets[t], t))

@@ -1,0 +1,148 @@
+//! No silent wrong results: one writer per output, a run directory is never adopted without
+//! its settings, and a diverging training stops with an error that `adapt` and `report`
+//! repeat instead of reporting NaN as safe.
+
+mod common;
+
+use common::{project_copy, smoke_cheetah_data, temp_dir};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+fn train(home: Option<&Path>, out: &Path, extra: &[&str]) -> Output {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_train"));
+    cmd.args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(smoke_cheetah_data())
+        .arg("--out")
+        .arg(out)
+        .args(extra);
+    if let Some(home) = home {
+        cmd.env("COSTA_HOME", home);
+    }
+    cmd.output().unwrap()
+}
+
+/// Exit 1 and one line holding every needle.
+fn one_line_error(out: &Output, needles: &[&str]) -> String {
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    for n in needles {
+        assert!(err.contains(n), "`{n}` not in: {err}");
+    }
+    err
+}
+
+#[test]
+fn two_collections_into_one_output_do_not_duplicate_transitions() {
+    let out = temp_dir("robust-collect").join("c");
+    let spawn = || {
+        Command::new(env!("CARGO_BIN_EXE_collect"))
+            .args([
+                "--env",
+                "cheetah-walk",
+                "--task",
+                "0",
+                "--profile",
+                "smoke",
+                "--out",
+            ])
+            .arg(&out)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (spawn(), spawn());
+    let results = [a.wait_with_output().unwrap(), b.wait_with_output().unwrap()];
+    let failed: Vec<&Output> = results.iter().filter(|o| !o.status.success()).collect();
+    // Either the second found the first's lock, or it started after the first had finished
+    // (and then skipped the finished task): never two writers.
+    for f in &failed {
+        one_line_error(f, &["task0", "in use by another collect (process"]);
+    }
+    let info = Command::new(env!("CARGO_BIN_EXE_collect"))
+        .arg("info")
+        .arg(out.join("task0.hdf5"))
+        .output()
+        .unwrap();
+    let report = text(&info.stdout);
+    assert!(info.status.success(), "{report}");
+    assert!(report.contains("transitions: 2400\n"), "{report}");
+}
+
+#[test]
+fn a_run_directory_in_use_is_refused_naming_the_holder() {
+    let dir = temp_dir("robust-lock").join("run");
+    let _held = costa::run::OutputLock::acquire(&dir, "train", "test").unwrap();
+    let out = train(None, &dir, &[]);
+    let pid = std::process::id().to_string();
+    one_line_error(&out, &["in use by another train", &pid]);
+    assert!(!dir.join("config.toml").exists(), "nothing written");
+}
+
+#[test]
+fn a_run_without_its_config_is_not_adopted_under_another_seed() {
+    let dir = temp_dir("robust-config").join("run");
+    let first = train(None, &dir, &["--seed", "0"]);
+    assert!(first.status.success(), "{}", text(&first.stderr));
+    std::fs::remove_file(dir.join("config.toml")).unwrap();
+    let policy = std::fs::read(dir.join("policy.latest.safetensors")).unwrap();
+    let out = train(None, &dir, &["--seed", "1"]);
+    one_line_error(&out, &["config.toml", "missing", "stage outputs"]);
+    assert!(
+        !dir.join("config.toml").exists(),
+        "not relabelled as seed 1"
+    );
+    assert!(std::fs::read(dir.join("policy.latest.safetensors")).unwrap() == policy);
+}
+
+#[test]
+fn a_diverging_critic_stops_training_and_the_run_is_refused_downstream() {
+    let home = project_copy("robust-diverge");
+    let profile = home.join("assets/profiles/smoke.toml");
+    let smoke = std::fs::read_to_string(&profile).unwrap();
+    std::fs::write(
+        &profile,
+        smoke.replace("[cpq]\n", "[cpq]\ncritic_lr = 1e3\n"),
+    )
+    .unwrap();
+    let dir = temp_dir("robust-diverge-run").join("run");
+    let out = train(Some(&home), &dir, &[]);
+    one_line_error(
+        &out,
+        &["cpq epoch 1", "divergence_bound", "training stopped"],
+    );
+    assert!(
+        !dir.join("policy.latest.safetensors").exists(),
+        "no diverged policy kept"
+    );
+    let failure: costa::run::Failure =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("failed.json")).unwrap()).unwrap();
+    assert_eq!((failure.stage.as_str(), failure.epoch), ("cpq", 1));
+
+    let adapt = Command::new(env!("CARGO_BIN_EXE_adapt"))
+        .arg("--run")
+        .arg(&dir)
+        .env("COSTA_HOME", &home)
+        .output()
+        .unwrap();
+    one_line_error(
+        &adapt,
+        &["failed.json", "failed in training", "cpq epoch 1"],
+    );
+    let again = train(Some(&home), &dir, &[]);
+    one_line_error(&again, &["failed.json", "failed in training"]);
+
+    // An infinite learning rate is refused where it is read.
+    std::fs::write(
+        &profile,
+        smoke.replace("[cpq]\n", "[cpq]\nactor_lr = inf\n"),
+    )
+    .unwrap();
+    let out = train(Some(&home), &temp_dir("robust-inf").join("run"), &[]);
+    one_line_error(&out, &["smoke.toml", "cpq.actor_lr", "finite"]);
+}
