@@ -25,6 +25,28 @@ fn train(home: Option<&Path>, out: &Path, extra: &[&str]) -> Output {
     cmd.output().unwrap()
 }
 
+/// `train` on the datasets of `data` (its children read without HDF5 file locks: see
+/// tests/train.rs).
+fn train_on(data: &Path, out: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap()
+}
+
+fn collect_info(file: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_collect"))
+        .arg("info")
+        .arg(file)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap()
+}
+
 /// Exit 1 and one line holding every needle.
 fn one_line_error(out: &Output, needles: &[&str]) -> String {
     let err = text(&out.stderr);
@@ -145,4 +167,73 @@ fn a_diverging_critic_stops_training_and_the_run_is_refused_downstream() {
     .unwrap();
     let out = train(Some(&home), &temp_dir("robust-inf").join("run"), &[]);
     one_line_error(&out, &["smoke.toml", "cpq.actor_lr", "finite"]);
+}
+
+#[test]
+fn datasets_are_checked_against_their_names_each_other_and_their_collection() {
+    let root = temp_dir("robust-data");
+    let copy = |name: &str| {
+        let dir = root.join(name);
+        common::copy_dir(smoke_cheetah_data(), &dir);
+        let _ = std::fs::remove_dir_all(dir.join("per-task"));
+        dir
+    };
+    // Task files swapped by name: each declares the other task.
+    let swapped = copy("swapped");
+    let (t0, t1) = (swapped.join("task0.hdf5"), swapped.join("task1.hdf5"));
+    std::fs::rename(&t0, swapped.join("tmp.hdf5")).unwrap();
+    std::fs::rename(&t1, &t0).unwrap();
+    std::fs::rename(swapped.join("tmp.hdf5"), &t1).unwrap();
+    let out = train_on(&swapped, &root.join("r1"));
+    one_line_error(&out, &["task0.hdf5", "holds task 1", "not task 0"]);
+
+    // The same file for two tasks: its attribute gives it away; the same data declared as
+    // task 1 are caught by their checksum.
+    let same = copy("same");
+    std::fs::copy(same.join("task0.hdf5"), same.join("task1.hdf5")).unwrap();
+    let out = train_on(&same, &root.join("r2"));
+    one_line_error(&out, &["task1.hdf5", "holds task 0"]);
+    let (task0, mut info) = costa::data::read(&same.join("task0.hdf5")).unwrap();
+    info.task = 1;
+    std::fs::remove_file(same.join("task1.hdf5")).unwrap();
+    std::fs::remove_file(same.join("task1.learner.safetensors")).unwrap();
+    costa::data::write(&same.join("task1.hdf5"), &task0, &info).unwrap();
+    let out = train_on(&same, &root.join("r2b"));
+    one_line_error(&out, &["task1.hdf5", "holds the same data as task0.hdf5"]);
+
+    // An unfinished collection (its learner state says so).
+    let unfinished = copy("unfinished");
+    let learner = unfinished.join("task1.learner.safetensors");
+    let mut tensors = candle_core::safetensors::load(&learner, &candle_core::Device::Cpu).unwrap();
+    let mut counters = tensors["counters"].to_vec1::<f64>().unwrap();
+    counters[4] = 0.0;
+    tensors.insert(
+        "counters".into(),
+        candle_core::Tensor::from_vec(counters, 5, &candle_core::Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &learner).unwrap();
+    let out = train_on(&unfinished, &root.join("r3"));
+    one_line_error(&out, &["task1.hdf5", "unfinished collection"]);
+    let info = collect_info(&unfinished.join("task1.hdf5"));
+    assert_eq!(info.status.code(), Some(1));
+    assert!(text(&info.stdout).contains("problem: an unfinished collection"));
+
+    // Declared dims that disagree with the data's columns.
+    let (data, _) = costa::data::read(&smoke_cheetah_data().join("task0.hdf5")).unwrap();
+    let info = costa::data::DatasetInfo {
+        env: "cheetah-walk".into(),
+        task: 0,
+        obs_dim: 29,
+        act_dim: data.act_dim,
+        ..Default::default()
+    };
+    let lying = root.join("lying.hdf5");
+    costa::data::write(&lying, &data, &info).unwrap();
+    let out = collect_info(&lying);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        text(&out.stdout).contains("problem: attribute obs_dim = 29, but the data have 21 columns"),
+        "{}",
+        text(&out.stdout)
+    );
 }

@@ -241,7 +241,14 @@ fn info(path: &Path) -> Result<(), CliError> {
     println!("cost rate: {:.4}", costly as f64 / t.len().max(1) as f64);
     println!("episode return: {}", stats(&returns));
     println!("episode cost: {}", stats(&costs));
-    let problems = t.problems();
+    let mut problems = t.problems();
+    problems.extend(data::declared_problems(&data::read_declared(path)?, &t));
+    if let Some(state) = costa::collect::collection_state(path).filter(|s| !s.finished) {
+        problems.push(format!(
+            "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
+            state.epoch
+        ));
+    }
     if problems.is_empty() {
         println!("valid: yes");
         Ok(())

@@ -196,6 +196,22 @@ impl TaskFiles {
     }
 }
 
+/// The state of the collection that wrote `dataset` (`<stem>.learner.safetensors` beside
+/// it), if there is one: its counters (epoch, finished, ...).
+pub fn collection_state(dataset: &Path) -> Option<Counters> {
+    let stem = dataset.file_stem()?.to_string_lossy().into_owned();
+    let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
+    let tensors = candle_core::safetensors::load(&learner, &Device::Cpu).ok()?;
+    let c = tensors.get("counters")?.to_vec1::<f64>().ok()?;
+    (c.len() == 5).then(|| Counters {
+        epoch: c[0] as u64,
+        env_steps: c[1] as u64,
+        transitions: c[2] as u64,
+        trajectories: c[3] as u64,
+        finished: c[4] != 0.0,
+    })
+}
+
 /// The learner's counters, saved with its networks.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Counters {

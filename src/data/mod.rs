@@ -455,6 +455,46 @@ pub fn read(path: &Path) -> Result<(Transitions, DatasetInfo), DataError> {
     ))
 }
 
+/// The attributes a file declares about its own contents, where present.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Declared {
+    pub task: Option<usize>,
+    pub obs_dim: Option<usize>,
+    pub act_dim: Option<usize>,
+}
+
+/// Reads the `task`, `obs_dim` and `act_dim` attributes of a dataset file.
+pub fn read_declared(path: &Path) -> Result<Declared, DataError> {
+    let file = h5(path, "open", hdf5::File::open(path))?;
+    let number = |name: &str| -> Option<usize> {
+        file.attr(name)
+            .and_then(|a| a.read_scalar::<u64>())
+            .ok()
+            .map(|v| v as usize)
+    };
+    Ok(Declared {
+        task: number("task"),
+        obs_dim: number("obs_dim"),
+        act_dim: number("act_dim"),
+    })
+}
+
+/// Where a file's declared dims disagree with its data's columns.
+pub fn declared_problems(declared: &Declared, data: &Transitions) -> Vec<String> {
+    let mut problems = Vec::new();
+    for (key, declared, actual) in [
+        ("obs_dim", declared.obs_dim, data.obs_dim),
+        ("act_dim", declared.act_dim, data.act_dim),
+    ] {
+        if let Some(d) = declared.filter(|&d| d != actual) {
+            problems.push(format!(
+                "attribute {key} = {d}, but the data have {actual} columns"
+            ));
+        }
+    }
+    problems
+}
+
 /// Attributes, where present (files from elsewhere may have none).
 fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
     let string = |name: &str| -> String {

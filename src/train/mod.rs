@@ -70,9 +70,40 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, Run
             if let Some(problem) = data.problems().first() {
                 return Err(run_error(&path, problem));
             }
+            let declared = data::read_declared(&path)?;
+            if let Some(problem) = data::declared_problems(&declared, &data).first() {
+                return Err(run_error(&path, problem));
+            }
+            if let Some(declared) = declared.task.filter(|&t| t != task) {
+                return Err(run_error(
+                    &path,
+                    format!("holds task {declared} (its `task` attribute), not task {task}"),
+                ));
+            }
+            if let Some(state) = crate::collect::collection_state(&path).filter(|s| !s.finished) {
+                return Err(run_error(
+                    &path,
+                    format!(
+                        "an unfinished collection (stopped after CPO epoch {}); `collect --resume` finishes it",
+                        state.epoch
+                    ),
+                ));
+            }
             Ok(data)
         })
-        .collect()
+        .collect::<Result<Vec<_>, RunError>>()
+        .and_then(|datasets| {
+            let sums: Vec<u64> = datasets.iter().map(Transitions::checksum).collect();
+            for (j, sum) in sums.iter().enumerate() {
+                if let Some(i) = sums[..j].iter().position(|s| s == sum) {
+                    return Err(run_error(
+                        &dir.join(format!("task{j}.hdf5")),
+                        format!("holds the same data as task{i}.hdf5"),
+                    ));
+                }
+            }
+            Ok(datasets)
+        })
 }
 
 /// How one stage went in this invocation.
