@@ -203,3 +203,23 @@ impl Profile {
         self.sections.get(key).and_then(|v| v.as_table())
     }
 }
+
+/// Command-line value parser of counts that must be at least 1 (threads, episodes, steps):
+/// 0 is a usage error.
+pub fn parse_positive(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
+/// Command-line value parser of seeds: 0 ..= 2^63 - 1 (TOML, where seeds are recorded, has
+/// no larger integers).
+pub fn parse_seed(text: &str) -> Result<u64, String> {
+    let seed = text.parse::<u64>().map_err(|e| e.to_string())?;
+    if seed > i64::MAX as u64 {
+        return Err(format!("must be at most {}", i64::MAX));
+    }
+    Ok(seed)
+}

@@ -237,3 +237,46 @@ fn datasets_are_checked_against_their_names_each_other_and_their_collection() {
         text(&out.stdout)
     );
 }
+
+#[test]
+fn zero_counts_and_seeds_beyond_toml_are_usage_errors() {
+    let dir = temp_dir("robust-usage");
+    let usage = |out: &Output, needle: &str| {
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{err}");
+        assert!(err.contains(needle), "`{needle}` not in: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    };
+    let run = dir.join("run");
+    usage(
+        &train(None, &run, &["--seed", "9223372036854775808"]),
+        "must be at most 9223372036854775807",
+    );
+    usage(
+        &train(None, &run, &["--threads", "0"]),
+        "must be at least 1",
+    );
+    assert!(!run.exists(), "nothing written");
+    let envs = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_envs"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    usage(
+        &envs(&[
+            "rollout",
+            "--env",
+            "ant-dir",
+            "--task",
+            "0",
+            "--episodes",
+            "0",
+        ]),
+        "must be at least 1",
+    );
+    usage(
+        &envs(&["bench", "--robot", "ant", "--steps", "0"]),
+        "must be at least 1",
+    );
+}

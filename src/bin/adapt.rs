@@ -36,7 +36,7 @@ struct Cli {
     #[arg(long)]
     data: Option<PathBuf>,
     /// Threads for the evaluation episodes (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
 

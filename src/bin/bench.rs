@@ -29,9 +29,9 @@ enum Command {
     /// and CQL, cost critic with the OOD penalty, Polyak targets).
     Cpq {
         /// Compute threads (candle's RAYON_NUM_THREADS).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         threads: usize,
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 100)]
         updates: usize,
         #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
         sizes: Sizes,
@@ -39,9 +39,9 @@ enum Command {
     /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
     /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
     Encoder {
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         threads: usize,
-        #[arg(long, default_value_t = 30)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 30)]
         steps: usize,
         #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
         sizes: Sizes,

@@ -38,7 +38,7 @@ struct RunArgs {
     /// smoke | quick | paper (assets/profiles).
     #[arg(long, default_value = "quick")]
     profile: String,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
     seed: u64,
     /// Output directory (default data/<env>/).
     #[arg(long)]
@@ -47,7 +47,7 @@ struct RunArgs {
     #[arg(long)]
     resume: bool,
     /// Rollout threads, each acting for and stepping its block of envs (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
 

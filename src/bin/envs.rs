@@ -34,14 +34,14 @@ enum Command {
         env: String,
         #[arg(long)]
         task: usize,
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 10)]
         episodes: usize,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
         seed: u64,
         #[arg(long, value_enum, default_value_t = SimplePolicy::Random)]
         policy: SimplePolicy,
         /// Worker threads (default: all cores).
-        #[arg(long)]
+        #[arg(long, value_parser = costa::config::parse_positive)]
         threads: Option<usize>,
         /// Also write episode<k>_init.json, episode<k>_actions.csv and episode<k>_steps.csv
         /// (the format `replay` prints) into this directory.
@@ -66,13 +66,13 @@ enum Command {
     Bench {
         #[arg(long, value_enum)]
         robot: Robot,
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         threads: usize,
         /// Env steps per thread and round (default: 6000 for ant, 40000 for half-cheetah).
-        #[arg(long)]
+        #[arg(long, value_parser = costa::config::parse_positive)]
         steps: Option<usize>,
         /// Measurement rounds; medians are reported (this machine's speed drifts).
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 5)]
         rounds: usize,
     },
 }

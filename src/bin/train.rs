@@ -30,7 +30,7 @@ struct Cli {
     /// costa | costa-wo-dml | costa-wo-cc | focal | vanilla (assets/methods).
     #[arg(long, default_value = "costa")]
     method: String,
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
     seed: u64,
     /// Run directory (default runs/<env>/<method>/seed<S>/).
     #[arg(long)]
@@ -41,7 +41,7 @@ struct Cli {
     per_task_dir: Option<PathBuf>,
     /// Threads for independent work: per-task models, the losses of a CPQ update, evaluation
     /// episodes (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
 
