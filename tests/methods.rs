@@ -231,11 +231,15 @@ fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
 
-/// Modification times of every file under `dir`.
+/// Modification times of every file under `dir` but the lock files (`.<name>.lock`, which
+/// hold the last user's process id).
 fn mtimes(dir: &Path) -> Vec<(PathBuf, std::time::SystemTime)> {
     let mut out = Vec::new();
     for entry in std::fs::read_dir(dir).unwrap() {
         let path = entry.unwrap().path();
+        if path.extension().is_some_and(|x| x == "lock") {
+            continue;
+        }
         if path.is_dir() {
             out.extend(mtimes(&path));
         } else {
