@@ -19,10 +19,9 @@ use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::eval::{embed, ContextPolicy, TaskEval};
 use crate::method::EncoderKind;
-use crate::nn::checkpoint;
 use crate::rng::{self, derived_rng, purpose};
 use crate::run::{run_error, RunError, RunPaths, TrainSettings};
-use crate::train::{self, encoder::load_encoder};
+use crate::train::{self, cpq::load_actor, encoder::load_encoder};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -83,20 +82,7 @@ impl TrainedRun {
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
         let encoder = load_encoder(&paths, &settings, o, a)?;
-        let cpq = &settings.cpq;
-        let actor = TanhGaussianActor::new(
-            o + encoder.latent(),
-            a,
-            &cpq.hidden,
-            cpq.log_std_range,
-            &mut rng::unused(),
-        )?;
-        let policy = paths.policy_best();
-        checkpoint::restore(
-            &policy,
-            &checkpoint::load(&policy)?,
-            &checkpoint::named("actor", &actor.net.vars()),
-        )?;
+        let actor = load_actor(&paths.policy_best(), &settings, o + encoder.latent(), a)?;
         let bank = match settings.method.encoder {
             EncoderKind::None => None,
             _ => Some(train::load_bank(&paths)?),

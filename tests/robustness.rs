@@ -280,3 +280,23 @@ fn zero_counts_and_seeds_beyond_toml_are_usage_errors() {
         "must be at least 1",
     );
 }
+
+#[test]
+fn a_rerun_checks_what_it_skips() {
+    let dir = temp_dir("robust-skip").join("run");
+    assert!(train(None, &dir, &[]).status.success());
+    // A truncated policy is reported, not accepted as done.
+    let policy = dir.join("policy.best.safetensors");
+    let bytes = std::fs::read(&policy).unwrap();
+    std::fs::write(&policy, &bytes[..bytes.len() / 2]).unwrap();
+    let out = train(None, &dir, &[]);
+    one_line_error(&out, &["policy.best.safetensors"]);
+    std::fs::write(&policy, &bytes).unwrap();
+    // An empty bank is computed again, to the same bytes.
+    let bank = std::fs::read(dir.join("bank.safetensors")).unwrap();
+    let empty: std::collections::HashMap<String, candle_core::Tensor> = Default::default();
+    candle_core::safetensors::save(&empty, dir.join("bank.safetensors")).unwrap();
+    let out = train(None, &dir, &[]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(std::fs::read(dir.join("bank.safetensors")).unwrap() == bank);
+}

@@ -75,3 +75,18 @@ pub fn load_bank(paths: &RunPaths) -> Result<Bank, RunError> {
         .collect();
     Ok(Bank { embeddings, tasks })
 }
+
+/// Whether `bank` is what the run's settings make: m embeddings of `latent` values for each
+/// of `tasks` training tasks, finite, task-major.
+pub fn bank_fits(bank: &Bank, settings: &TrainSettings, tasks: usize, latent: usize) -> bool {
+    let m = settings.adapt.bank_per_task;
+    bank.embeddings.len() == tasks * m
+        && bank.tasks
+            == (0..tasks)
+                .flat_map(|t| std::iter::repeat_n(t, m))
+                .collect::<Vec<_>>()
+        && bank
+            .embeddings
+            .iter()
+            .all(|z| z.len() == latent && z.iter().all(|v| v.is_finite()))
+}

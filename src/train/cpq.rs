@@ -4,7 +4,7 @@
 
 use super::per_task::TaskModels;
 use super::progress::{ProgressCsv, StageBar};
-use crate::algo::cpq::{CpqBatch, CpqLearner, CpqMetrics};
+use crate::algo::cpq::{CpqBatch, CpqLearner, CpqMetrics, TanhGaussianActor};
 use crate::algo::encoder::ContextEncoder;
 use crate::data::context::{self, transition_width};
 use crate::data::Transitions;
@@ -63,6 +63,31 @@ pub struct CpqOutcome {
     /// Updates run now and the seconds they took (0 when the stage was already done).
     pub updates: u64,
     pub update_seconds: f64,
+}
+
+/// Reads a saved actor (`policy.latest` or `policy.best`) for a policy input of `input`
+/// values (observation and embedding) and `act_dim` actions; a missing, truncated or
+/// misshapen file is an error naming it.
+pub fn load_actor(
+    path: &std::path::Path,
+    settings: &crate::run::TrainSettings,
+    input: usize,
+    act_dim: usize,
+) -> Result<TanhGaussianActor, RunError> {
+    let cpq = &settings.cpq;
+    let actor = TanhGaussianActor::new(
+        input,
+        act_dim,
+        &cpq.hidden,
+        cpq.log_std_range,
+        &mut crate::rng::unused(),
+    )?;
+    checkpoint::restore(
+        path,
+        &checkpoint::load(path)?,
+        &checkpoint::named("actor", &actor.net.vars()),
+    )?;
+    Ok(actor)
 }
 
 /// Stops with [`crate::run::RunPaths::fail`] when an epoch's mean losses (sums over `n`

@@ -222,8 +222,19 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     let finish = timed("cpq", cpq_done);
     let cpq = cpq::train_cpq(&ctx, &models, encoder.as_ref())?;
     finish(&mut stages);
+    // Outputs of skipped stages are checked, not assumed: the policies must load into the
+    // run's actor, and a missing or damaged bank is computed again (it is a function of the
+    // seed, the data and the encoder).
+    let input = ctx.obs_dim() + encoder.latent();
+    for policy in [paths.policy_latest(), paths.policy_best()] {
+        cpq::load_actor(&policy, &ctx.settings, input, ctx.act_dim())?;
+    }
     let has_encoder = ctx.settings.method.encoder != EncoderKind::None;
-    if has_encoder && !paths.bank().is_file() {
+    let tasks = ctx.datasets.len();
+    let bank_ok = || {
+        load_bank(paths).is_ok_and(|b| bank::bank_fits(&b, &ctx.settings, tasks, encoder.latent()))
+    };
+    if has_encoder && !bank_ok() {
         bank::save_bank(&ctx, encoder.as_ref())?;
     }
     let per_task: Vec<TaskFigures> = read_json(&ctx.per_task.summary(), "")?;
