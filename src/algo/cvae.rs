@@ -248,8 +248,8 @@ impl CvaeConfig {
         if self.log_std_range[0] >= self.log_std_range[1] {
             return bad("log_std_range", "must be [low, high] with low < high");
         }
-        if self.lr.is_nan() || self.lr <= 0.0 {
-            return bad("lr", "must be > 0");
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr", "must be finite and > 0");
         }
         Ok(())
     }

@@ -40,6 +40,16 @@ impl AdaptConfig {
                 return bad(key, "must be >= 1");
             }
         }
+        for (key, value) in [
+            ("k", self.k),
+            ("epsilon1", self.epsilon1),
+            ("epsilon2", self.epsilon2),
+            ("delta", self.delta),
+        ] {
+            if !value.is_finite() {
+                return bad(key, "must be finite");
+            }
+        }
         if self.epsilon1 < 0.0 || self.epsilon2 < self.epsilon1 {
             return bad("epsilon2", "needs 0 <= epsilon1 <= epsilon2");
         }

@@ -203,13 +203,13 @@ impl EncoderConfig {
                 "must be >= 2 (L_dml needs pairs of the same task)",
             );
         }
-        if self.lr.is_nan() || self.lr <= 0.0 {
-            return bad("lr", "must be > 0");
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr", "must be finite and > 0");
         }
         if !(0.0..=1.0).contains(&self.lr_decay_factor) || self.lr_decay_factor == 0.0 {
             return bad("lr_decay_factor", "must be in (0, 1]");
         }
-        if self.epsilon.is_nan() || self.epsilon <= 0.0 {
+        if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return bad("epsilon", "must be > 0 (it keeps the repulsion finite)");
         }
         for (key, value) in [
