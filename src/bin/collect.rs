@@ -242,6 +242,9 @@ fn info(path: &Path) -> Result<(), CliError> {
     println!("episode return: {}", stats(&returns));
     println!("episode cost: {}", stats(&costs));
     let mut problems = t.problems();
+    if t.is_empty() {
+        problems.push("holds no transitions (an empty or unfinished collection)".into());
+    }
     problems.extend(data::declared_problems(&data::read_declared(path)?, &t));
     if let Some(state) = costa::collect::collection_state(path).filter(|s| !s.finished) {
         problems.push(format!(
