@@ -142,14 +142,14 @@ fn a_killed_collection_keeps_its_trajectories_and_resumes_to_the_same_result() {
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
 
-    // What is on disk is readable and holds whole trajectories only.
+    // What is on disk is readable and holds whole trajectories only; `info` calls it
+    // unfinished, and nothing else.
     let file = killed.join("task1.hdf5");
     let info = run(&mut collect(Some(&home), &["info", file.to_str().unwrap()]));
     let report = text(&info.stdout);
-    assert!(
-        info.status.success() && report.contains("valid: yes"),
-        "{report}"
-    );
+    assert_eq!(info.status.code(), Some(1), "{report}");
+    assert!(report.contains("problem: an unfinished collection"), "{report}");
+    assert_eq!(report.matches("problem:").count(), 1, "{report}");
     let (partial, _) = costa::data::read(&file).unwrap();
     assert!(
         partial.len() >= 4 * 600 && partial.len() % 300 == 0,
