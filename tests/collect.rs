@@ -148,7 +148,10 @@ fn a_killed_collection_keeps_its_trajectories_and_resumes_to_the_same_result() {
     let info = run(&mut collect(Some(&home), &["info", file.to_str().unwrap()]));
     let report = text(&info.stdout);
     assert_eq!(info.status.code(), Some(1), "{report}");
-    assert!(report.contains("problem: an unfinished collection"), "{report}");
+    assert!(
+        report.contains("problem: an unfinished collection"),
+        "{report}"
+    );
     assert_eq!(report.matches("problem:").count(), 1, "{report}");
     let (partial, _) = costa::data::read(&file).unwrap();
     assert!(

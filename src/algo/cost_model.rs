@@ -45,7 +45,11 @@ impl CostModelConfig {
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad("lr", "must be finite and > 0".into());
         }
-        if self.weight_decay.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+        if self
+            .weight_decay
+            .iter()
+            .any(|w| !(w.is_finite() && *w >= 0.0))
+        {
             return bad("weight_decay", "every value must be finite and >= 0".into());
         }
         if !(0.0..1.0).contains(&self.validation_fraction) || self.validation_fraction == 0.0 {

@@ -12,7 +12,7 @@ use crate::env::rollout::{RolloutClock, VecEnv};
 use crate::env::MetaEnv;
 use crate::rng::{self, derived_rng};
 use candle_core::{DType, Device, Tensor};
-use rollout::{noise_rngs, rollout_epoch, rollout_trajectories};
+use rollout::{rollout_epoch, rollout_trajectories, seed_rollout};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -512,15 +512,11 @@ pub fn collect_task(
         let epoch = learner.counters.epoch;
         let epoch_start = Instant::now();
         let mut clock = RolloutClock::default();
-        venv.reseed(
+        let mut rngs = seed_rollout(
+            &mut venv,
             settings.seed,
-            rng::reset::CPO_TRAINING + epoch * cfg.num_envs as u64,
-        );
-        let mut rngs = noise_rngs(
-            settings.seed,
-            rng::purpose::CPO_TRAINING_NOISE,
+            (rng::reset::CPO_TRAINING, rng::purpose::CPO_TRAINING_NOISE),
             epoch,
-            cfg.num_envs,
         );
         let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) = rollout_epoch(
             &learner,
@@ -545,15 +541,11 @@ pub fn collect_task(
         learner.counters.env_steps += training_steps;
         let mut saved = 0;
         if settings.schedule.is_checkpoint(learner.counters.env_steps) {
-            dataset_venv.reseed(
+            let mut rngs = seed_rollout(
+                &mut dataset_venv,
                 settings.seed,
-                rng::reset::CPO_DATASET + epoch * settings.trajectories as u64,
-            );
-            let mut rngs = noise_rngs(
-                settings.seed,
-                rng::purpose::CPO_DATASET_NOISE,
+                (rng::reset::CPO_DATASET, rng::purpose::CPO_DATASET_NOISE),
                 epoch,
-                settings.trajectories,
             );
             let trajectories = rollout_trajectories(
                 &learner.policy,

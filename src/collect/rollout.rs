@@ -21,10 +21,19 @@ struct Segment {
     bootstrap: Option<Vec<f32>>,
 }
 
-/// The action-noise RNGs of one rollout, one per env: epoch `epoch`'s streams of `purpose`.
-pub(super) fn noise_rngs(seed: u64, purpose: u64, epoch: u64, envs: usize) -> Vec<ChaCha8Rng> {
-    (0..envs as u64)
-        .map(|i| derived_rng(seed, purpose, epoch * envs as u64 + i))
+/// Seeds epoch `epoch`'s rollout of `venv` under `seed`: env i resets from stream
+/// `reset_base + epoch x envs + i` and draws its action noise from the returned RNG i, stream
+/// `epoch x envs + i` of `purpose` (`streams` = (reset_base, purpose)).
+pub(super) fn seed_rollout(
+    venv: &mut VecEnv,
+    seed: u64,
+    (reset_base, purpose): (u64, u64),
+    epoch: u64,
+) -> Vec<ChaCha8Rng> {
+    let envs = venv.num_envs() as u64;
+    venv.reseed(seed, reset_base + epoch * envs);
+    (0..envs)
+        .map(|i| derived_rng(seed, purpose, epoch * envs + i))
         .collect()
 }
 
