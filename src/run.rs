@@ -317,12 +317,12 @@ impl PerTaskPaths {
 pub fn per_task_key(settings: &TrainSettings, datasets: &[crate::data::Transitions]) -> String {
     use xxhash_rust::xxh3::Xxh3;
     let mut hasher = Xxh3::new();
-    let text = toml::to_string(&(
+    let text = serde_json::to_string(&(
         &settings.cost_model,
         &settings.cvae,
         settings.cpq.kl_threshold,
     ))
-    .unwrap_or_default();
+    .expect("settings serialise");
     hasher.update(text.as_bytes());
     hasher.update(&settings.run.seed.to_le_bytes());
     for data in datasets {

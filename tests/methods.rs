@@ -421,3 +421,41 @@ fn methods_share_per_task_models_record_their_name_and_adapt_with_their_own_mode
         "Vanilla has no Adaptation row: {adaptation}"
     );
 }
+
+#[test]
+fn the_per_task_key_follows_the_per_task_settings_the_seed_and_the_data_only() {
+    let meta = costa::env::MetaEnv::load("cheetah-walk").unwrap();
+    let settings = |method: &str, seed: u64| {
+        costa::run::TrainSettings::resolve(&meta, "smoke", method, seed).unwrap()
+    };
+    let mut data = costa::data::Transitions::new(21, 6);
+    data.push(&[0.0; 21], &[0.0; 6], 1.0, 0.0, &[0.0; 21], false, true);
+    let datasets = vec![data.clone(), data.clone()];
+    let key = |s: &costa::run::TrainSettings, d: &[costa::data::Transitions]| {
+        costa::run::per_task_key(s, d)
+    };
+    let costa_key = key(&settings("costa", 0), &datasets);
+    assert_eq!(costa_key.len(), 16);
+    assert_eq!(
+        costa_key,
+        key(&settings("focal", 0), &datasets),
+        "not the method"
+    );
+    assert_ne!(costa_key, key(&settings("costa", 1), &datasets), "the seed");
+    let mut other = settings("costa", 0);
+    other.cvae.epochs += 1;
+    assert_ne!(costa_key, key(&other, &datasets), "the CVAE's settings");
+    let mut other = settings("costa", 0);
+    other.cost_model.lr *= 2.0;
+    assert_ne!(
+        costa_key,
+        key(&other, &datasets),
+        "the cost model's settings"
+    );
+    let mut other = settings("costa", 0);
+    other.cpq.kl_threshold += 1.0;
+    assert_ne!(costa_key, key(&other, &datasets), "the threshold d");
+    let mut changed = datasets.clone();
+    changed[1].rewards[0] = 2.0;
+    assert_ne!(costa_key, key(&settings("costa", 0), &changed), "the data");
+}

@@ -1,11 +1,9 @@
 //! Progress reporting of the training stages: resumable CSV learning curves and progress bars.
 
-use super::{run_error, RunError};
+use crate::run::{run_error, write_atomic, RunError};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-
-pub use crate::run::write_atomic;
 
 /// A per-epoch CSV whose first column is the epoch. Opening it for a stage resumed after
 /// epoch `kept` drops any rows written after that checkpoint, so no epoch appears twice.
