@@ -300,3 +300,131 @@ fn a_rerun_checks_what_it_skips() {
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert!(std::fs::read(dir.join("bank.safetensors")).unwrap() == bank);
 }
+
+/// An authors'-layout npz of `n` CheetahWalk transitions (one trajectory), reward `reward`.
+fn write_npz(path: &Path, n: usize, reward: f64) {
+    use ndarray::{Array1, Array2, Array3};
+    let mut npz = ndarray_npy::NpzWriter::new(std::fs::File::create(path).unwrap());
+    let obs = Array2::from_shape_fn((n, 21), |(i, j)| (i + j) as f32 * 0.01);
+    npz.add_array("obs", &obs).unwrap();
+    npz.add_array("next_obs", &obs).unwrap();
+    npz.add_array("action", &Array3::<f32>::zeros((n, 1, 6)))
+        .unwrap();
+    npz.add_array("reward", &Array1::from_elem(n, reward))
+        .unwrap();
+    npz.add_array("cost", &Array1::<f32>::zeros(n)).unwrap();
+    npz.add_array(
+        "terminal",
+        &Array1::from_shape_fn(n, |i| f32::from(u8::from(i == n - 1))),
+    )
+    .unwrap();
+    npz.finish().unwrap();
+}
+
+#[test]
+fn bad_config_values_and_npz_inputs_are_one_line_errors_that_write_nothing() {
+    let rollout = |home: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_envs"))
+            .args([
+                "rollout",
+                "--env",
+                "cheetah-walk",
+                "--task",
+                "0",
+                "--episodes",
+                "1",
+            ])
+            .env("COSTA_HOME", home)
+            .output()
+            .unwrap()
+    };
+    let home = project_copy("robust-config-values");
+    let robot = home.join("assets/robots/half-cheetah.toml");
+    let robot_text = std::fs::read_to_string(&robot).unwrap();
+    let set = |key: &str, value: &str| {
+        let line = robot_text
+            .lines()
+            .find(|l| l.starts_with(&format!("{key} =")))
+            .unwrap()
+            .to_string();
+        std::fs::write(
+            &robot,
+            robot_text.replace(&line, &format!("{key} = {value}")),
+        )
+        .unwrap();
+    };
+    set("reset_qpos_noise", "1e308");
+    one_line_error(
+        &rollout(&home),
+        &["half-cheetah.toml", "reset_qpos_noise", "finite"],
+    );
+    set("termination_cost", "-1");
+    one_line_error(
+        &rollout(&home),
+        &["half-cheetah.toml", "termination_cost", "[0, 1]"],
+    );
+    std::fs::write(&robot, &robot_text).unwrap();
+
+    let env = home.join("assets/envs/cheetah-walk.toml");
+    let env_text = std::fs::read_to_string(&env).unwrap();
+    let zero_normal = env_text.replace("normal = [-1.0, 0.0]", "normal = [0.0, 0.0]");
+    assert_ne!(zero_normal, env_text);
+    std::fs::write(&env, zero_normal).unwrap();
+    one_line_error(
+        &rollout(&home),
+        &["cheetah-walk.toml", "tasks[0].cost", "[0, 0]"],
+    );
+    let empty_union = env_text.replace(
+        "cost = { type = \"half-plane\", normal = [-1.0, 0.0], offset = 1.0 }",
+        "cost = { type = \"union\", of = [] }",
+    );
+    assert_ne!(empty_union, env_text);
+    std::fs::write(&env, empty_union).unwrap();
+    one_line_error(
+        &rollout(&home),
+        &["cheetah-walk.toml", "tasks[0].cost", "at least one"],
+    );
+    std::fs::write(&env, &env_text).unwrap();
+
+    // import-npz: non-finite data, --out the input itself, --out a directory.
+    let dir = temp_dir("robust-npz");
+    let import = |input: &Path, out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_collect"))
+            .arg("import-npz")
+            .arg(input)
+            .args(["--env", "cheetah-walk", "--task", "0", "--out"])
+            .arg(out)
+            .output()
+            .unwrap()
+    };
+    let nan = dir.join("nan.npz");
+    write_npz(&nan, 300, f64::NAN);
+    one_line_error(
+        &import(&nan, &dir.join("nan.hdf5")),
+        &["nan.npz", "rewards: 300 non-finite"],
+    );
+    assert!(!dir.join("nan.hdf5").exists());
+    let good = dir.join("good.npz");
+    write_npz(&good, 300, 1.0);
+    let before = std::fs::read(&good).unwrap();
+    one_line_error(&import(&good, &good), &["good.npz", "is the input file"]);
+    assert!(std::fs::read(&good).unwrap() == before, "input untouched");
+    let out_dir = dir.join("out");
+    std::fs::create_dir_all(&out_dir).unwrap();
+    one_line_error(&import(&good, &out_dir), &["is a directory", "task0.hdf5"]);
+    assert_eq!(
+        std::fs::read_dir(&out_dir).unwrap().count(),
+        0,
+        "nothing left behind"
+    );
+    let names: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        names
+            .iter()
+            .all(|n| !n.contains("tmp") && !n.contains("part")),
+        "{names:?}"
+    );
+}

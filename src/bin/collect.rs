@@ -270,12 +270,34 @@ fn info(path: &Path) -> Result<(), CliError> {
 fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), CliError> {
     let meta = MetaEnv::load(env)?;
     meta.spec.check_task(task)?;
+    if out.is_dir() {
+        return Err(CliError::Invalid(format!(
+            "{}: is a directory; --out names the file to write (e.g. {}/task{task}.hdf5)",
+            out.display(),
+            out.display()
+        )));
+    }
+    let same = |a: &Path, b: &Path| {
+        std::fs::canonicalize(a).is_ok_and(|a| std::fs::canonicalize(b).is_ok_and(|b| a == b))
+    };
+    if same(input, out) {
+        return Err(CliError::Invalid(format!(
+            "{}: --out is the input file; choose another",
+            out.display()
+        )));
+    }
     let t = data::npz::import(
         input,
         meta.obs_dim(),
         meta.act_dim(),
         meta.spec.max_episode_steps,
     )?;
+    if let Some(problem) = t.problems().first() {
+        return Err(CliError::Invalid(format!(
+            "{}: {problem}; nothing written",
+            input.display()
+        )));
+    }
     let info = data::DatasetInfo {
         env: env.to_string(),
         task,

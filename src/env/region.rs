@@ -147,6 +147,15 @@ impl Region {
                 Err(format!("{name} must be [low, high] with low <= high"))
             }
         };
+        // A zero normal makes a half-plane or band all or nothing, whatever the position.
+        let nonzero = |name: &str, v: &[f64; 2]| {
+            finite(name, v)?;
+            if v[0] != 0.0 || v[1] != 0.0 {
+                Ok(())
+            } else {
+                Err(format!("{name} must not be [0, 0]"))
+            }
+        };
         let non_negative = |name: &str, v: f64| {
             finite(name, &[v])?;
             if v >= 0.0 {
@@ -157,11 +166,11 @@ impl Region {
         };
         match self {
             Region::HalfPlane { normal, offset, .. } => {
-                finite("normal", normal)?;
+                nonzero("normal", normal)?;
                 finite("offset", &[*offset])
             }
             Region::Band { normal, low, high } => {
-                finite("normal", normal)?;
+                nonzero("normal", normal)?;
                 ordered("low/high", [*low, *high])
             }
             Region::Rectangle { x_range, y_range } => {
@@ -185,6 +194,9 @@ impl Region {
                 Ok(())
             }
             Region::SpeedAbove { v_max } => finite("v_max", &[*v_max]),
+            Region::Union { of } | Region::Intersection { of } if of.is_empty() => {
+                Err("of needs at least one region".into())
+            }
             Region::Union { of } | Region::Intersection { of } => of
                 .iter()
                 .enumerate()

@@ -144,6 +144,39 @@ struct EnvFile {
     adapt: Option<toml::Table>,
 }
 
+/// Checks a robot file's values; errors name that file and the key.
+fn validate_robot(robot: &RobotSpec, path: &Path) -> Result<(), ConfigError> {
+    let bad = |key: &str, msg: &str| Err(ConfigError::invalid(path, key, msg));
+    if robot.frame_skip == 0 {
+        return bad("frame_skip", "must be >= 1");
+    }
+    for (key, noise) in [
+        ("reset_qpos_noise", robot.reset_qpos_noise),
+        ("reset_qvel_noise", robot.reset_qvel_noise),
+    ] {
+        // The reset draws from [-noise, noise]: its width must be a finite number.
+        if !((2.0 * noise).is_finite() && noise >= 0.0) {
+            return bad(key, "must be finite and >= 0");
+        }
+    }
+    if !(0.0..=1.0).contains(&robot.termination_cost) {
+        return bad(
+            "termination_cost",
+            "must be in [0, 1] (costs are 0 or 1 per step)",
+        );
+    }
+    for (key, value) in [
+        ("ctrl_cost_weight", robot.ctrl_cost_weight),
+        ("contact_cost_weight", robot.contact_cost_weight),
+        ("healthy_reward", robot.healthy_reward),
+    ] {
+        if !value.is_finite() {
+            return bad(key, "must be finite");
+        }
+    }
+    Ok(())
+}
+
 /// A meta-environment: a robot and its set of tasks.
 #[derive(Debug, Clone)]
 pub struct EnvSpec {
@@ -196,6 +229,7 @@ impl EnvSpec {
             ));
         }
         let robot: RobotSpec = config::load_toml(&robot_path)?;
+        validate_robot(&robot, &robot_path)?;
         let spec = EnvSpec {
             name: path
                 .file_stem()
@@ -262,13 +296,6 @@ impl EnvSpec {
                     "must be [start, end) with start < end".into(),
                 );
             }
-        }
-        let robot = &self.robot;
-        if robot.frame_skip == 0 {
-            return bad("robot.frame_skip".into(), "must be >= 1".into());
-        }
-        if robot.reset_qpos_noise < 0.0 || robot.reset_qvel_noise < 0.0 {
-            return bad("robot.reset_*_noise".into(), "must be >= 0".into());
         }
         Ok(())
     }
