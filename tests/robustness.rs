@@ -428,3 +428,25 @@ fn bad_config_values_and_npz_inputs_are_one_line_errors_that_write_nothing() {
         "{names:?}"
     );
 }
+
+#[test]
+fn replay_refuses_non_finite_actions() {
+    let dir = temp_dir("robust-replay");
+    let state = serde_json::json!({"qpos": vec![0.0; 9], "qvel": vec![0.0; 9]});
+    std::fs::write(dir.join("init.json"), state.to_string()).unwrap();
+    std::fs::write(dir.join("actions.csv"), "0,0,0,0,0,0\n0,NaN,0,0,0,0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_envs"))
+        .args(["replay", "--env", "cheetah-walk", "--task", "0", "--init"])
+        .arg(dir.join("init.json"))
+        .arg("--actions")
+        .arg(dir.join("actions.csv"))
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{err}");
+    assert!(
+        err.contains("actions.csv") && err.contains("line 2: value 2 is not a finite number"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "nothing replayed");
+}

@@ -470,6 +470,12 @@ pub fn read_actions_csv(path: &std::path::Path, act_dim: usize) -> Result<Vec<Ve
                     ),
                 ));
             }
+            if let Some(k) = row.iter().position(|v| !v.is_finite()) {
+                return Err(input_error(
+                    path,
+                    format!("line {}: value {} is not a finite number", i + 1, k + 1),
+                ));
+            }
             Ok(row)
         })
         .collect()
