@@ -78,8 +78,34 @@ pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
     parse_toml(path, &text)
 }
 
-/// Parses TOML text that came from `path` (used in error messages) into `T`.
+/// The first number of `value` that is not finite (`inf`, `nan`), by its dotted key.
+fn non_finite(value: &toml::Value, at: &str) -> Option<String> {
+    let join = |key: &str| {
+        if at.is_empty() {
+            key.to_string()
+        } else {
+            format!("{at}.{key}")
+        }
+    };
+    match value {
+        toml::Value::Float(f) if !f.is_finite() => Some(at.to_string()),
+        toml::Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .find_map(|(i, v)| non_finite(v, &format!("{at}[{i}]"))),
+        toml::Value::Table(table) => table.iter().find_map(|(k, v)| non_finite(v, &join(k))),
+        _ => None,
+    }
+}
+
+/// Parses TOML text that came from `path` (used in error messages) into `T`. Every number of
+/// every configuration file must be finite: `inf` and `nan` are refused here, whatever the key.
 pub fn parse_toml<T: DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
+    if let Ok(value) = text.parse::<toml::Table>() {
+        if let Some(key) = non_finite(&toml::Value::Table(value), "") {
+            return Err(ConfigError::invalid(path, key, "must be a finite number"));
+        }
+    }
     let deserializer = toml::Deserializer::new(text);
     serde_path_to_error::deserialize(deserializer).map_err(|err| {
         let key = err.path().to_string();

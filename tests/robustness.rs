@@ -358,6 +358,12 @@ fn bad_config_values_and_npz_inputs_are_one_line_errors_that_write_nothing() {
         &rollout(&home),
         &["half-cheetah.toml", "reset_qpos_noise", "finite"],
     );
+    // Any number of any configuration file must be finite (one check where files are read).
+    set("ctrl_cost_weight", "nan");
+    one_line_error(
+        &rollout(&home),
+        &["half-cheetah.toml", "ctrl_cost_weight", "finite number"],
+    );
     set("termination_cost", "-1");
     one_line_error(
         &rollout(&home),
