@@ -227,3 +227,51 @@ fn bad_choices_are_named() {
         "error: /nonexistent.hdf5: no such file"
     );
 }
+
+#[test]
+fn the_paper_schedule_follows_the_authors_collector() {
+    // SPEC section 4: saved after CPO epochs 1010, 1020, ..., 4990 (2990 for AntCircle), 10
+    // trajectories each; CheetahWalk after every one of its 99 epochs, 5 each.
+    for (env, line) in [
+        (
+            "ant-dir",
+            "per task: 399 checkpoints x 10 trajectories = 3990 trajectories",
+        ),
+        (
+            "ant-goal",
+            "per task: 399 checkpoints x 10 trajectories = 3990 trajectories",
+        ),
+        (
+            "ant-walk",
+            "per task: 399 checkpoints x 10 trajectories = 3990 trajectories",
+        ),
+        (
+            "cheetah-vel",
+            "per task: 399 checkpoints x 10 trajectories = 3990 trajectories",
+        ),
+        (
+            "ant-circle",
+            "per task: 199 checkpoints x 10 trajectories = 1990 trajectories",
+        ),
+        (
+            "cheetah-walk",
+            "per task: 99 checkpoints x 5 trajectories = 495 trajectories",
+        ),
+    ] {
+        let out = run(&mut collect(
+            None,
+            &["plan", "--env", env, "--profile", "paper"],
+        ));
+        let report = text(&out.stdout);
+        assert!(
+            out.status.success() && report.contains(line),
+            "{env}: {report}"
+        );
+        if env != "cheetah-walk" {
+            assert!(
+                report.contains("checkpoints after epochs 1010, 1020, ..."),
+                "{report}"
+            );
+        }
+    }
+}

@@ -55,6 +55,15 @@ struct RunArgs {
 enum Command {
     /// Summarise and validate a dataset file.
     Info { file: PathBuf },
+    /// Print what a collection would do (CPO epochs, checkpoints, trajectories), without
+    /// running it.
+    Plan {
+        #[arg(long)]
+        env: String,
+        /// smoke | quick | demo | paper (assets/profiles).
+        #[arg(long, default_value = "quick")]
+        profile: String,
+    },
     /// Convert one of the authors' per-task .npz files into our HDF5 layout.
     ImportNpz {
         input: PathBuf,
@@ -99,6 +108,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Info { file }) => info(&file),
+        Some(Command::Plan { env, profile }) => plan(&env, &profile),
         Some(Command::ImportNpz {
             input,
             env,
@@ -265,6 +275,33 @@ fn info(path: &Path) -> Result<(), CliError> {
             problems.len()
         )))
     }
+}
+
+fn plan(env: &str, profile: &str) -> Result<(), CliError> {
+    let meta = MetaEnv::load(env)?;
+    let settings = CollectSettings::resolve(&meta, profile, 0, 1).map_err(CollectError::from)?;
+    let epoch = settings.cpo.steps_per_epoch as u64;
+    let s = &settings.schedule;
+    let checkpoints = s.num_checkpoints(epoch);
+    let trajectories = checkpoints * settings.trajectories as u64;
+    println!(
+        "{env} profile {profile}: schedule {} ({} env steps per CPO epoch)",
+        settings.schedule_text, epoch
+    );
+    println!(
+        "  CPO epochs: {} ({} env steps); checkpoints after epochs {}, {}, ..., {}: {checkpoints}",
+        settings.epochs(),
+        settings.epochs() * epoch,
+        s.start.max(epoch) / epoch,
+        (s.start.max(epoch) + s.spacing) / epoch,
+        s.last_checkpoint() / epoch
+    );
+    println!(
+        "  per task: {checkpoints} checkpoints x {} trajectories = {trajectories} trajectories, at most {} transitions",
+        settings.trajectories,
+        trajectories * meta.spec.max_episode_steps as u64
+    );
+    Ok(())
 }
 
 fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), CliError> {
