@@ -1,13 +1,14 @@
 //! The offline training pipeline behind `train`: three stages run in order, each writing
-//! its results into the run directory and skipped when they are already there.
+//! its results and skipped when they are already there (and check out).
 //!
-//! 1. per-task models: a cost-model ensemble and a CVAE per training task (SPEC section 5);
-//! 2. the cost-aware context encoder (SPEC section 6);
-//! 3. context-conditioned CPQ with per-epoch evaluation (SPEC section 7).
+//! 1. `per_task`: a cost-model ensemble and a CVAE per training task (SPEC section 5), in a
+//!    directory shared by every method on the same data and seed;
+//! 2. `encoder`: the method's context encoder (SPEC sections 6 and 9);
+//! 3. `cpq`: context-conditioned CPQ with per-epoch evaluation (SPEC section 7); then the
+//!    embedding bank (`bank`).
 //!
-//! Every random draw comes from `derived_rng(seed, stream, index)` with a fixed stream per
-//! purpose and the epoch (or task) as index, so a resumed stage continues exactly as an
-//! uninterrupted one would, and one seed gives bit-identical files on one machine.
+//! Every random draw comes from a named stream of `crate::rng`, so a resumed stage continues
+//! exactly as an uninterrupted one would, and one seed gives bit-identical files.
 
 pub mod bank;
 pub mod cpq;
