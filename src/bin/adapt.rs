@@ -1,5 +1,6 @@
-//! `adapt`: safe in-distribution online adaptation of a trained run on its env's training or
-//! unseen tasks, with the ablation modes; writes `adapt*.json` into the run and prints a table.
+//! `adapt`: online adaptation of a trained run on its env's training or unseen tasks, in one
+//! of the modes its method allows (sids, avg, ts, oracle, idaq); writes `adapt*.json` into the
+//! run and prints a table.
 
 use clap::{Parser, ValueEnum};
 use costa::adapt::{adapt_task, chosen_label, AdaptFile, AdaptInputs, Mode, TrainedRun};

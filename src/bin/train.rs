@@ -1,5 +1,6 @@
-//! `train`: the offline COSTA pipeline on one env's datasets (per-task cost models and CVAEs,
-//! the cost-aware context encoder, context-conditioned CPQ), into a resumable run directory.
+//! `train`: the offline pipeline of one method (`--method`, assets/methods) on one env's
+//! datasets (per-task cost models and CVAEs, the method's context encoder, context-conditioned
+//! CPQ), into a resumable run directory.
 
 use clap::Parser;
 use costa::env::{EnvError, MetaEnv};
