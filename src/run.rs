@@ -313,8 +313,9 @@ impl PerTaskPaths {
 }
 
 /// The key of the per-task models of a run: a hash of their settings (cost model, CVAE, the
-/// KL threshold d their figures use), the seed and every dataset's contents, as 16 hex digits.
-pub fn per_task_key(settings: &TrainSettings, datasets: &[crate::data::Transitions]) -> String {
+/// KL threshold d their figures use), the seed and every dataset's contents (their
+/// [`crate::data::Transitions::checksum`]s, in task order), as 16 hex digits.
+pub fn per_task_key(settings: &TrainSettings, dataset_checksums: &[u64]) -> String {
     use xxhash_rust::xxh3::Xxh3;
     let mut hasher = Xxh3::new();
     let text = serde_json::to_string(&(
@@ -325,8 +326,8 @@ pub fn per_task_key(settings: &TrainSettings, datasets: &[crate::data::Transitio
     .expect("settings serialise");
     hasher.update(text.as_bytes());
     hasher.update(&settings.run.seed.to_le_bytes());
-    for data in datasets {
-        hasher.update(&data.checksum().to_le_bytes());
+    for checksum in dataset_checksums {
+        hasher.update(&checksum.to_le_bytes());
     }
     format!("{:016x}", hasher.digest())
 }

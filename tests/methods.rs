@@ -432,7 +432,8 @@ fn the_per_task_key_follows_the_per_task_settings_the_seed_and_the_data_only() {
     data.push(&[0.0; 21], &[0.0; 6], 1.0, 0.0, &[0.0; 21], false, true);
     let datasets = vec![data.clone(), data.clone()];
     let key = |s: &costa::run::TrainSettings, d: &[costa::data::Transitions]| {
-        costa::run::per_task_key(s, d)
+        let checksums: Vec<u64> = d.iter().map(costa::data::Transitions::checksum).collect();
+        costa::run::per_task_key(s, &checksums)
     };
     let costa_key = key(&settings("costa", 0), &datasets);
     assert_eq!(costa_key.len(), 16);

@@ -221,7 +221,7 @@ fn stats(values: &[f64]) -> String {
 }
 
 fn info(path: &Path) -> Result<(), CliError> {
-    let (t, meta) = data::read(path)?;
+    let (t, meta, declared) = data::read_declaring(path)?;
     let trajectories = t.trajectories();
     let returns: Vec<f64> = trajectories
         .iter()
@@ -255,13 +255,8 @@ fn info(path: &Path) -> Result<(), CliError> {
     if t.is_empty() {
         problems.push("holds no transitions (an empty or unfinished collection)".into());
     }
-    problems.extend(data::declared_problems(&data::read_declared(path)?, &t));
-    if let Some(state) = costa::collect::collection_state(path).filter(|s| !s.finished) {
-        problems.push(format!(
-            "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
-            state.epoch
-        ));
-    }
+    problems.extend(declared.problems(&t));
+    problems.extend(costa::collect::unfinished(path));
     if problems.is_empty() {
         println!("valid: yes");
         Ok(())

@@ -196,23 +196,21 @@ impl TaskFiles {
     }
 }
 
-/// The state of the collection that wrote `dataset` (`<stem>.learner.safetensors` beside
-/// it), if there is one: its counters (epoch, finished, ...).
-pub fn collection_state(dataset: &Path) -> Option<Counters> {
+/// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
+/// `<stem>.learner.safetensors` beside it) has not finished; none for finished collections
+/// and for files without a learner state (imported or copied datasets).
+pub fn unfinished(dataset: &Path) -> Option<String> {
     let stem = dataset.file_stem()?.to_string_lossy().into_owned();
     let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
     let tensors = candle_core::safetensors::load(&learner, &Device::Cpu).ok()?;
-    let c = tensors.get("counters")?.to_vec1::<f64>().ok()?;
-    (c.len() == 5).then(|| Counters {
-        epoch: c[0] as u64,
-        env_steps: c[1] as u64,
-        transitions: c[2] as u64,
-        trajectories: c[3] as u64,
-        finished: c[4] != 0.0,
-    })
+    let counters = Counters::read(&tensors).filter(|c| !c.finished)?;
+    Some(format!(
+        "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
+        counters.epoch
+    ))
 }
 
-/// The learner's counters, saved with its networks.
+/// The learner's counters, saved with its networks (the tensor `counters`, 5 values).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Counters {
     pub epoch: u64,
@@ -220,6 +218,20 @@ pub struct Counters {
     pub transitions: u64,
     pub trajectories: u64,
     pub finished: bool,
+}
+
+impl Counters {
+    /// The counters of a saved learner state, if it holds them.
+    fn read(tensors: &HashMap<String, Tensor>) -> Option<Counters> {
+        let c = tensors.get("counters")?.to_vec1::<f64>().ok()?;
+        (c.len() == 5).then(|| Counters {
+            epoch: c[0] as u64,
+            env_steps: c[1] as u64,
+            transitions: c[2] as u64,
+            trajectories: c[3] as u64,
+            finished: c[4] != 0.0,
+        })
+    }
 }
 
 /// CPO's learner: policy, value and cost-value networks with their optimisers.
@@ -349,18 +361,7 @@ impl Learner {
             .optimiser
             .restore("cost_value.adam", &tensors)
             .ok_or_else(|| bad("cost-value optimiser state missing".into()))?;
-        let counters = tensors
-            .get("counters")
-            .and_then(|t| t.to_vec1::<f64>().ok())
-            .filter(|v| v.len() == 5)
-            .ok_or_else(|| bad("counters missing".into()))?;
-        self.counters = Counters {
-            epoch: counters[0] as u64,
-            env_steps: counters[1] as u64,
-            transitions: counters[2] as u64,
-            trajectories: counters[3] as u64,
-            finished: counters[4] != 0.0,
-        };
+        self.counters = Counters::read(&tensors).ok_or_else(|| bad("counters missing".into()))?;
         Ok(())
     }
 }

@@ -46,6 +46,7 @@ impl Transitions {
     pub fn checksum(&self) -> u64 {
         use xxhash_rust::xxh3::Xxh3;
         let mut hasher = Xxh3::new();
+        let mut bytes = Vec::with_capacity(4 << 14);
         for column in [
             &self.observations,
             &self.actions,
@@ -54,7 +55,8 @@ impl Transitions {
             &self.next_observations,
         ] {
             for chunk in column.chunks(1 << 14) {
-                let bytes: Vec<u8> = chunk.iter().flat_map(|v| v.to_le_bytes()).collect();
+                bytes.clear();
+                bytes.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
                 hasher.update(&bytes);
             }
         }
@@ -400,6 +402,11 @@ fn read_flags(
 
 /// Reads a DSRL-layout file; checks that the datasets exist and their shapes agree.
 pub fn read(path: &Path) -> Result<(Transitions, DatasetInfo), DataError> {
+    read_declaring(path).map(|(data, info, _)| (data, info))
+}
+
+/// [`read`], and the attributes the file declares about its own contents (one open).
+pub fn read_declaring(path: &Path) -> Result<(Transitions, DatasetInfo, Declared), DataError> {
     let file = open(path)?;
     let (observations, obs_shape) = read_floats(path, &file, "observations")?;
     let (next_observations, next_shape) = read_floats(path, &file, "next_observations")?;
@@ -439,6 +446,7 @@ pub fn read(path: &Path) -> Result<(Transitions, DatasetInfo), DataError> {
         }
     }
     let info = read_info(&file, obs_dim, act_dim);
+    let declared = Declared::of(&file);
     Ok((
         Transitions {
             obs_dim,
@@ -452,6 +460,7 @@ pub fn read(path: &Path) -> Result<(Transitions, DatasetInfo), DataError> {
             timeouts,
         },
         info,
+        declared,
     ))
 }
 
@@ -463,36 +472,37 @@ pub struct Declared {
     pub act_dim: Option<usize>,
 }
 
-/// Reads the `task`, `obs_dim` and `act_dim` attributes of a dataset file.
-pub fn read_declared(path: &Path) -> Result<Declared, DataError> {
-    let file = h5(path, "open", hdf5::File::open(path))?;
-    let number = |name: &str| -> Option<usize> {
-        file.attr(name)
-            .and_then(|a| a.read_scalar::<u64>())
-            .ok()
-            .map(|v| v as usize)
-    };
-    Ok(Declared {
-        task: number("task"),
-        obs_dim: number("obs_dim"),
-        act_dim: number("act_dim"),
-    })
-}
-
-/// Where a file's declared dims disagree with its data's columns.
-pub fn declared_problems(declared: &Declared, data: &Transitions) -> Vec<String> {
-    let mut problems = Vec::new();
-    for (key, declared, actual) in [
-        ("obs_dim", declared.obs_dim, data.obs_dim),
-        ("act_dim", declared.act_dim, data.act_dim),
-    ] {
-        if let Some(d) = declared.filter(|&d| d != actual) {
-            problems.push(format!(
-                "attribute {key} = {d}, but the data have {actual} columns"
-            ));
+impl Declared {
+    /// The `task`, `obs_dim` and `act_dim` attributes of an open dataset file.
+    fn of(file: &hdf5::File) -> Declared {
+        let number = |name: &str| -> Option<usize> {
+            file.attr(name)
+                .and_then(|a| a.read_scalar::<u64>())
+                .ok()
+                .map(|v| v as usize)
+        };
+        Declared {
+            task: number("task"),
+            obs_dim: number("obs_dim"),
+            act_dim: number("act_dim"),
         }
     }
-    problems
+
+    /// Where the declared dims disagree with the data's columns.
+    pub fn problems(&self, data: &Transitions) -> Vec<String> {
+        let mut problems = Vec::new();
+        for (key, declared, actual) in [
+            ("obs_dim", self.obs_dim, data.obs_dim),
+            ("act_dim", self.act_dim, data.act_dim),
+        ] {
+            if let Some(d) = declared.filter(|&d| d != actual) {
+                problems.push(format!(
+                    "attribute {key} = {d}, but the data have {actual} columns"
+                ));
+            }
+        }
+        problems
+    }
 }
 
 /// Attributes, where present (files from elsewhere may have none).

@@ -31,8 +31,10 @@ use crate::run::{
 use std::path::Path;
 use std::time::Instant;
 
-/// Reads `<dir>/task<i>.hdf5` for every training task and checks it fits the env.
-pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, RunError> {
+/// Reads `<dir>/task<i>.hdf5` for every training task and checks it: it fits the env, holds
+/// the task its name says, comes from a finished collection, and no two tasks hold the same
+/// data. Returns the datasets and their checksums.
+pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<(Vec<Transitions>, Vec<u64>), RunError> {
     (0..meta.spec.num_train_tasks())
         .map(|task| {
             let path = dir.join(format!("task{task}.hdf5"));
@@ -45,7 +47,7 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, Run
                     ),
                 ));
             }
-            let (data, info) = data::read(&path)?;
+            let (data, info, declared) = data::read_declaring(&path)?;
             if !info.env.is_empty() && info.env != meta.spec.name {
                 return Err(run_error(
                     &path,
@@ -71,8 +73,7 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, Run
             if let Some(problem) = data.problems().first() {
                 return Err(run_error(&path, problem));
             }
-            let declared = data::read_declared(&path)?;
-            if let Some(problem) = data::declared_problems(&declared, &data).first() {
+            if let Some(problem) = declared.problems(&data).first() {
                 return Err(run_error(&path, problem));
             }
             if let Some(declared) = declared.task.filter(|&t| t != task) {
@@ -81,14 +82,8 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, Run
                     format!("holds task {declared} (its `task` attribute), not task {task}"),
                 ));
             }
-            if let Some(state) = crate::collect::collection_state(&path).filter(|s| !s.finished) {
-                return Err(run_error(
-                    &path,
-                    format!(
-                        "an unfinished collection (stopped after CPO epoch {}); `collect --resume` finishes it",
-                        state.epoch
-                    ),
-                ));
+            if let Some(problem) = crate::collect::unfinished(&path) {
+                return Err(run_error(&path, problem));
             }
             Ok(data)
         })
@@ -103,7 +98,7 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<Vec<Transitions>, Run
                     ));
                 }
             }
-            Ok(datasets)
+            Ok((datasets, sums))
         })
 }
 
@@ -151,9 +146,9 @@ pub struct TrainRequest<'a> {
 pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunError> {
     let (meta, data_dir, out, seed) = (request.meta, request.data, request.out, request.seed);
     let mut settings = TrainSettings::resolve(meta, request.profile, request.method, seed)?;
-    let datasets = load_datasets(meta, data_dir)?;
+    let (datasets, checksums) = load_datasets(meta, data_dir)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
-    settings.run.per_task_key = run::per_task_key(&settings, &datasets);
+    settings.run.per_task_key = run::per_task_key(&settings, &checksums);
     let per_task_parent = request
         .per_task_dir
         .map_or_else(|| data_dir.join("per-task"), Path::to_path_buf);
