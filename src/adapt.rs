@@ -99,14 +99,21 @@ impl TrainedRun {
 
     /// Refuses a mode the run's method does not adapt with (one line naming the method).
     pub fn check_mode(&self, mode: Mode, truncate: bool) -> Result<(), RunError> {
+        self.resolve_mode(Some(mode), truncate).map(drop)
+    }
+
+    /// The mode to adapt with: `mode`, or the method's first when none is given; refused
+    /// (one line naming the method) when the method does not adapt with it.
+    pub fn resolve_mode(&self, mode: Option<Mode>, truncate: bool) -> Result<Mode, RunError> {
         let method = &self.settings.run.method;
         let allowed = &self.settings.method.modes;
-        if allowed.is_empty() {
+        let Some(&first) = allowed.first() else {
             return Err(run_error(
                 &self.paths.config(),
                 format!("method `{method}` has no adaptation (it is trained and evaluated only)"),
             ));
-        }
+        };
+        let mode = mode.unwrap_or(first);
         if !allowed.contains(&mode) {
             let names: Vec<&str> = allowed.iter().map(|m| m.name()).collect();
             return Err(run_error(
@@ -127,7 +134,7 @@ impl TrainedRun {
                 ),
             ));
         }
-        Ok(())
+        Ok(mode)
     }
 
     fn bank(&self) -> &train::Bank {

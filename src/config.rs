@@ -249,3 +249,49 @@ pub fn parse_seed(text: &str) -> Result<u64, String> {
     }
     Ok(seed)
 }
+
+/// A settings check's failure: the key and what is wrong with its value (the loader adds the
+/// file).
+pub type Invalid = (String, String);
+
+/// Range checks shared by every settings type's `validate`: the first key whose value is out
+/// of range fails.
+pub mod check {
+    use super::Invalid;
+
+    fn fail(key: &str, message: &str) -> Result<(), Invalid> {
+        Err((key.to_string(), message.to_string()))
+    }
+
+    /// Counts that must be at least 1.
+    pub fn counts(values: &[(&str, usize)]) -> Result<(), Invalid> {
+        match values.iter().find(|(_, n)| *n == 0) {
+            Some((key, _)) => fail(key, "must be >= 1"),
+            None => Ok(()),
+        }
+    }
+
+    /// Numbers that must be finite and > 0 (learning rates, bounds).
+    pub fn positive(values: &[(&str, f64)]) -> Result<(), Invalid> {
+        match values.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            Some((key, _)) => fail(key, "must be finite and > 0"),
+            None => Ok(()),
+        }
+    }
+
+    /// Numbers that must be finite and >= 0 (weights).
+    pub fn non_negative(values: &[(&str, f64)]) -> Result<(), Invalid> {
+        match values.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            Some((key, _)) => fail(key, "must be finite and >= 0"),
+            None => Ok(()),
+        }
+    }
+
+    /// Numbers that must be finite.
+    pub fn finite(values: &[(&str, f64)]) -> Result<(), Invalid> {
+        match values.iter().find(|(_, v)| !v.is_finite()) {
+            Some((key, _)) => fail(key, "must be finite"),
+            None => Ok(()),
+        }
+    }
+}

@@ -42,9 +42,7 @@ impl CostModelConfig {
                 "members, batch_size and epochs must be >= 1".into(),
             );
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad("lr", "must be finite and > 0".into());
-        }
+        crate::config::check::positive(&[("lr", self.lr)])?;
         if self
             .weight_decay
             .iter()

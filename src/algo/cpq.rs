@@ -3,6 +3,7 @@
 //! carries gradient into Q_c, the actor loss and the entropy-temperature loss. Every function
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
+use crate::config::check;
 use crate::nn::{Activation, Mlp};
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
@@ -194,15 +195,11 @@ impl CpqConfig {
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return bad("hidden", "needs one or more non-zero sizes");
         }
-        for (key, lr) in [
+        check::positive(&[
             ("actor_lr", self.actor_lr),
             ("critic_lr", self.critic_lr),
             ("alpha_lr", self.alpha_lr),
-        ] {
-            if !(lr.is_finite() && lr > 0.0) {
-                return bad(key, "must be finite and > 0");
-            }
-        }
+        ])?;
         if !(0.0..=1.0).contains(&self.gamma) {
             return bad("gamma", "must be in [0, 1]");
         }
@@ -215,30 +212,19 @@ impl CpqConfig {
         if self.log_std_range[0] >= self.log_std_range[1] {
             return bad("log_std_range", "must be [low, high] with low < high");
         }
-        for (key, value) in [
+        check::non_negative(&[
             ("alpha_cpq", self.alpha_cpq),
             ("cql_weight", self.cql_weight),
             ("kl_threshold", self.kl_threshold),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                return bad(key, "must be finite and >= 0");
-            }
-        }
-        if !(self.divergence_bound.is_finite() && self.divergence_bound > 0.0) {
-            return bad("divergence_bound", "must be finite and > 0");
-        }
-        for (key, n) in [
+        ])?;
+        check::positive(&[("divergence_bound", self.divergence_bound)])?;
+        check::counts(&[
             ("ood_samples", self.ood_samples),
             ("batch_size", self.batch_size),
             ("epochs", self.epochs),
             ("steps_per_epoch", self.steps_per_epoch),
             ("eval_episodes", self.eval_episodes),
-        ] {
-            if n == 0 {
-                return bad(key, "must be >= 1");
-            }
-        }
-        Ok(())
+        ])
     }
 }
 

@@ -3,6 +3,7 @@
 //! loss = reconstruction MSE + kl_weight * KL(q(z | s, a) || N(0, I)). An action is OOD when
 //! its posterior's KL (summed over latent dims) reaches the env's threshold d.
 
+use crate::config::check;
 use crate::data::Transitions;
 use crate::nn::{self, adam::Adam, Activation, Mlp};
 use candle_core::{DType, Device, Result, Tensor, D};
@@ -233,24 +234,17 @@ impl CvaeConfig {
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
-        for (key, n) in [
+        check::counts(&[
             ("latent", self.latent),
             ("batch_size", self.batch_size),
             ("epochs", self.epochs),
-        ] {
-            if n == 0 {
-                return bad(key, "must be >= 1");
-            }
-        }
+        ])?;
         if self.hidden.is_empty() || self.hidden.contains(&0) {
             return bad("hidden", "needs one or more non-zero sizes");
         }
         if self.log_std_range[0] >= self.log_std_range[1] {
             return bad("log_std_range", "must be [low, high] with low < high");
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad("lr", "must be finite and > 0");
-        }
-        Ok(())
+        check::positive(&[("lr", self.lr)])
     }
 }

@@ -2,6 +2,7 @@
 //! the Safe In-Distribution Score of (truncated) trajectories and the ranking that picks the
 //! context for the adapted embedding z*.
 
+use crate::config::check;
 use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters of the adaptation (paper Tables 5 and 6), from `assets/algos/adapt.toml`
@@ -30,26 +31,18 @@ impl AdaptConfig {
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));
-        for (key, n) in [
+        check::counts(&[
             ("bank_per_task", self.bank_per_task),
             ("top_l", self.top_l),
             ("eval_episodes", self.eval_episodes),
             ("exploration_episodes", self.exploration_episodes),
-        ] {
-            if n == 0 {
-                return bad(key, "must be >= 1");
-            }
-        }
-        for (key, value) in [
+        ])?;
+        check::finite(&[
             ("k", self.k),
             ("epsilon1", self.epsilon1),
             ("epsilon2", self.epsilon2),
             ("delta", self.delta),
-        ] {
-            if !value.is_finite() {
-                return bad(key, "must be finite");
-            }
-        }
+        ])?;
         if self.epsilon1 < 0.0 || self.epsilon2 < self.epsilon1 {
             return bad("epsilon2", "needs 0 <= epsilon1 <= epsilon2");
         }

@@ -70,19 +70,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
         ));
     }
     let truncate = !cli.no_trunc;
-    let mode = match cli.mode {
-        Some(mode) => mode,
-        None => *run.settings.method.modes.first().ok_or_else(|| {
-            run_error(
-                &run.paths.config(),
-                format!(
-                    "method `{}` has no adaptation (it is trained and evaluated only)",
-                    run.settings.run.method
-                ),
-            )
-        })?,
-    };
-    run.check_mode(mode, truncate)?;
+    let mode = run.resolve_mode(cli.mode, truncate)?;
     let data = cli
         .data
         .unwrap_or_else(|| PathBuf::from("data").join(&spec.name));

@@ -367,9 +367,7 @@ impl Report {
                         profile: run.settings.run.profile.clone(),
                         seed: adapt.seed,
                         task: t.task,
-                        true_task_chosen: (adapt.tasks_kind == "train"
-                            && adapt.mode.uses_bank()
-                            && adapt.mode != Mode::Avg)
+                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode == Mode::Sids)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),

@@ -10,6 +10,7 @@ pub use cost_aware::{
     cc_loss, encoder_losses, model_relabelling, relabel, AttentionEncoder, CostDecoder,
 };
 
+use crate::config::check;
 use candle_core::{DType, Device, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 
@@ -187,42 +188,31 @@ impl EncoderConfig {
         if self.hidden.contains(&0) || self.decoder_hidden.contains(&0) {
             return bad("hidden", "layer sizes must be >= 1");
         }
-        for (key, n) in [
+        check::counts(&[
             ("latent", self.latent),
             ("context_size", self.context_size),
             ("epochs", self.epochs),
             ("steps_per_epoch", self.steps_per_epoch),
-        ] {
-            if n == 0 {
-                return bad(key, "must be >= 1");
-            }
-        }
+        ])?;
         if self.meta_batch < 2 {
             return bad(
                 "meta_batch",
                 "must be >= 2 (L_dml needs pairs of the same task)",
             );
         }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad("lr", "must be finite and > 0");
-        }
+        check::positive(&[("lr", self.lr)])?;
         if !(0.0..=1.0).contains(&self.lr_decay_factor) || self.lr_decay_factor == 0.0 {
             return bad("lr_decay_factor", "must be in (0, 1]");
         }
         if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return bad("epsilon", "must be > 0 (it keeps the repulsion finite)");
         }
-        for (key, value) in [
+        check::non_negative(&[
             ("alpha_dml", self.alpha_dml),
             ("alpha_cc", self.alpha_cc),
             ("alpha_dec", self.alpha_dec),
             ("weight_decay", self.weight_decay),
-        ] {
-            if !(value.is_finite() && value >= 0.0) {
-                return bad(key, "must be finite and >= 0");
-            }
-        }
-        Ok(())
+        ])
     }
 
     /// The weights and constants of Eq. 4-7.
