@@ -3,12 +3,12 @@
 //! with cost-model relabelling, the cost decoder of Eq. 6, and Eq. 7 on a meta-batch.
 
 use super::{
-    dml_loss, layer_sizes, repulsion, squared_distance, ContextEncoder, EncoderLossConfig,
-    EncoderLosses, MetaBatchShape,
+    dml_loss, layer_sizes, relu_mlp, repulsion, squared_distance, ContextEncoder,
+    EncoderLossConfig, EncoderLosses, MetaBatchShape,
 };
 use crate::data::context::{set_costs, split_rows, transition_width};
-use crate::nn::{Activation, Mlp};
-use candle_core::{DType, Device, Result, Tensor, Var, D};
+use crate::nn::Mlp;
+use candle_core::{Device, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 
 /// Eq. 3: `z = sum_j softmax(m(e))_j v(e_j)` with separate MLPs v (value) and m (logit), or,
@@ -30,18 +30,8 @@ impl AttentionEncoder {
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
         Ok(AttentionEncoder {
-            value: Mlp::new(
-                &layer_sizes(width, hidden, latent),
-                Activation::Relu,
-                rng,
-                DType::F32,
-            )?,
-            weight: Some(Mlp::new(
-                &layer_sizes(width, hidden, 1),
-                Activation::Relu,
-                rng,
-                DType::F32,
-            )?),
+            value: relu_mlp(&layer_sizes(width, hidden, latent), rng)?,
+            weight: Some(relu_mlp(&layer_sizes(width, hidden, 1), rng)?),
             latent,
         })
     }
@@ -54,12 +44,7 @@ impl AttentionEncoder {
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
         Ok(AttentionEncoder {
-            value: Mlp::new(
-                &layer_sizes(width, hidden, latent + 1),
-                Activation::Relu,
-                rng,
-                DType::F32,
-            )?,
+            value: relu_mlp(&layer_sizes(width, hidden, latent + 1), rng)?,
             weight: None,
             latent,
         })
@@ -161,7 +146,7 @@ impl CostDecoder {
     ) -> Result<Self> {
         let sizes = layer_sizes(2 * obs_dim + act_dim + latent, hidden, 1);
         Ok(CostDecoder {
-            net: Mlp::new(&sizes, Activation::Relu, rng, DType::F32)?,
+            net: relu_mlp(&sizes, rng)?,
         })
     }
 

@@ -4,8 +4,8 @@
 //! order of the transitions. Trained with L_dml alone ([`super::dml_loss`]).
 
 use super::{layer_sizes, ContextEncoder};
-use crate::nn::{Activation, Mlp};
-use candle_core::{DType, Result, Tensor, Var};
+use crate::nn::Mlp;
+use candle_core::{Result, Tensor, Var};
 use rand_chacha::ChaCha8Rng;
 
 /// Mean-pooled per-transition encoder.
@@ -27,7 +27,7 @@ impl MeanPoolEncoder {
         let mut sizes = layer_sizes(width, hidden, latent);
         sizes.push(latent);
         Ok(MeanPoolEncoder {
-            net: Mlp::new(&sizes, Activation::Relu, rng, DType::F32)?,
+            net: super::relu_mlp(&sizes, rng)?,
             latent,
         })
     }

@@ -41,6 +41,11 @@ impl ContextEncoder for NoContext {
     }
 }
 
+/// An f32 ReLU MLP of layer sizes `sizes`, initialised from `rng` (every encoder network).
+pub(crate) fn relu_mlp(sizes: &[usize], rng: &mut ChaCha8Rng) -> Result<crate::nn::Mlp> {
+    crate::nn::Mlp::new(sizes, crate::nn::Activation::Relu, rng, DType::F32)
+}
+
 /// `[input, hidden..., output]`.
 pub(crate) fn layer_sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
     std::iter::once(input)
