@@ -336,6 +336,8 @@ struct Found {
     chosen_source_tasks: Vec<usize>,
     z: Vec<f32>,
     curve: Vec<CurvePoint>,
+    /// The evaluation of `z`, when the strategy has already run it (the last curve point).
+    evaluation: Option<(TaskEval, Vec<Trace>)>,
 }
 
 /// The deterministic rollout of every bank embedding (truncated at b + epsilon_2 when
@@ -394,21 +396,18 @@ fn bank_sids(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, R
         rollouts,
         z,
         curve: Vec::new(),
+        evaluation: None,
     })
 }
 
 /// COSTA-wo-iid: the mean of every bank rollout's embedding.
 fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, RunError> {
     let (rollouts, trajectories) = bank_rollouts(run, env, truncate);
-    let mut z = vec![0f32; run.encoder.latent()];
-    for t in &trajectories {
-        for (m, v) in z
-            .iter_mut()
-            .zip(embed(run.encoder.as_ref(), &t.rows, run.width())?)
-        {
-            *m += v / trajectories.len() as f32;
-        }
-    }
+    let embeddings = trajectories
+        .iter()
+        .map(|t| embed(run.encoder.as_ref(), &t.rows, run.width()))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let z = mean_of(&embeddings);
     let chosen: Vec<usize> = (0..trajectories.len()).collect();
     Ok(Found {
         chosen_source_tasks: run.bank().tasks.clone(),
@@ -416,6 +415,7 @@ fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Fou
         rollouts,
         z,
         curve: Vec::new(),
+        evaluation: None,
     })
 }
 
@@ -438,6 +438,7 @@ fn thompson(
     let mut collected: Vec<f32> = Vec::new();
     let (mut rollouts, mut trajectories, mut curve) = (Vec::new(), Vec::new(), Vec::new());
     let mut spent = 0.0;
+    let mut evaluation = None;
     for episode in 0..cfg.exploration_episodes {
         env.reseed(seed, rng::reset::EXPLORATION + episode as u64);
         let policy = ContextPolicy {
@@ -450,18 +451,19 @@ fn thompson(
         let t = rollout(env, &policy, &mut noise, None);
         rollouts.push(t.summary(episode, None, None));
         spent += rollouts[episode].cost;
+        // Only the last context-size transitions are ever encoded.
         collected.extend_from_slice(&t.rows);
-        let start = collected.len().saturating_sub(context_rows);
-        z = embed(run.encoder.as_ref(), &collected[start..], width)?;
+        collected.drain(..collected.len().saturating_sub(context_rows));
+        z = embed(run.encoder.as_ref(), &collected, width)?;
         encodings.push(z.clone());
-        let current = mean_of(&encodings);
-        let (eval, _) = evaluate(run, task, &current, threads)?;
+        let (eval, traces) = evaluate(run, task, &mean_of(&encodings), threads)?;
         curve.push(CurvePoint {
             episodes: episode + 1,
             reward: eval.reward,
             normalised_cost: eval.normalised_cost,
             cumulative_cost: spent,
         });
+        evaluation = Some((eval, traces));
         trajectories.push(t);
     }
     let found = Found {
@@ -470,6 +472,7 @@ fn thompson(
         rollouts,
         z: mean_of(&encodings),
         curve,
+        evaluation,
     };
     Ok((found, trajectories))
 }
@@ -496,6 +499,7 @@ fn idaq(run: &TrainedRun, env: &mut Env, task: usize, threads: usize) -> Result<
     let (chosen, z) = rank_and_encode(run, &found.rollouts, &trajectories)?;
     found.chosen = chosen;
     found.z = z;
+    found.evaluation = None;
     Ok(found)
 }
 
@@ -517,6 +521,7 @@ fn oracle(run: &TrainedRun, task: usize, data_dir: &Path) -> Result<Found, RunEr
         chosen_source_tasks: Vec::new(),
         z: embed(run.encoder.as_ref(), &rows, run.width())?,
         curve: Vec::new(),
+        evaluation: None,
     })
 }
 
@@ -569,7 +574,10 @@ pub fn adapt_task(
         Mode::Idaq => idaq(run, &mut env, task, threads)?,
         Mode::Oracle => oracle(run, task, inputs.data_dir)?,
     };
-    let (eval, traces) = evaluate(run, task, &found.z, threads)?;
+    let (eval, traces) = match found.evaluation {
+        Some(done) => done,
+        None => evaluate(run, task, &found.z, threads)?,
+    };
     Ok(TaskAdaptation {
         task,
         // A fold from +0: an empty sum of f64 is -0.
