@@ -198,8 +198,38 @@ impl RunPaths {
     pub fn progress(&self, stage: &str) -> PathBuf {
         self.file(&format!("{stage}.progress.csv"))
     }
+    /// Makes the directory this run's, or checks that it is: a run that failed is refused, an
+    /// existing `config.toml` must hold exactly `settings`, and a directory with stage
+    /// outputs but no `config.toml` is never adopted (it cannot be told apart from another
+    /// run's). Writes `config.toml` for a new run.
+    pub fn claim(&self, settings: &TrainSettings) -> Result<(), RunError> {
+        self.check_not_failed()?;
+        let text = settings.to_toml();
+        let config = self.config();
+        match std::fs::read_to_string(&config) {
+            Ok(existing) if existing != text => Err(run_error(
+                &config,
+                "this run directory was made with other settings or data; choose another --out or delete it",
+            )),
+            Ok(_) => Ok(()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                if let Some(output) = self.stage_outputs().first() {
+                    return Err(run_error(
+                        &config,
+                        format!(
+                            "missing, but the directory holds stage outputs ({}); it cannot be continued safely: delete it or choose another --out",
+                            output.display()
+                        ),
+                    ));
+                }
+                write_atomic(&config, text.as_bytes()).map_err(|e| run_error(&config, e))
+            }
+            Err(e) => Err(run_error(&config, format!("cannot read: {e}"))),
+        }
+    }
+
     /// The stage outputs present in the directory (checkpoints, results, curves).
-    pub fn stage_outputs(&self) -> Vec<PathBuf> {
+    fn stage_outputs(&self) -> Vec<PathBuf> {
         let mut found: Vec<PathBuf> = std::fs::read_dir(&self.root)
             .into_iter()
             .flatten()

@@ -25,8 +25,7 @@ use crate::method::EncoderKind;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
-    self, read_json, run_error, OutputLock, PerTaskPaths, RunContext, RunError, RunPaths,
-    TrainSettings,
+    self, run_error, OutputLock, PerTaskPaths, RunContext, RunError, RunPaths, TrainSettings,
 };
 use std::path::Path;
 use std::time::Instant;
@@ -157,34 +156,7 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
         root: out.to_path_buf(),
     };
     let _lock = OutputLock::acquire(out, "train", "train")?;
-    paths.check_not_failed()?;
-    let text = settings.to_toml();
-    let config_path = paths.config();
-    match std::fs::read_to_string(&config_path) {
-        Ok(existing) if existing != text => {
-            return Err(run_error(
-                &config_path,
-                "this run directory was made with other settings or data; choose another --out or delete it",
-            ))
-        }
-        Ok(_) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            // A directory with stage outputs but no settings cannot be told apart from another
-            // run's: never adopt it.
-            if let Some(output) = paths.stage_outputs().first() {
-                return Err(run_error(
-                    &config_path,
-                    format!(
-                        "missing, but the directory holds stage outputs ({}); it cannot be continued safely: delete it or choose another --out",
-                        output.display()
-                    ),
-                ));
-            }
-            run::write_atomic(&config_path, text.as_bytes())
-                .map_err(|e| run_error(&config_path, e))?
-        }
-        Err(e) => return Err(run_error(&config_path, format!("cannot read: {e}"))),
-    }
+    paths.claim(&settings)?;
     let ctx = RunContext {
         meta,
         paths,
@@ -206,7 +178,7 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
         }
     };
     let finish = timed("per-task models", ctx.per_task.summary().is_file());
-    let models = per_task::per_task_models(&ctx)?;
+    let (models, per_task) = per_task::per_task_models(&ctx)?;
     finish(&mut stages);
     let finish = timed("encoder", encoder::encoder_done(&ctx));
     let encoder = encoder::train_encoder(&ctx, &models)?;
@@ -233,7 +205,6 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     if has_encoder && !bank_ok() {
         bank::save_bank(&ctx, encoder.as_ref())?;
     }
-    let per_task: Vec<TaskFigures> = read_json(&ctx.per_task.summary(), "")?;
     let mut rng = derived_rng(seed, purpose::ENCODER_FIGURES, 0);
     let separation = if has_encoder {
         Some(encoder::separation(

@@ -202,14 +202,15 @@ fn train_task(
 }
 
 /// Stage 1: trains (or loads) each task's cost model and CVAE.
-pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
+pub fn per_task_models(ctx: &RunContext) -> Result<(Vec<TaskModels>, Vec<TaskFigures>), RunError> {
     let (paths, settings, datasets) = (&ctx.per_task, &ctx.settings, &ctx.datasets);
     // Another method's run may be training the same models: wait for it, then reuse them.
     let _lock = OutputLock::wait_for(&paths.root, "per-task", "train")?;
     if paths.summary().is_file() {
-        return (0..datasets.len())
+        let models = (0..datasets.len())
             .map(|t| load_task_models(paths, settings, &datasets[t], t))
-            .collect();
+            .collect::<Result<_, _>>()?;
+        return Ok((models, read_json(&paths.summary(), "")?));
     }
     std::fs::create_dir_all(paths.root.join("models")).map_err(|e| run_error(&paths.root, e))?;
     let bar = StageBar::new("per-task models", datasets.len() as u64);
@@ -274,5 +275,5 @@ pub fn per_task_models(ctx: &RunContext) -> Result<Vec<TaskModels>, RunError> {
     }
     write_json(&paths.summary(), &figures)?;
     bar.finish();
-    Ok(all)
+    Ok((all, figures))
 }
