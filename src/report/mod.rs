@@ -404,12 +404,13 @@ impl Report {
         if present.is_empty() {
             return String::new();
         }
+        let envs = self.envs();
         let mut rows: Vec<(String, String, String)> = Vec::new();
-        for env in self.envs() {
+        for env in &envs {
             for c in self
                 .cells
                 .iter()
-                .filter(|c| c.env == env && phases(&c.phase))
+                .filter(|c| &c.env == env && phases(&c.phase))
             {
                 let key = (c.env.clone(), c.phase.clone(), c.profile.clone());
                 if present.contains(&c.row.as_str()) && !rows.contains(&key) {
@@ -418,7 +419,6 @@ impl Report {
             }
         }
         rows.sort_by_key(|(env, phase, profile)| {
-            let envs = self.envs();
             (
                 envs.iter().position(|e| e == env),
                 phase != "Training",
@@ -502,7 +502,6 @@ impl Report {
                 .map(|c| c.row.as_str())
                 .filter(|r| !TABLE1.contains(r) && !TABLE2.contains(r))
                 .collect();
-            o.dedup();
             o.sort();
             o.dedup();
             o
