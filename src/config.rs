@@ -69,6 +69,24 @@ pub fn toml_stems(dir: &Path) -> Result<Vec<String>, ConfigError> {
     Ok(names)
 }
 
+/// The path of `assets/<dir>/<name>.toml`; when there is none, an error (key `what`) that lists
+/// the valid names.
+pub fn named_file(dir: &str, what: &str, name: &str) -> Result<PathBuf, ConfigError> {
+    let dir = assets_dir().join(dir);
+    let path = dir.join(format!("{name}.toml"));
+    if path.is_file() {
+        return Ok(path);
+    }
+    Err(ConfigError::invalid(
+        &path,
+        what,
+        format!(
+            "unknown {what} `{name}`; valid {what}s: {}",
+            toml_stems(&dir)?.join(", ")
+        ),
+    ))
+}
+
 /// Reads a TOML file into `T`; unknown keys are errors (types use `deny_unknown_fields`).
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
     let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
@@ -189,18 +207,7 @@ pub struct Profile {
 impl Profile {
     /// Loads a profile; an unknown name lists the valid ones, an unknown section is an error.
     pub fn load(name: &str) -> Result<Profile, ConfigError> {
-        let dir = assets_dir().join("profiles");
-        let path = dir.join(format!("{name}.toml"));
-        if !path.is_file() {
-            return Err(ConfigError::invalid(
-                &path,
-                "profile",
-                format!(
-                    "unknown profile `{name}`; valid profiles: {}",
-                    toml_stems(&dir)?.join(", ")
-                ),
-            ));
-        }
+        let path = named_file("profiles", "profile", name)?;
         let sections: toml::Table = load_toml(&path)?;
         for (key, value) in &sections {
             if key != "collect" && !OVERRIDE_SECTIONS.contains(&key.as_str()) {

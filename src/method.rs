@@ -42,18 +42,7 @@ pub struct Method {
 impl Method {
     /// Loads `assets/methods/<name>.toml`; an unknown name lists the valid ones.
     pub fn load(name: &str) -> Result<Method, ConfigError> {
-        let dir = config::assets_dir().join("methods");
-        let path = dir.join(format!("{name}.toml"));
-        if !path.is_file() {
-            return Err(ConfigError::invalid(
-                &path,
-                "method",
-                format!(
-                    "unknown method `{name}`; valid methods: {}",
-                    config::toml_stems(&dir)?.join(", ")
-                ),
-            ));
-        }
+        let path = config::named_file("methods", "method", name)?;
         let mut table: toml::Table = config::load_toml(&path)?;
         let method = table
             .remove("method")
