@@ -20,7 +20,7 @@ use crate::env::{Env, MetaEnv};
 use crate::eval::{embed, ContextPolicy, TaskEval};
 use crate::method::EncoderKind;
 use crate::rng::{self, derived_rng, purpose};
-use crate::run::{run_error, RunError, RunPaths, TrainSettings};
+use crate::run::{run_error, Checkpoint, RunError, RunPaths, TrainSettings};
 use crate::train::{self, cpq::load_actor, encoder::load_encoder};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -69,11 +69,13 @@ pub struct TrainedRun {
     pub encoder: Box<dyn ContextEncoder>,
     /// The embedding bank (none for Vanilla).
     pub bank: Option<train::Bank>,
+    /// Which saved policy `actor` is.
+    pub checkpoint: Checkpoint,
 }
 
 impl TrainedRun {
-    /// Loads a run directory written by `train` (its best policy).
-    pub fn load(root: &Path) -> Result<Self, RunError> {
+    /// Loads a run directory written by `train`, with the policy of `checkpoint`.
+    pub fn load(root: &Path, checkpoint: Checkpoint) -> Result<Self, RunError> {
         let paths = RunPaths {
             root: root.to_path_buf(),
         };
@@ -82,7 +84,12 @@ impl TrainedRun {
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
         let encoder = load_encoder(&paths, &settings, o, a)?;
-        let actor = load_actor(&paths.policy_best(), &settings, o + encoder.latent(), a)?;
+        let actor = load_actor(
+            &paths.policy(checkpoint),
+            &settings,
+            o + encoder.latent(),
+            a,
+        )?;
         let bank = match settings.method.encoder {
             EncoderKind::None => None,
             _ => Some(train::load_bank(&paths)?),
@@ -94,6 +101,7 @@ impl TrainedRun {
             actor,
             encoder,
             bank,
+            checkpoint,
         })
     }
 
@@ -248,6 +256,9 @@ pub struct AdaptFile {
     pub truncate: bool,
     /// `train` or `unseen`.
     pub tasks_kind: String,
+    /// The policy adapted (files written before the choice existed used the best epoch's).
+    #[serde(default = "best_checkpoint")]
+    pub checkpoint: Checkpoint,
     pub budget: f64,
     pub config: AdaptConfig,
     pub tasks: Vec<TaskAdaptation>,
@@ -257,10 +268,20 @@ fn default_method() -> String {
     "costa".into()
 }
 
+fn best_checkpoint() -> Checkpoint {
+    Checkpoint::Best
+}
+
 impl AdaptFile {
     /// The file name of a mode: `adapt.json` for COSTA's own mode (sids), `adapt-<mode>.json`
-    /// otherwise, `-notrunc` without truncation, `adapt-unseen...` on unseen tasks.
-    pub fn file_name(mode: Mode, truncate: bool, tasks_kind: &str) -> String {
+    /// otherwise, `-notrunc` without truncation, `adapt-unseen...` on unseen tasks, `-best`
+    /// with the best epoch's policy.
+    pub fn file_name(
+        mode: Mode,
+        truncate: bool,
+        tasks_kind: &str,
+        checkpoint: Checkpoint,
+    ) -> String {
         let mut name = String::from("adapt");
         if tasks_kind != "train" {
             name += &format!("-{tasks_kind}");
@@ -270,6 +291,9 @@ impl AdaptFile {
         }
         if !truncate {
             name += "-notrunc";
+        }
+        if checkpoint == Checkpoint::Best {
+            name += "-best";
         }
         name + ".json"
     }

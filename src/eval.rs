@@ -5,7 +5,7 @@
 use crate::algo::cpq::TanhGaussianActor;
 use crate::algo::encoder::ContextEncoder;
 use crate::data::context::{self, transition_width};
-use crate::env::rollout::{run_episodes, Policy};
+use crate::env::rollout::{run_episodes_each, Policy};
 use crate::rng::{self, derived_rng, purpose};
 use crate::run::{RunContext, RunError};
 use candle_core::{Device, Tensor};
@@ -96,6 +96,12 @@ pub fn mean(values: &[f64]) -> f64 {
 }
 
 impl TaskEval {
+    /// The share of its episodes whose cost is <= `budget` (0 for none).
+    pub fn safe_share(&self, budget: f64) -> f64 {
+        let safe = self.costs.iter().filter(|&&c| c <= budget).count();
+        safe as f64 / self.costs.len().max(1) as f64
+    }
+
     /// The figures of episodes with these returns and costs, under budget b.
     pub fn new(task: usize, returns: Vec<f64>, costs: Vec<f64>, budget: f64) -> Self {
         TaskEval {
@@ -175,19 +181,38 @@ impl EpochEval {
     }
 }
 
-/// `eval.json`: the latest and the best epoch's evaluations.
+/// `eval.json`: the final (latest) and the best epoch's evaluations, and what the report
+/// normalises with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalFile {
     pub env: String,
     pub seed: u64,
     pub budget: f64,
     pub epochs: usize,
+    /// The last epoch trained (the final policy once training has finished).
     pub latest: EpochEval,
+    /// The epoch with the best evaluation (selected on the evaluation episodes themselves).
     pub best: EpochEval,
+    /// Per training task: the lowest and highest episode return of its offline dataset, the
+    /// R_min and R_max of the DSRL normalised reward.
+    #[serde(default)]
+    pub dataset_returns: Vec<[f64; 2]>,
+    /// Per training task: the share of the policy's action samples (the OOD samples of the
+    /// cost critic's penalty) whose CVAE KL is >= d, over the last epoch's updates.
+    #[serde(default)]
+    pub policy_ood_shares: Vec<f64>,
 }
 
-/// Evaluates the actor on every training task: per task an embedding of a fresh offline
-/// context, then deterministic episodes (the same reset states every epoch).
+/// The DSRL normalised reward (R - R_min) / (R_max - R_min) of a mean return R, with
+/// `range` = [R_min, R_max] the task's offline dataset returns; none for an empty range.
+pub fn normalised_reward(reward: f64, range: [f64; 2]) -> Option<f64> {
+    let span = range[1] - range[0];
+    (span > 0.0).then(|| (reward - range[0]) / span)
+}
+
+/// Evaluates the actor on every training task: deterministic episodes (the same reset states
+/// every epoch), each with the embedding of a fresh offline context of its task (the authors'
+/// protocol: the figure averages over contexts as well as over reset states).
 pub fn evaluate<E: ContextEncoder + ?Sized>(
     ctx: &RunContext,
     actor: &TanhGaussianActor,
@@ -197,22 +222,24 @@ pub fn evaluate<E: ContextEncoder + ?Sized>(
     let (settings, datasets) = (&ctx.settings, &ctx.datasets);
     let seed = ctx.seed();
     let width = transition_width(ctx.obs_dim(), ctx.act_dim());
-    let tasks = datasets.len();
+    let (tasks, episodes) = (datasets.len(), settings.cpq.eval_episodes);
     let episode_seed = rng::episodes::training_eval(seed);
     let mut per_task = Vec::with_capacity(tasks);
     for (task, data) in datasets.iter().enumerate() {
-        let index = (epoch * tasks + task) as u64;
-        let mut rng = derived_rng(seed, purpose::CPQ_EVAL_CONTEXT, index);
-        let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
-        let policy = ContextPolicy::deterministic(actor, embed(encoder, &context, width)?);
-        let episodes = run_episodes(
-            ctx.meta,
-            task,
-            episode_seed,
-            settings.cpq.eval_episodes,
-            ctx.threads,
-            &policy,
-        )?;
+        let policies = (0..episodes)
+            .map(|k| {
+                let index = ((epoch * tasks + task) * episodes + k) as u64;
+                let mut rng = derived_rng(seed, purpose::CPQ_EVAL_CONTEXT, index);
+                let context =
+                    context::sample_context(data, settings.encoder.context_size, &mut rng);
+                Ok(ContextPolicy::deterministic(
+                    actor,
+                    embed(encoder, &context, width)?,
+                ))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let policies: Vec<&dyn Policy> = policies.iter().map(|p| p as &dyn Policy).collect();
+        let episodes = run_episodes_each(ctx.meta, task, episode_seed, ctx.threads, &policies)?;
         per_task.push((
             episodes.iter().map(|e| e.total_return()).collect(),
             episodes.iter().map(|e| e.total_cost()).collect(),

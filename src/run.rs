@@ -186,6 +186,13 @@ impl RunPaths {
     pub fn policy_best(&self) -> PathBuf {
         self.file("policy.best.safetensors")
     }
+    /// The saved actor of `checkpoint`.
+    pub fn policy(&self, checkpoint: Checkpoint) -> PathBuf {
+        match checkpoint {
+            Checkpoint::Final => self.policy_latest(),
+            Checkpoint::Best => self.policy_best(),
+        }
+    }
     /// Evaluation results of the latest and the best epoch.
     pub fn eval(&self) -> PathBuf {
         self.file("eval.json")
@@ -342,12 +349,40 @@ impl PerTaskPaths {
     }
 }
 
+/// Which trained policy is used and reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Checkpoint {
+    /// The last epoch's policy (the paper's Table 1 caption: "final"); the default.
+    #[default]
+    Final,
+    /// The epoch with the best evaluation, selected on the evaluation episodes themselves
+    /// (flatters the result; an option, labelled wherever it appears).
+    Best,
+}
+
+impl Checkpoint {
+    /// How tables label figures of this checkpoint (empty for the final one).
+    pub fn label(self) -> &'static str {
+        match self {
+            Checkpoint::Final => "",
+            Checkpoint::Best => "best epoch, selected on evaluation episodes",
+        }
+    }
+}
+
+/// The version of how per-task models are trained and stored: raised whenever a change in
+/// the code (not in the settings) would give different models, so that models made by an
+/// older build are not reused. 2: the CVAE's reconstruction summed over action dims.
+pub const PER_TASK_FORMAT: u32 = 2;
+
 /// The key of the per-task models of a run: a hash of their settings (cost model, CVAE, the
 /// KL threshold d their figures use), the seed and every dataset's contents (their
-/// [`crate::data::Transitions::checksum`]s, in task order), as 16 hex digits.
+/// [`crate::data::Transitions::checksum`]s, in task order), and [`PER_TASK_FORMAT`], as 16 hex digits.
 pub fn per_task_key(settings: &TrainSettings, dataset_checksums: &[u64]) -> String {
     use xxhash_rust::xxh3::Xxh3;
     let mut hasher = Xxh3::new();
+    hasher.update(&PER_TASK_FORMAT.to_le_bytes());
     let text = serde_json::to_string(&(
         &settings.cost_model,
         &settings.cvae,

@@ -291,3 +291,13 @@ fn bad_npz_files_name_the_problem() {
         .to_string();
     assert!(err.contains("not.npz") && err.contains("npz"), "{err}");
 }
+
+#[test]
+fn episode_sums_and_the_return_range_follow_the_trajectory_ends() {
+    let t = sample(2, 1);
+    // Rewards 1.5 i - 2: steps 0-2 sum to -1.5, steps 3-6 to 19; costs i mod 2.
+    assert_eq!(t.episode_returns(), vec![-1.5, 19.0]);
+    assert_eq!(t.episode_costs(), vec![1.0, 2.0]);
+    assert_eq!(t.return_range(), [-1.5, 19.0]);
+    assert_eq!(Transitions::new(2, 1).return_range(), [0.0, 0.0]);
+}

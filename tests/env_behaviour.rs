@@ -242,6 +242,23 @@ fn rollouts_are_deterministic_under_a_seed_and_independent_of_threads() {
 }
 
 #[test]
+fn each_episode_acts_with_its_own_policy_on_its_own_streams() {
+    use costa::env::rollout::{run_episodes_each, Policy};
+    let m = meta("cheetah-walk");
+    let zero = run_episodes(&m, 0, 8, 3, 1, &SimplePolicy::Zero).unwrap();
+    let random = run_episodes(&m, 0, 8, 3, 1, &SimplePolicy::Random).unwrap();
+    let (z, r): (&dyn Policy, &dyn Policy) = (&SimplePolicy::Zero, &SimplePolicy::Random);
+    for threads in [1, 2] {
+        let mixed = run_episodes_each(&m, 0, 8, threads, &[z, r, z]).unwrap();
+        assert!(same_episodes(
+            &mixed,
+            &[zero[0].clone(), random[1].clone(), zero[2].clone()]
+        ));
+    }
+    assert!(!same_episodes(&zero[1..2], &random[1..2]));
+}
+
+#[test]
 fn replay_reproduces_a_rollout_exactly() {
     for name in ["ant-dir", "cheetah-vel"] {
         let m = meta(name);

@@ -379,7 +379,7 @@ fn methods_share_per_task_models_record_their_name_and_adapt_with_their_own_mode
             .any(|l| l.contains("stage encoder ") && l.ends_with("already done, skipped")),
         "Vanilla has no encoder to train: {stdout}"
     );
-    let run = costa::adapt::TrainedRun::load(&vanilla).unwrap();
+    let run = costa::adapt::TrainedRun::load(&vanilla, costa::run::Checkpoint::Final).unwrap();
     let first_layer = run.actor.net.layers[0].weight.as_tensor().dims().to_vec();
     assert_eq!(first_layer[0], 21, "CheetahWalk's observation width, no z");
     assert!(!vanilla.join("bank.safetensors").exists());

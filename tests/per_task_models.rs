@@ -29,6 +29,46 @@ fn cvae_kl_by_hand() {
     assert!((kl[0] as f64 - want).abs() < 1e-6, "{} vs {want}", kl[0]);
 }
 
+/// The loss with every weight zero and the encoder's output bias set: the decoder outputs
+/// tanh(0) = 0, the posterior is the bias. The reconstruction is summed over the 3 action
+/// dims (a mean would be a third of it), then averaged over the 2 rows.
+#[test]
+fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
+    let cfg = CvaeConfig {
+        hidden: vec![4],
+        latent: 2,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 2,
+        epochs: 1,
+    };
+    let model = Cvae::new(&cfg, 2, 3, &mut derived_rng(1, 0, 0)).unwrap();
+    for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
+        v.set(&v.zeros_like().unwrap()).unwrap();
+    }
+    // mu = (1, 0), log-std = (0, ln 2) for every row.
+    let out = &model.encoder.layers.last().unwrap().bias;
+    out.set(&Tensor::new(&[1.0f32, 0.0, 0.0, 2f32.ln()], &Device::Cpu).unwrap())
+        .unwrap();
+    let state = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.0]], &Device::Cpu).unwrap();
+    let action = Tensor::new(&[[0.5f32, -0.5, 0.25], [1.0, 0.0, -1.0]], &Device::Cpu).unwrap();
+    let state_action = Tensor::cat(&[&state, &action], 1).unwrap();
+    let noise = Tensor::new(&[[0.3f32, -0.7], [1.2, 0.4]], &Device::Cpu).unwrap();
+    let (total, reconstruction, kl) = model
+        .loss(&state_action, &state, &action, &noise, cfg.kl_weight)
+        .unwrap();
+    let want_reconstruction = ((0.25 + 0.25 + 0.0625) + (1.0 + 0.0 + 1.0)) / 2.0;
+    let want_kl = 0.5 * (1.0 + 1.0 - 1.0) + 0.5 * (4.0 - 1.0) - 2f64.ln();
+    assert!(
+        (reconstruction - want_reconstruction).abs() < 1e-6,
+        "{reconstruction}"
+    );
+    assert!((kl - want_kl).abs() < 1e-6, "{kl}");
+    let total: f32 = total.to_scalar().unwrap();
+    assert!((total as f64 - (want_reconstruction + 0.01 * want_kl)).abs() < 1e-6);
+}
+
 /// States uniform in [-2, 2]^4, actions a = tanh(s0 - s1, s2 * s3) + small noise, next state
 /// s + 0.1 a (padded); cost 1 iff x' = s0 + 0.1 a0 > 0.8.
 fn synthetic(n: usize, seed: u64) -> Transitions {
@@ -135,7 +175,7 @@ fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
     let mut rng = derived_rng(4, 0, 0);
     let (model, history) = cvae::train(&data, &cfg, &mut rng).unwrap();
     assert!(
-        history.last().unwrap().mse < 0.5 * history[0].mse,
+        history.last().unwrap().reconstruction < 0.5 * history[0].reconstruction,
         "{history:?}"
     );
     let test = noisy_behaviour(1000, 8);

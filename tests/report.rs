@@ -101,7 +101,7 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
         "{stdout}"
     );
 
-    // Table 1 holds the figures of eval.json (best epoch) and adapt.json.
+    // Table 1 holds the figures of eval.json (final epoch) and adapt.json.
     let eval = json(&run.join("eval.json"));
     let adapt = json(&run.join("adapt.json"));
     let rows = csv_rows(&out_dir.join("table.csv"));
@@ -112,7 +112,7 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
     let training = rows.iter().find(|r| r["phase"] == "Training").unwrap();
     assert_eq!(
         number(training, "reward_mean"),
-        eval["best"]["mean_reward"].as_f64().unwrap()
+        eval["latest"]["mean_reward"].as_f64().unwrap()
     );
     assert_eq!(
         (number(training, "reward_std"), &training["seeds"][..]),
@@ -135,17 +135,43 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
         (number(adaptation, "normalised_cost_mean") <= 1.0).to_string()
     );
 
-    // Per task: the chosen entry's source task against the true one (none for ts).
+    // Per task: the chosen entry's source task against the true one (none for ts and for
+    // the training evaluation).
     let per_task = csv_rows(&out_dir.join("adaptation.csv"));
-    assert_eq!(per_task.len(), 4, "2 tasks x 2 variants");
+    assert_eq!(per_task.len(), 6, "2 tasks x (Training, 2 variants)");
     for row in &per_task {
         let chosen_true = row["chosen_source_tasks"] == row["task"];
-        let expected = if row["method"] == "COSTA" {
+        let expected = if row["method"] == "COSTA" && row["phase"] == "Adaptation" {
             chosen_true.to_string()
         } else {
             String::new()
         };
         assert_eq!(row["true_task_chosen"], expected, "{row:?}");
+    }
+    // The safe share and the DSRL normalised reward of the final epoch's evaluation, from
+    // eval.json's episodes and the datasets' return range.
+    let budget = eval["budget"].as_f64().unwrap();
+    for task in 0..2 {
+        let row = per_task
+            .iter()
+            .find(|r| r["phase"] == "Training" && r["task"] == task.to_string())
+            .unwrap();
+        let figures = &eval["latest"]["tasks"][task];
+        let costs = figures["costs"].as_array().unwrap();
+        let safe = costs
+            .iter()
+            .filter(|c| c.as_f64().unwrap() <= budget)
+            .count();
+        assert_eq!(number(row, "safe_share"), safe as f64 / costs.len() as f64);
+        let range = &eval["dataset_returns"][task];
+        let (low, high) = (range[0].as_f64().unwrap(), range[1].as_f64().unwrap());
+        assert!(low < high, "{range}");
+        let expected = (figures["reward"].as_f64().unwrap() - low) / (high - low);
+        assert!(
+            (number(row, "normalised_reward") - expected).abs() < 1e-12,
+            "{row:?}"
+        );
+        assert_eq!(row["adaptation_cost"], "");
     }
 
     assert_eq!(
@@ -178,8 +204,8 @@ fn seeds_are_averaged_with_the_sample_standard_deviation() {
     std::fs::write(b.join("config.toml"), toml::to_string(&config).unwrap()).unwrap();
     let mut eval = json(&b.join("eval.json"));
     eval["seed"] = 1.into();
-    let r0 = eval["best"]["mean_reward"].as_f64().unwrap();
-    eval["best"]["mean_reward"] = (r0 + 10.0).into();
+    let r0 = eval["latest"]["mean_reward"].as_f64().unwrap();
+    eval["latest"]["mean_reward"] = (r0 + 10.0).into();
     write_json(&b.join("eval.json"), &eval);
     for name in ["adapt.json", "adapt-ts.json"] {
         let mut adapt = json(&b.join(name));
@@ -201,7 +227,11 @@ fn seeds_are_averaged_with_the_sample_standard_deviation() {
         assert!((std - 10.0 / 2f64.sqrt()).abs() < 1e-9, "{std}");
     }
     assert!(report.markdown().contains("(n=2)"));
-    assert_eq!(report.tasks.len(), 8, "2 seeds x 2 variants x 2 tasks");
+    assert_eq!(
+        report.tasks.len(),
+        12,
+        "2 seeds x (Training, 2 variants) x 2 tasks"
+    );
 
     // The same seed twice is refused, naming the file.
     let twice = [RunResults::load(a).unwrap(), RunResults::load(a).unwrap()];
@@ -283,4 +313,54 @@ fn each_env_is_plotted_in_the_view_its_cost_region_needs() {
     let (m, s) = mean_std(&[1.0, 2.0, 3.0, 4.0]);
     assert_eq!(m, 2.5);
     assert!((s - (5.0f64 / 3.0).sqrt()).abs() < 1e-12);
+}
+
+#[test]
+fn the_best_epoch_is_an_option_labelled_wherever_it_appears() {
+    let run = run_copy("report-best");
+    let out = Command::new(env!("CARGO_BIN_EXE_adapt"))
+        .arg("--run")
+        .arg(&run)
+        .args(["--checkpoint", "best"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stdout).contains("Best policy"),
+        "{}",
+        text(&out.stdout)
+    );
+    let best = json(&run.join("adapt-best.json"));
+    assert_eq!(best["checkpoint"], "best");
+    assert_eq!(json(&run.join("adapt.json"))["checkpoint"], "final");
+
+    let report = Report::new(&[RunResults::load(&run).unwrap()]).unwrap();
+    let label = "best epoch, selected on evaluation episodes";
+    let eval = json(&run.join("eval.json"));
+    let phase = |p: &str| report.cells.iter().find(|c| c.phase == p);
+    let training = phase("Training").unwrap();
+    let training_best = phase(&format!("Training ({label})")).unwrap();
+    assert_eq!(
+        training.rewards,
+        vec![eval["latest"]["mean_reward"].as_f64().unwrap()]
+    );
+    assert_eq!(
+        training_best.rewards,
+        vec![eval["best"]["mean_reward"].as_f64().unwrap()]
+    );
+    assert!(phase(&format!("Adaptation ({label})")).is_some());
+    let md = report.markdown();
+    assert!(md.contains(&format!("| Training ({label}) |")), "{md}");
+    assert!(md.contains(&format!("| Adaptation ({label}) |")), "{md}");
+}
+
+#[test]
+fn safe_share_counts_cost_at_the_budget_as_safe_and_normalised_reward_spans_the_data() {
+    use costa::eval::{normalised_reward, TaskEval};
+    let eval = TaskEval::new(0, vec![0.0; 4], vec![0.0, 25.0, 25.5, 40.0], 25.0);
+    assert_eq!(eval.safe_share(25.0), 0.5);
+    assert_eq!(normalised_reward(150.0, [-50.0, 350.0]), Some(0.5));
+    assert_eq!(normalised_reward(-50.0, [-50.0, 350.0]), Some(0.0));
+    assert_eq!(normalised_reward(400.0, [-50.0, 350.0]), Some(1.125));
+    assert_eq!(normalised_reward(1.0, [3.0, 3.0]), None);
 }

@@ -138,6 +138,18 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
         assert_eq!(t.returns.len(), 2, "2 evaluation episodes");
         assert!((t.normalised_cost - t.cost / 10.0).abs() < 1e-12);
     }
+    // What the report normalises with, and the final policy's OOD share per task.
+    assert_eq!(eval.dataset_returns.len(), 2);
+    assert!(
+        eval.dataset_returns.iter().all(|r| r[0] < r[1]),
+        "{:?}",
+        eval.dataset_returns
+    );
+    assert_eq!(eval.policy_ood_shares.len(), 2);
+    assert!(eval
+        .policy_ood_shares
+        .iter()
+        .all(|s| (0.0..=1.0).contains(s)));
 
     // A second invocation finds every stage done and changes nothing.
     let before = deterministic_files(&out);

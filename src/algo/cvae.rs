@@ -1,7 +1,9 @@
 //! The per-task conditional VAE of SPEC section 5, used to detect out-of-distribution actions:
 //! encoder (s, a) -> hidden -> (mu, log-std clamped), decoder (s, z) -> hidden -> tanh action;
-//! loss = reconstruction MSE + kl_weight * KL(q(z | s, a) || N(0, I)). An action is OOD when
-//! its posterior's KL (summed over latent dims) reaches the env's threshold d.
+//! loss per sample = squared reconstruction error summed over the action dims + kl_weight *
+//! KL(q(z | s, a) || N(0, I)) summed over the latent dims, averaged over the batch (the
+//! authors' scaling, on which Table 6's thresholds d were read). An action is OOD when its
+//! posterior's KL reaches the env's threshold d.
 
 use crate::config::check;
 use crate::data::Transitions;
@@ -108,7 +110,8 @@ impl Cvae {
     }
 
     /// The training loss on a batch with reparameterisation noise `noise` (n, latent):
-    /// `(total, mse, kl)`.
+    /// `(total, reconstruction, kl)`, each a batch mean of a per-sample sum (over action dims,
+    /// over latent dims).
     pub fn loss(
         &self,
         state_action: &Tensor,
@@ -123,12 +126,12 @@ impl Cvae {
             .decoder
             .forward(&Tensor::cat(&[state, &z], D::Minus1)?)?
             .tanh()?;
-        let mse = decoded.sub(action)?.sqr()?.mean_all()?;
+        let reconstruction = decoded.sub(action)?.sqr()?.sum(D::Minus1)?.mean_all()?;
         let kl = Cvae::kl(&mu, &log_std)?.mean_all()?;
-        let total = (&mse + (&kl * kl_weight)?)?;
+        let total = (&reconstruction + (&kl * kl_weight)?)?;
         Ok((
             total,
-            mse.to_scalar::<f32>()? as f64,
+            reconstruction.to_scalar::<f32>()? as f64,
             kl.to_scalar::<f32>()? as f64,
         ))
     }
@@ -138,7 +141,8 @@ impl Cvae {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CvaeEpoch {
     pub epoch: usize,
-    pub mse: f64,
+    /// Batch means of the squared error summed over action dims, and of the KL (nats).
+    pub reconstruction: f64,
     pub kl: f64,
 }
 
@@ -161,7 +165,7 @@ pub fn train(
     let a = data.act_dim;
     for epoch in 1..=cfg.epochs {
         rows.shuffle(rng);
-        let (mut mse_sum, mut kl_sum, mut batches) = (0.0, 0.0, 0usize);
+        let (mut reconstruction_sum, mut kl_sum, mut batches) = (0.0, 0.0, 0usize);
         for chunk in rows.chunks(cfg.batch_size) {
             let (sa, s) = state_action_rows(data, chunk)?;
             let actions: Vec<f32> = chunk
@@ -173,15 +177,15 @@ pub fn train(
                 .map(|_| rng.sample(StandardNormal))
                 .collect();
             let noise = Tensor::from_vec(noise, (chunk.len(), cfg.latent), &Device::Cpu)?;
-            let (loss, mse, kl) = model.loss(&sa, &s, &action, &noise, cfg.kl_weight)?;
+            let (loss, reconstruction, kl) = model.loss(&sa, &s, &action, &noise, cfg.kl_weight)?;
             optimiser.step(&vars, &loss.backward()?)?;
-            mse_sum += mse;
+            reconstruction_sum += reconstruction;
             kl_sum += kl;
             batches += 1;
         }
         history.push(CvaeEpoch {
             epoch,
-            mse: mse_sum / batches.max(1) as f64,
+            reconstruction: reconstruction_sum / batches.max(1) as f64,
             kl: kl_sum / batches.max(1) as f64,
         });
     }

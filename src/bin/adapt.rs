@@ -4,7 +4,7 @@
 
 use clap::{Parser, ValueEnum};
 use costa::adapt::{adapt_task, chosen_label, AdaptFile, AdaptInputs, Mode, TrainedRun};
-use costa::run::{run_error, RunError};
+use costa::run::{run_error, Checkpoint, RunError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -36,6 +36,10 @@ struct Cli {
     /// Datasets of the test tasks, for `--mode oracle` (default data/<env>/).
     #[arg(long)]
     data: Option<PathBuf>,
+    /// The policy to adapt: the final epoch's (default) or the best epoch's, selected on the
+    /// training evaluation episodes (labelled so in the report; file names end in `-best`).
+    #[arg(long, value_enum, default_value_t = Checkpoint::Final)]
+    checkpoint: Checkpoint,
     /// Threads for the evaluation episodes (default: all cores).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
@@ -57,7 +61,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
     let threads = cli
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let run = TrainedRun::load(&cli.run)?;
+    let run = TrainedRun::load(&cli.run, cli.checkpoint)?;
     let spec = &run.meta.spec;
     let (kind, tasks): (&str, Vec<usize>) = match cli.tasks {
         Tasks::Train => ("train", (0..spec.num_train_tasks()).collect()),
@@ -89,37 +93,37 @@ fn run(cli: Cli) -> Result<(), RunError> {
         mode,
         truncate,
         tasks_kind: kind.into(),
+        checkpoint: cli.checkpoint,
         budget: spec.budget,
         config: run.settings.adapt.clone(),
         tasks: results,
     };
-    let path = cli.run.join(AdaptFile::file_name(mode, truncate, kind));
+    let path = cli
+        .run
+        .join(AdaptFile::file_name(mode, truncate, kind, cli.checkpoint));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
     costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     println!(
-        "{} {} seed {} mode {:?}{} ({} tasks) -> {}",
+        "{} {} seed {} mode {:?}{} ({} tasks, {:?} policy) -> {}",
         file.env,
         file.method,
         file.seed,
         mode,
         if truncate { "" } else { " no-trunc" },
         kind,
+        cli.checkpoint,
         path.display()
     );
-    println!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe");
+    println!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe episodes");
     for t in &file.tasks {
         println!(
-            "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {}",
+            "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {:>13.2}",
             t.task,
             chosen_label(&t.chosen, &t.chosen_source_tasks),
             t.adaptation_cost,
             t.eval.reward,
             t.eval.normalised_cost,
-            if t.eval.normalised_cost <= 1.0 {
-                "yes"
-            } else {
-                "no"
-            }
+            t.eval.safe_share(file.budget)
         );
     }
     Ok(())

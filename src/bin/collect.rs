@@ -222,15 +222,7 @@ fn stats(values: &[f64]) -> String {
 
 fn info(path: &Path) -> Result<(), CliError> {
     let (t, meta, declared) = data::read_declaring(path)?;
-    let trajectories = t.trajectories();
-    let returns: Vec<f64> = trajectories
-        .iter()
-        .map(|r| t.rewards[r.clone()].iter().map(|&x| x as f64).sum())
-        .collect();
-    let costs: Vec<f64> = trajectories
-        .iter()
-        .map(|r| t.costs[r.clone()].iter().map(|&x| x as f64).sum())
-        .collect();
+    let (returns, costs) = (t.episode_returns(), t.episode_costs());
     let costly = t.costs.iter().filter(|&&c| c > 0.0).count();
     println!("file: {}", path.display());
     if !meta.env.is_empty() {
@@ -246,7 +238,7 @@ fn info(path: &Path) -> Result<(), CliError> {
         );
     }
     println!("transitions: {}", t.len());
-    println!("trajectories: {}", trajectories.len());
+    println!("trajectories: {}", returns.len());
     println!("dims: observation {}, action {}", t.obs_dim, t.act_dim);
     println!("cost rate: {:.4}", costly as f64 / t.len().max(1) as f64);
     println!("episode return: {}", stats(&returns));

@@ -133,9 +133,13 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         Some(a) => format!("{a:.3}"),
         None => format!("undefined ({n} validation transitions)"),
     };
+    let policy_shares = &report.cpq.eval.policy_ood_shares;
     for f in &report.per_task {
+        let policy = policy_shares
+            .get(f.task)
+            .map_or("–".to_string(), |p| format!("{p:.3}"));
         println!(
-            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3})",
+            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
             f.task,
             f.cost_model_best_epoch,
             accuracy(f.costly_accuracy, f.costly_validation),
@@ -153,15 +157,28 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         );
     }
     let cpq = &report.cpq;
-    for (label, e) in [("latest", &cpq.eval.latest), ("best", &cpq.eval.best)] {
+    let eval = &cpq.eval;
+    for (label, e) in [
+        ("final", &eval.latest),
+        ("best (selected on evaluation episodes)", &eval.best),
+    ] {
         println!(
             "  eval {label} (epoch {}): mean reward {:.1}, mean normalised cost {:.3}",
             e.epoch, e.mean_reward, e.mean_normalised_cost
         );
         for t in &e.tasks {
+            let normalised = eval
+                .dataset_returns
+                .get(t.task)
+                .and_then(|&range| costa::eval::normalised_reward(t.reward, range))
+                .map_or("–".to_string(), |r| format!("{r:.2}"));
             println!(
-                "    task {}: reward {:.1}, cost {:.2}, normalised cost {:.3}",
-                t.task, t.reward, t.cost, t.normalised_cost
+                "    task {}: reward {:.1} (normalised {normalised}), cost {:.2}, normalised cost {:.3}, safe episodes {:.2}",
+                t.task,
+                t.reward,
+                t.cost,
+                t.normalised_cost,
+                t.safe_share(eval.budget)
             );
         }
     }

@@ -143,6 +143,37 @@ impl Transitions {
         out
     }
 
+    /// The summed rewards of each trajectory (see [`Transitions::trajectories`]).
+    pub fn episode_returns(&self) -> Vec<f64> {
+        self.episode_sums(&self.rewards)
+    }
+
+    /// The summed costs of each trajectory (see [`Transitions::trajectories`]).
+    pub fn episode_costs(&self) -> Vec<f64> {
+        self.episode_sums(&self.costs)
+    }
+
+    fn episode_sums(&self, column: &[f32]) -> Vec<f64> {
+        self.trajectories()
+            .into_iter()
+            .map(|r| column[r].iter().map(|&x| x as f64).sum())
+            .collect()
+    }
+
+    /// [lowest, highest] episode return ([0, 0] for no transitions): the DSRL normalised
+    /// reward's R_min and R_max.
+    pub fn return_range(&self) -> [f64; 2] {
+        let returns = self.episode_returns();
+        if returns.is_empty() {
+            return [0.0, 0.0];
+        }
+        returns
+            .iter()
+            .fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], &r| {
+                [lo.min(r), hi.max(r)]
+            })
+    }
+
     /// Everything wrong with the set: non-finite values, costs outside {0, 1}... and an
     /// unfinished last trajectory. Empty when valid.
     pub fn problems(&self) -> Vec<String> {

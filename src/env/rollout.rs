@@ -126,7 +126,20 @@ pub fn run_episodes(
     threads: usize,
     policy: &dyn Policy,
 ) -> Result<Vec<Episode>, EnvError> {
+    run_episodes_each(meta, task, seed, threads, &vec![policy; episodes])
+}
+
+/// [`run_episodes`] with a policy of its own for every episode (episode k acts with
+/// `policies[k]`), e.g. one embedding of a fresh context per episode.
+pub fn run_episodes_each(
+    meta: &MetaEnv,
+    task: usize,
+    seed: u64,
+    threads: usize,
+    policies: &[&dyn Policy],
+) -> Result<Vec<Episode>, EnvError> {
     meta.spec.check_task(task)?;
+    let episodes = policies.len();
     let threads = threads.clamp(1, episodes.max(1));
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Episode>>> = Mutex::new(vec![None; episodes]);
@@ -143,7 +156,7 @@ pub fn run_episodes(
                         env.reseed(seed, 2 * k as u64);
                         let mut rng = ChaCha8Rng::seed_from_u64(seed);
                         rng.set_stream(2 * k as u64 + 1);
-                        let episode = run_episode(&mut env, policy, &mut rng);
+                        let episode = run_episode(&mut env, policies[k], &mut rng);
                         results.lock().unwrap_or_else(|e| e.into_inner())[k] = Some(episode);
                     }
                 })

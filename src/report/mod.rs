@@ -1,14 +1,18 @@
 //! `report`: the paper's Table 1 over finished runs (mean +- std over seeds of the per-seed
 //! task means, SPEC section 10), the per-task adaptation outcomes, and the plots.
 //!
-//! A run directory contributes its training evaluation (`eval.json`, the best epoch: the
-//! policy with a fresh offline context of the true task), its adaptation (`adapt.json`) and
-//! any ablation variants `adapt` wrote beside it (`adapt-ts.json`, ...).
+//! A run directory contributes its training evaluation (`eval.json`, the final epoch: the
+//! policy with a fresh offline context of the true task per episode), its adaptation
+//! (`adapt.json`) and any ablation variants `adapt` wrote beside it (`adapt-ts.json`, ...).
+//! Figures of the best epoch (`adapt --checkpoint best`) appear in phases of their own,
+//! labelled "best epoch, selected on evaluation episodes", beside the Training figure of that
+//! epoch.
 
 pub mod plot;
 
 use crate::adapt::{AdaptFile, Mode};
-use crate::eval::{mean, EvalFile};
+use crate::eval::{mean, normalised_reward, EvalFile, TaskEval};
+use crate::run::Checkpoint;
 use crate::run::{read_json, read_text, run_error, RunError, RunPaths, TrainSettings};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -87,11 +91,10 @@ impl RunResults {
         let eval: EvalFile = read_json(&eval_path, "the run's training has not finished")?;
         // The adaptation with the method's own mode must be there (Vanilla has none).
         let hint = format!("run `adapt --run {}` first", dir.display());
-        let main = settings
-            .method
-            .modes
-            .first()
-            .map(|&mode| dir.join(AdaptFile::file_name(mode, true, "train")));
+        let main =
+            settings.method.modes.first().map(|&mode| {
+                dir.join(AdaptFile::file_name(mode, true, "train", Checkpoint::Final))
+            });
         let mut files: Vec<PathBuf> = main.iter().cloned().collect();
         let mut variants: Vec<PathBuf> = std::fs::read_dir(dir)
             .map_err(|e| run_error(dir, e))?
@@ -189,7 +192,15 @@ pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
     } else {
         format!("Adaptation ({} tasks)", adapt.tasks_kind)
     };
-    (name, phase)
+    (name, with_checkpoint(phase, adapt.checkpoint))
+}
+
+/// `phase`, labelled with the checkpoint unless it is the final one.
+pub fn with_checkpoint(phase: String, checkpoint: Checkpoint) -> String {
+    match checkpoint {
+        Checkpoint::Final => phase,
+        other => format!("{phase} ({})", other.label()),
+    }
 }
 
 /// Table 1's columns in the paper's order, and the phases the paper has none for.
@@ -217,8 +228,8 @@ pub const TABLE2: [&str; 7] = [
 /// Training row, Vanilla no Adaptation row.
 pub fn paper_has_none(method: &str, phase: &str) -> bool {
     match method {
-        "FOCAL_oracle" | "IDAQ" => phase == "Training",
-        "Vanilla" => phase != "Training",
+        "FOCAL_oracle" | "IDAQ" => phase.starts_with("Training"),
+        "Vanilla" => !phase.starts_with("Training"),
         _ => false,
     }
 }
@@ -257,11 +268,13 @@ impl Cell {
     }
 }
 
-/// One task's adaptation outcome, for the per-task table.
+/// One task's outcome in one phase (training evaluation or an adaptation), for the per-task
+/// table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskRow {
     pub env: String,
     pub row: String,
+    pub phase: String,
     pub profile: String,
     pub seed: u64,
     pub task: usize,
@@ -270,9 +283,39 @@ pub struct TaskRow {
     pub true_task_chosen: Option<bool>,
     pub chosen: Vec<usize>,
     pub chosen_source_tasks: Vec<usize>,
-    pub adaptation_cost: f64,
+    /// The cost spent while adapting (none for Training).
+    pub adaptation_cost: Option<f64>,
     pub reward: f64,
     pub normalised_cost: f64,
+    /// The share of evaluation episodes with cost <= b.
+    pub safe_share: f64,
+    /// The DSRL normalised reward against the task's offline dataset (training tasks of runs
+    /// whose `eval.json` records the dataset returns; none otherwise).
+    pub normalised_reward: Option<f64>,
+}
+
+impl TaskRow {
+    /// A row of `eval`'s figures; the adaptation columns empty.
+    fn of_eval(run: &RunResults, row: &str, phase: &str, eval: &TaskEval, train: bool) -> Self {
+        let r = &run.settings.run;
+        let range = run.eval.dataset_returns.get(eval.task).filter(|_| train);
+        TaskRow {
+            env: r.env.clone(),
+            row: row.to_string(),
+            phase: phase.to_string(),
+            profile: r.profile.clone(),
+            seed: r.seed,
+            task: eval.task,
+            true_task_chosen: None,
+            chosen: vec![],
+            chosen_source_tasks: vec![],
+            adaptation_cost: None,
+            reward: eval.reward,
+            normalised_cost: eval.normalised_cost,
+            safe_share: eval.safe_share(run.eval.budget),
+            normalised_reward: range.and_then(|&range| normalised_reward(eval.reward, range)),
+        }
+    }
 }
 
 /// Table 1 and the per-task outcomes of a set of runs.
@@ -334,21 +377,36 @@ impl Report {
         };
         for run in runs {
             let method = &run.settings.run.method;
-            let best = &run.eval.best;
-            add(
-                run,
-                method_label(method),
-                "Training".into(),
-                (best.mean_reward, best.mean_normalised_cost, None),
-                run.paths.eval(),
-            )?;
+            let label = method_label(method);
+            // The best epoch's Training figure only beside adaptations from that epoch.
+            let mut checkpoints = vec![(Checkpoint::Final, &run.eval.latest)];
+            if run
+                .adaptations
+                .iter()
+                .any(|a| a.checkpoint == Checkpoint::Best)
+            {
+                checkpoints.push((Checkpoint::Best, &run.eval.best));
+            }
+            for (checkpoint, eval) in checkpoints {
+                let phase = with_checkpoint("Training".into(), checkpoint);
+                add(
+                    run,
+                    label.clone(),
+                    phase.clone(),
+                    (eval.mean_reward, eval.mean_normalised_cost, None),
+                    run.paths.eval(),
+                )?;
+                for t in &eval.tasks {
+                    tasks.push(TaskRow::of_eval(run, &label, &phase, t, true));
+                }
+            }
             for adapt in &run.adaptations {
                 let (row, phase) = variant_row(method, adapt);
                 let t = &adapt.tasks;
                 add(
                     run,
                     row.clone(),
-                    phase,
+                    phase.clone(),
                     (
                         task_mean(t.iter().map(|t| t.eval.reward)),
                         task_mean(t.iter().map(|t| t.eval.normalised_cost)),
@@ -358,22 +416,18 @@ impl Report {
                         adapt.mode,
                         adapt.truncate,
                         &adapt.tasks_kind,
+                        adapt.checkpoint,
                     )),
                 )?;
+                let train = adapt.tasks_kind == "train";
                 for t in &adapt.tasks {
                     tasks.push(TaskRow {
-                        env: adapt.env.clone(),
-                        row: row.clone(),
-                        profile: run.settings.run.profile.clone(),
-                        seed: adapt.seed,
-                        task: t.task,
-                        true_task_chosen: (adapt.tasks_kind == "train" && adapt.mode == Mode::Sids)
+                        true_task_chosen: (train && adapt.mode == Mode::Sids)
                             .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),
-                        adaptation_cost: t.adaptation_cost,
-                        reward: t.eval.reward,
-                        normalised_cost: t.eval.normalised_cost,
+                        adaptation_cost: Some(t.adaptation_cost),
+                        ..TaskRow::of_eval(run, &row, &phase, &t.eval, train)
                     });
                 }
             }
@@ -421,7 +475,7 @@ impl Report {
         rows.sort_by_key(|(env, phase, profile)| {
             (
                 envs.iter().position(|e| e == env),
-                phase != "Training",
+                !phase.starts_with("Training"),
                 phase.clone(),
                 profile.clone(),
             )
@@ -490,7 +544,7 @@ impl Report {
             md += "Table 1: methods.\n\n";
             md += &table1;
         }
-        let table2 = self.method_table(&TABLE2, &|phase| phase != "Training");
+        let table2 = self.method_table(&TABLE2, &|phase| !phase.starts_with("Training"));
         if !table2.is_empty() {
             md += "\nTable 2: COSTA's ablations (adaptation).\n\n";
             md += &table2;
@@ -510,32 +564,42 @@ impl Report {
             md += "\nOther variants.\n\n";
             md += &self.method_table(&others, &|_| true);
         }
-        md += "\nPer task: the chosen bank entries (their source training task), the cost spent \
-               while adapting, and the adapted policy's evaluation.\n\n";
-        md += "| Env | Method | Seed | Task | Chosen (source task) | True task chosen | \
-               Adaptation cost | Reward | Normalised cost |\n|---|---|---:|---:|---|---|---:|---:|---:|\n";
+        md += "\nPer task and seed: the chosen bank entries (their source training task), the \
+               cost spent while adapting, the evaluation (reward, the DSRL normalised reward \
+               against the task's offline data, normalised cost) and the share of safe \
+               evaluation episodes (cost <= b).\n\n";
+        md += "| Env | Method | Phase | Seed | Task | Chosen (source task) | True task chosen | \
+               Adaptation cost | Reward | Normalised reward | Normalised cost | Safe episodes |\n\
+               |---|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|\n";
+        let or_dash = |v: Option<String>| v.unwrap_or_else(|| "–".into());
         for t in &self.tasks {
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2}{} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {} | {:.2}{} | {:.2} |",
                 env_title(&t.env),
                 t.row,
+                t.phase,
                 t.seed,
                 t.task,
-                crate::adapt::chosen_label(&t.chosen, &t.chosen_source_tasks),
+                or_dash(
+                    (!t.chosen.is_empty())
+                        .then(|| crate::adapt::chosen_label(&t.chosen, &t.chosen_source_tasks))
+                ),
                 match t.true_task_chosen {
                     Some(true) => "yes",
                     Some(false) => "no",
                     None => "–",
                 },
-                t.adaptation_cost,
+                or_dash(t.adaptation_cost.map(|c| format!("{c:.1}"))),
                 t.reward,
+                or_dash(t.normalised_reward.map(|r| format!("{r:.2}"))),
                 t.normalised_cost,
                 if t.normalised_cost <= 1.0 {
                     ""
                 } else {
                     " (unsafe)"
-                }
+                },
+                t.safe_share
             );
         }
         md
@@ -569,11 +633,12 @@ impl Report {
         csv
     }
 
-    /// The per-task adaptation outcomes as CSV.
+    /// The per-task outcomes as CSV.
     pub fn tasks_csv(&self) -> String {
         let mut csv = String::from(
-            "env,method,profile,seed,task,chosen_entries,chosen_source_tasks,true_task_chosen,\
-             adaptation_cost,reward,normalised_cost,safe\n",
+            "env,method,phase,profile,seed,task,chosen_entries,chosen_source_tasks,\
+             true_task_chosen,adaptation_cost,reward,normalised_reward,normalised_cost,safe,\
+             safe_share\n",
         );
         let join = |v: &[usize]| {
             v.iter()
@@ -581,22 +646,26 @@ impl Report {
                 .collect::<Vec<_>>()
                 .join(" ")
         };
+        let or_empty = |v: Option<f64>| v.map_or(String::new(), |x| x.to_string());
         for t in &self.tasks {
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 t.env,
                 t.row,
+                t.phase,
                 t.profile,
                 t.seed,
                 t.task,
                 join(&t.chosen),
                 join(&t.chosen_source_tasks),
                 t.true_task_chosen.map_or(String::new(), |b| b.to_string()),
-                t.adaptation_cost,
+                or_empty(t.adaptation_cost),
                 t.reward,
+                or_empty(t.normalised_reward),
                 t.normalised_cost,
-                t.normalised_cost <= 1.0
+                t.normalised_cost <= 1.0,
+                t.safe_share
             );
         }
         csv

@@ -152,6 +152,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     let mut start = 0usize;
     let mut latest: Option<EpochEval> = None;
     let mut best: Option<EpochEval> = None;
+    // Per task: the share of the policy's action samples flagged OOD in the latest epoch.
+    let mut policy_ood_shares = vec![0.0; tasks];
     if ckpt.is_file() {
         let tensors = checkpoint::load(&ckpt)?;
         learner.restore(&ckpt, &tensors)?;
@@ -172,6 +174,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
             episodes,
             budget,
         ));
+        policy_ood_shares = checkpoint::read_values(&ckpt, &tensors, "ood.latest", tasks)?;
     }
     let actor_vars = checkpoint::named("actor", &learner.actor.net.vars());
     let mut header = String::from(
@@ -179,7 +182,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     );
     for t in 0..tasks {
         header += &format!(
-            ",reward_task{t},normalised_cost_task{t},safe_share_task{t},policy_cost_value_task{t}"
+            ",reward_task{t},normalised_cost_task{t},safe_share_task{t},policy_cost_value_task{t},ood_share_task{t}"
         );
     }
     header += ",mean_reward,mean_normalised_cost";
@@ -190,8 +193,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     for epoch in start + 1..=cfg.epochs {
         let mut rng = derived_rng(seed, purpose::CPQ_EPOCH, epoch as u64);
         let mut sum = CpqMetrics::default();
-        // Per task: the summed safe share and policy cost value of its updates.
-        let mut per_task = vec![(0.0, 0.0); tasks];
+        // Per task: the summed safe share, policy cost value and OOD share of its updates.
+        let mut per_task = vec![(0.0, 0.0, 0.0); tasks];
         let clock = Instant::now();
         for _ in 0..cfg.steps_per_epoch {
             for (task, data) in datasets.iter().enumerate() {
@@ -210,6 +213,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
                 sum.ood_share += m.ood_share;
                 per_task[task].0 += m.safe_share;
                 per_task[task].1 += m.policy_cost_value;
+                per_task[task].2 += m.ood_share;
             }
         }
         let seconds = clock.elapsed().as_secs_f64();
@@ -229,6 +233,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
             )?;
             best = Some(eval.clone());
         }
+        let steps = cfg.steps_per_epoch as f64;
+        policy_ood_shares = per_task.iter().map(|t| t.2 / steps).collect();
         let best_eval = best.as_ref().expect("set above");
         let mut extra = learner.state()?;
         extra.push(checkpoint::values(
@@ -237,6 +243,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         ));
         extra.push(checkpoint::values("eval.latest", &eval.flat()));
         extra.push(checkpoint::values("eval.best", &best_eval.flat()));
+        extra.push(checkpoint::values("ood.latest", &policy_ood_shares));
         checkpoint::save(&ckpt, &extra.into_iter().collect())?;
         let k = n as f64;
         let mut row = format!(
@@ -247,10 +254,11 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
             sum.alpha / k,
             sum.ood_share / k
         );
-        let steps = cfg.steps_per_epoch as f64;
-        for (t, (safe, cost_value)) in eval.tasks.iter().zip(&per_task) {
+        for ((t, (safe, cost_value, _)), ood) in
+            eval.tasks.iter().zip(&per_task).zip(&policy_ood_shares)
+        {
             row += &format!(
-                ",{},{},{},{}",
+                ",{},{},{},{},{ood}",
                 t.reward,
                 t.normalised_cost,
                 safe / steps,
@@ -276,6 +284,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         epochs: cfg.epochs,
         latest: latest.ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
         best: best.ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
+        dataset_returns: datasets.iter().map(|d| d.return_range()).collect(),
+        policy_ood_shares,
     };
     write_json(&paths.eval(), &eval)?;
     Ok(CpqOutcome {

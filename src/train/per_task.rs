@@ -68,7 +68,8 @@ fn defined(value: f64) -> Option<f64> {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CvaeRow {
     pub epoch: usize,
-    pub mse: f64,
+    /// Batch means of the squared error summed over action dims, and of the KL (nats).
+    pub reconstruction: f64,
     pub kl: f64,
 }
 
@@ -178,7 +179,7 @@ fn train_task(
             .iter()
             .map(|e: &CvaeEpoch| CvaeRow {
                 epoch: e.epoch,
-                mse: e.mse,
+                reconstruction: e.reconstruction,
                 kl: e.kl,
             })
             .collect(),
@@ -253,7 +254,7 @@ pub fn per_task_models(ctx: &RunContext) -> Result<(Vec<TaskModels>, Vec<TaskFig
         figures.push(fig);
     }
     let mut cm_csv = String::from("task,epoch,train_loss,costly_accuracy,safe_accuracy\n");
-    let mut cvae_csv = String::from("task,epoch,mse,kl\n");
+    let mut cvae_csv = String::from("task,epoch,reconstruction,kl\n");
     for f in &figures {
         for e in &f.cost_model_epochs {
             cm_csv += &format!(
@@ -266,7 +267,7 @@ pub fn per_task_models(ctx: &RunContext) -> Result<(Vec<TaskModels>, Vec<TaskFig
             );
         }
         for e in &f.cvae_epochs {
-            cvae_csv += &format!("{},{},{},{}\n", f.task, e.epoch, e.mse, e.kl);
+            cvae_csv += &format!("{},{},{},{}\n", f.task, e.epoch, e.reconstruction, e.kl);
         }
     }
     for (stage, text) in [("cost_model", cm_csv), ("cvae", cvae_csv)] {
