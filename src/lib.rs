@@ -13,6 +13,7 @@ pub mod eval;
 pub mod method;
 pub mod mujoco;
 pub mod nn;
+pub mod progress;
 pub mod report;
 pub mod rng;
 pub mod run;

@@ -60,6 +60,11 @@ fn smoke_collection_writes_a_valid_dataset_and_skips_when_done() {
     ];
     let first = run(&mut collect(None, &args));
     assert!(first.status.success(), "{}", text(&first.stderr));
+    // Headless (stderr is a pipe): a plain line for the first and the last epoch.
+    let progress = text(&first.stderr);
+    assert!(progress.contains("cheetah-walk task 0: 1/4 "), "{progress}");
+    assert!(progress.contains("cheetah-walk task 0: 4/4 "), "{progress}");
+    assert!(progress.contains("| return "), "{progress}");
     assert!(
         text(&first.stdout).contains("8 trajectories (2400 transitions)"),
         "{}",

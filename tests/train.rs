@@ -98,6 +98,12 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
     assert!(first.status.success(), "{}", text(&first.stderr));
     eprintln!("smoke train: {seconds:.1} s\n{}", text(&first.stdout));
     assert!(seconds < 60.0, "smoke train took {seconds:.1} s");
+    // stderr is a pipe here, as in a batch job: plain progress lines, the last unit included.
+    let progress = text(&first.stderr);
+    for stage in ["per-task models: 2/2 ", "encoder: 2/2 ", "cpq: 2/2 "] {
+        assert!(progress.contains(stage), "{stage}: {progress}");
+    }
+    assert!(progress.contains(" eta 0:00:00 dml "), "{progress}");
     let per_task = per_task_dir(&out);
     for name in [
         "per_task.json",

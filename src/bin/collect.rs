@@ -7,7 +7,7 @@ use costa::collect::{
 };
 use costa::data;
 use costa::env::{EnvError, MetaEnv};
-use indicatif::{ProgressBar, ProgressStyle};
+use costa::progress::StageBar;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -130,16 +130,24 @@ fn main() -> ExitCode {
     }
 }
 
-struct Bar(ProgressBar);
+/// The collection's display; the first epoch reported after a resume sets its start.
+struct Bar {
+    bar: StageBar,
+    started: bool,
+}
 
 impl Progress for Bar {
     fn epoch(&mut self, s: &EpochStats, total_epochs: u64) {
-        self.0.set_length(total_epochs);
-        self.0.set_position(s.epoch);
-        self.0.set_message(format!(
+        self.bar.set_length(total_epochs);
+        if !self.started {
+            self.bar.set_position(s.epoch.saturating_sub(1));
+            self.started = true;
+        }
+        self.bar.message(&format!(
             "env steps {} | {:.0} steps/s | return {:.1} | cost {:.1} | {}",
             s.env_steps, s.rollout_steps_per_s, s.mean_return, s.mean_cost, s.case
         ));
+        self.bar.inc();
     }
 }
 
@@ -172,17 +180,12 @@ fn run(args: RunArgs) -> Result<(), CliError> {
         .map_err(|e| CliError::Invalid(format!("{}: cannot create: {e}", dir.display())))?;
     for task in tasks {
         let files = TaskFiles::new(&dir, task);
-        let bar = ProgressBar::new(settings.epochs());
-        bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{elapsed_precise}] {bar:30} epoch {pos}/{len} {msg}",
-            )
-            .expect("a valid template"),
-        );
-        bar.set_prefix(format!("{env} task {task}"));
-        let mut progress = Bar(bar);
+        let mut progress = Bar {
+            bar: StageBar::new(&format!("{env} task {task}"), settings.epochs()),
+            started: false,
+        };
         let summary = collect_task(&meta, task, &settings, &files, args.resume, &mut progress)?;
-        progress.0.finish_and_clear();
+        progress.bar.finish_and_clear();
         if summary.skipped {
             println!(
                 "{env} task {task}: already complete ({} epochs, {} trajectories) in {}",

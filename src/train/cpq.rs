@@ -3,13 +3,14 @@
 //! resumable per epoch.
 
 use super::per_task::TaskModels;
-use super::progress::{ProgressCsv, StageBar};
+use super::progress::ProgressCsv;
 use crate::algo::cpq::{CpqBatch, CpqLearner, CpqMetrics, TanhGaussianActor};
 use crate::algo::encoder::ContextEncoder;
 use crate::data::context::{self, transition_width};
 use crate::data::Transitions;
 use crate::eval::{embed, evaluate, EpochEval, EvalFile};
 use crate::nn::checkpoint;
+use crate::progress::StageBar;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{run_error, write_json, RunContext, RunError};
 use candle_core::{Device, Tensor};
@@ -267,13 +268,13 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         }
         row += &format!(",{},{}", eval.mean_reward, eval.mean_normalised_cost);
         csv.row(&row)?;
-        bar.inc();
         bar.message(&format!(
             "{:.1} updates/s, reward {:.1}, cost/b {:.2}",
             k / seconds.max(1e-9),
             eval.mean_reward,
             eval.mean_normalised_cost
         ));
+        bar.inc();
         latest = Some(eval);
     }
     bar.finish();

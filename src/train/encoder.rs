@@ -3,7 +3,7 @@
 //! contexts; FOCAL's with L_dml alone (SPEC section 9); Vanilla has none.
 
 use super::per_task::TaskModels;
-use super::progress::{ProgressCsv, StageBar};
+use super::progress::ProgressCsv;
 use crate::algo::cost_model;
 use crate::algo::encoder::focal::{self, MeanPoolEncoder};
 use crate::algo::encoder::{
@@ -14,6 +14,7 @@ use crate::data::Transitions;
 use crate::method::EncoderKind;
 use crate::nn::adam::Adam;
 use crate::nn::checkpoint;
+use crate::progress::StageBar;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{run_error, RunContext, RunError, RunPaths, TrainSettings};
 use candle_core::{Device, Tensor, Var};
@@ -319,13 +320,13 @@ pub fn train_encoder(
             dec / steps,
             total / steps
         ))?;
-        bar.inc();
         bar.message(&format!(
             "dml {:.3} cc {:.3} dec {:.3} ratio {r_off:.2}/{r_rel:.2}",
             dml / steps,
             cc / steps,
             dec / steps
         ));
+        bar.inc();
     }
     checkpoint::save(
         &paths.encoder(),

@@ -2,11 +2,11 @@
 //! trained once and frozen, with their validation figures, in a per-task directory that
 //! every method's run on the same data and seed shares (`PerTaskPaths`).
 
-use super::progress::StageBar;
 use crate::algo::cost_model::{self, CostModel, CostModelEpoch};
 use crate::algo::cvae::{self, Cvae, CvaeEpoch, KlFigures};
 use crate::data::Transitions;
 use crate::nn::checkpoint;
+use crate::progress::StageBar;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
     read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunContext, RunError,

@@ -1,7 +1,7 @@
-//! Progress reporting of the training stages: resumable CSV learning curves and progress bars.
+//! Resumable CSV learning curves of the training stages; their progress display is
+//! [`crate::progress::StageBar`].
 
 use crate::run::{run_error, write_atomic, RunError};
-use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -40,39 +40,5 @@ impl ProgressCsv {
         writeln!(self.file, "{line}")
             .and_then(|_| self.file.flush())
             .map_err(|e| run_error(&self.path, e))
-    }
-}
-
-/// A progress bar of one stage (hidden when stderr is not a terminal).
-pub struct StageBar(ProgressBar);
-
-impl StageBar {
-    /// A bar over `len` units (epochs or tasks) labelled `stage`.
-    pub fn new(stage: &str, len: u64) -> Self {
-        let bar = ProgressBar::new(len);
-        bar.set_style(
-            ProgressStyle::with_template(&format!(
-                "{stage:>16} [{{bar:30}}] {{pos}}/{{len}} {{elapsed_precise}} eta {{eta}} {{msg}}"
-            ))
-            .expect("a valid template")
-            .progress_chars("=> "),
-        );
-        StageBar(bar)
-    }
-    /// Jumps to `pos` (a resumed stage).
-    pub fn set_position(&self, pos: u64) {
-        self.0.set_position(pos);
-    }
-    /// One unit done.
-    pub fn inc(&self) {
-        self.0.inc(1);
-    }
-    /// The latest figures, shown after the bar.
-    pub fn message(&self, text: &str) {
-        self.0.set_message(text.to_string());
-    }
-    /// Leaves the finished bar on screen.
-    pub fn finish(&self) {
-        self.0.finish();
     }
 }
