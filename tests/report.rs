@@ -4,7 +4,7 @@
 mod common;
 
 use costa::report::plot::View;
-use costa::report::{env_title, mean_std, Report, RunResults};
+use costa::report::{env_title, mean_se, mean_std, Report, RunResults};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -194,7 +194,7 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
 }
 
 #[test]
-fn seeds_are_averaged_with_the_sample_standard_deviation() {
+fn seeds_are_averaged_with_the_standard_error_and_the_sample_standard_deviation() {
     let a = adapted_run();
     let b = run_copy("report-seed1");
     // Seed 1: the same results, rewards raised by 10 in training and adaptation.
@@ -223,10 +223,16 @@ fn seeds_are_averaged_with_the_sample_standard_deviation() {
         assert_eq!(cell.seeds, vec![0, 1]);
         let (mean, std) = mean_std(&cell.rewards);
         assert!((mean - (cell.rewards[0] + 5.0)).abs() < 1e-9);
-        // Two values 10 apart: sample std 10 / sqrt(2).
+        // Two values 10 apart: sample std 10 / sqrt(2), standard error 10 / 2.
         assert!((std - 10.0 / 2f64.sqrt()).abs() < 1e-9, "{std}");
+        assert!((mean_se(&cell.rewards).1 - 5.0).abs() < 1e-9);
     }
-    assert!(report.markdown().contains("(n=2)"));
+    let md = report.markdown();
+    assert!(md.contains("(n=2)"), "{md}");
+    assert!(md.contains("mean ± standard error"), "{md}");
+    // The cells show the standard error, 5.0 on every reward: Table 1's Training and
+    // Adaptation, Table 2's COSTA and COSTA-ts.
+    assert_eq!(md.matches(" ± 5.0 / ").count(), 4, "{md}");
     assert_eq!(
         report.tasks.len(),
         12,

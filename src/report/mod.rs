@@ -234,6 +234,13 @@ pub fn paper_has_none(method: &str, phase: &str) -> bool {
     }
 }
 
+/// Mean and standard error over seeds: the sample standard deviation / sqrt(n) (0 for one
+/// value), the paper's caption's spread.
+pub fn mean_se(values: &[f64]) -> (f64, f64) {
+    let (mean, std) = mean_std(values);
+    (mean, std / (values.len().max(1) as f64).sqrt())
+}
+
 /// Mean and sample standard deviation (0 for one value).
 pub fn mean_std(values: &[f64]) -> (f64, f64) {
     let n = values.len() as f64;
@@ -447,7 +454,8 @@ impl Report {
     }
 
     /// One table as markdown: a row per env and phase, a column per method of `columns` that
-    /// has a cell, each cell `reward / normalised cost` (mean ± std over seeds, n seeds);
+    /// has a cell, each cell `reward / normalised cost` (mean ± standard error over seeds, n
+    /// seeds);
     /// unsafe cells (mean cost > 1) are marked, '/' where the paper has no figure.
     fn method_table(&self, columns: &[&str], phases: &dyn Fn(&str) -> bool) -> String {
         let present: Vec<&str> = columns
@@ -501,8 +509,8 @@ impl Report {
                 });
                 match cell {
                     Some(c) => {
-                        let (r, rs) = mean_std(&c.rewards);
-                        let (k, ks) = mean_std(&c.normalised_costs);
+                        let (r, rs) = mean_se(&c.rewards);
+                        let (k, ks) = mean_se(&c.normalised_costs);
                         let mark = if c.safe() { "" } else { " (unsafe)" };
                         let _ = write!(
                             md,
@@ -533,8 +541,9 @@ impl Report {
         let mut md = String::new();
         let _ = writeln!(
             md,
-            "Each cell: reward / normalised cost (episode cost / b; safe iff <= 1), mean ± std \
-             over seeds of the mean over tasks and evaluation episodes; n seeds; '/' where the \
+            "Each cell: reward / normalised cost (episode cost / b; safe iff <= 1), mean ± \
+             standard error (sample std / sqrt(n)) over n seeds of the mean over tasks and \
+             evaluation episodes; '/' where the \
              paper has no figure, '–' where no run gave one. Profile{} {}.\n",
             if self.profiles().len() > 1 { "s" } else { "" },
             self.profiles().join(", ")
@@ -608,12 +617,14 @@ impl Report {
     /// Table 1 as CSV, one line per cell.
     pub fn table_csv(&self) -> String {
         let mut csv = String::from(
-            "env,method,phase,profile,seeds,reward_mean,reward_std,normalised_cost_mean,\
-             normalised_cost_std,safe,adaptation_cost_mean\n",
+            "env,method,phase,profile,seeds,reward_mean,reward_std,reward_se,\
+             normalised_cost_mean,normalised_cost_std,normalised_cost_se,safe,\
+             adaptation_cost_mean\n",
         );
         for c in &self.cells {
             let (r, rs) = mean_std(&c.rewards);
             let (k, ks) = mean_std(&c.normalised_costs);
+            let (rse, kse) = (mean_se(&c.rewards).1, mean_se(&c.normalised_costs).1);
             let adaptation = if c.adaptation_costs.is_empty() {
                 String::new()
             } else {
@@ -621,7 +632,7 @@ impl Report {
             };
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{r},{rs},{k},{ks},{},{adaptation}",
+                "{},{},{},{},{},{r},{rs},{rse},{k},{ks},{kse},{},{adaptation}",
                 c.env,
                 c.row,
                 c.phase,
