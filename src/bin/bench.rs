@@ -35,6 +35,10 @@ enum Command {
         updates: usize,
         #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
         sizes: Sizes,
+        /// The profile whose `[cpq]` and `[cvae]` sections apply after the env's (network
+        /// sizes, batch, OOD samples), as `train --profile` does.
+        #[arg(long, default_value = "paper")]
+        profile: String,
     },
     /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
     /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
@@ -72,7 +76,8 @@ fn main() -> ExitCode {
             threads,
             updates,
             sizes,
-        } => bench_cpq(threads, updates, sizes),
+            profile,
+        } => bench_cpq(threads, updates, sizes, &profile),
         Command::Encoder {
             threads,
             steps,
@@ -166,17 +171,19 @@ fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Res
     Ok(())
 }
 
-fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Result<()> {
+fn bench_cpq(
+    threads: usize,
+    updates: usize,
+    sizes: Sizes,
+    profile: &str,
+) -> candle_core::Result<()> {
     let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
-    let (config, _): (CpqConfig, _) =
-        costa::config::layered("cpq", &[(&spec.path, spec.overrides("cpq"))])
-            .map_err(|e| msg(e.to_string()))?;
-    let (cvae_cfg, _): (CvaeConfig, _) =
-        costa::config::layered("cvae", &[(&spec.path, spec.overrides("cvae"))])
-            .map_err(|e| msg(e.to_string()))?;
+    let settings = costa::run::TrainSettings::resolve(&meta, profile, "costa", 0)
+        .map_err(|e| msg(e.to_string()))?;
+    let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
     let latent = 16;
     let batch_size = config.batch_size;
     let mut rng = derived_rng(0, 0, 0);
@@ -251,7 +258,7 @@ fn bench_cpq(threads: usize, updates: usize, sizes: Sizes) -> candle_core::Resul
         seconds += t.elapsed().as_secs_f64();
     }
     println!(
-        "cpq sizes={name} threads={threads} {:.2} updates/s",
+        "cpq sizes={name} profile={profile} threads={threads} batch={batch_size} {:.2} updates/s",
         updates as f64 / seconds
     );
     Ok(())
