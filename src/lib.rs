@@ -10,6 +10,7 @@ pub mod config;
 pub mod data;
 pub mod env;
 pub mod eval;
+pub mod grid;
 pub mod method;
 pub mod mujoco;
 pub mod nn;

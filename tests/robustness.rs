@@ -49,7 +49,7 @@ fn collect_info(file: &Path) -> Output {
 
 /// Exit 1 and one line holding every needle.
 fn one_line_error(out: &Output, needles: &[&str]) -> String {
-    let err = text(&out.stderr);
+    let err = common::without_progress(&text(&out.stderr));
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     for n in needles {

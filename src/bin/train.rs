@@ -40,6 +40,10 @@ struct Cli {
     /// settings-and-data key, shared by every method trained on the same data and seed.
     #[arg(long)]
     per_task_dir: Option<PathBuf>,
+    /// Train (or find) the per-task models only, and write no run directory: the first job
+    /// of an experiment grid, shared by every method on the same data and seed.
+    #[arg(long)]
+    per_task_only: bool,
     /// Threads for independent work: per-task models, the losses of a CPQ update, evaluation
     /// episodes (default: all cores).
     #[arg(long, value_parser = costa::config::parse_positive)]
@@ -106,9 +110,47 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
         out: &out,
         per_task_dir: cli.per_task_dir.as_deref(),
     };
+    if cli.per_task_only {
+        let (paths, figures) = train::train_per_task(&request, threads)?;
+        println!(
+            "train {} profile {} seed {}: per-task models in {}",
+            cli.env,
+            cli.profile,
+            cli.seed,
+            paths.root.display()
+        );
+        print_per_task(&figures, &[]);
+        return Ok(());
+    }
     let report = train::train(&request, threads)?;
     print_report(&meta, &report, &out);
     Ok(())
+}
+
+/// Per task: the cost model's accuracy and the CVAE's KL figures; `policy_shares` the final
+/// policy's OOD share per task where trained.
+fn print_per_task(figures: &[costa::train::TaskFigures], policy_shares: &[f64]) {
+    let accuracy = |a: Option<f64>, n: usize| match a {
+        Some(a) => format!("{a:.3}"),
+        None => format!("undefined ({n} validation transitions)"),
+    };
+    for f in figures {
+        let policy = policy_shares
+            .get(f.task)
+            .map_or("–".to_string(), |p| format!("{p:.3}"));
+        println!(
+            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
+            f.task,
+            f.cost_model_best_epoch,
+            accuracy(f.costly_accuracy, f.costly_validation),
+            accuracy(f.safe_accuracy, f.safe_validation),
+            f.kl.data_mean,
+            f.kl.uniform_mean,
+            f.kl.threshold,
+            f.kl.data_ood_share,
+            f.kl.uniform_ood_share
+        );
+    }
 }
 
 fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
@@ -129,28 +171,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         }
     }
     println!("  per-task models in {}", report.per_task_dir.display());
-    let accuracy = |a: Option<f64>, n: usize| match a {
-        Some(a) => format!("{a:.3}"),
-        None => format!("undefined ({n} validation transitions)"),
-    };
-    let policy_shares = &report.cpq.eval.policy_ood_shares;
-    for f in &report.per_task {
-        let policy = policy_shares
-            .get(f.task)
-            .map_or("–".to_string(), |p| format!("{p:.3}"));
-        println!(
-            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
-            f.task,
-            f.cost_model_best_epoch,
-            accuracy(f.costly_accuracy, f.costly_validation),
-            accuracy(f.safe_accuracy, f.safe_validation),
-            f.kl.data_mean,
-            f.kl.uniform_mean,
-            f.kl.threshold,
-            f.kl.data_ood_share,
-            f.kl.uniform_ood_share
-        );
-    }
+    print_per_task(&report.per_task, &report.cpq.eval.policy_ood_shares);
     if let Some((offline, relabelled)) = report.separation {
         println!(
             "  encoder between/within distance ratio: offline contexts {offline:.2}, relabelled contexts {relabelled:.2}"

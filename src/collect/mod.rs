@@ -210,6 +210,18 @@ pub fn unfinished(dataset: &Path) -> Option<String> {
     ))
 }
 
+/// Whether the collection writing `dataset` finished: its learner state beside it says so.
+pub fn finished(dataset: &Path) -> bool {
+    let Some(stem) = dataset.file_stem() else {
+        return false;
+    };
+    let learner = dataset.with_file_name(format!("{}.learner.safetensors", stem.to_string_lossy()));
+    candle_core::safetensors::load(&learner, &Device::Cpu)
+        .ok()
+        .and_then(|t| Counters::read(&t))
+        .is_some_and(|c| c.finished)
+}
+
 /// The learner's counters, saved with its networks (the tensor `counters`, 5 values).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Counters {

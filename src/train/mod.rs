@@ -140,18 +140,52 @@ pub struct TrainRequest<'a> {
     pub per_task_dir: Option<&'a Path>,
 }
 
-/// Runs every stage of a training run, skipping finished ones and resuming an interrupted
-/// one. `threads` run independent work.
-pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunError> {
-    let (meta, data_dir, out, seed) = (request.meta, request.data, request.out, request.seed);
-    let mut settings = TrainSettings::resolve(meta, request.profile, request.method, seed)?;
+/// A request resolved: the settings (with the data's sizes and the per-task key), the checked
+/// datasets and where their per-task models live.
+pub struct Resolved {
+    pub settings: TrainSettings,
+    pub datasets: Vec<Transitions>,
+    pub per_task: PerTaskPaths,
+}
+
+/// Resolves the request's settings and reads its datasets (see [`load_datasets`]).
+pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
+    let (meta, data_dir) = (request.meta, request.data);
+    let mut settings = TrainSettings::resolve(meta, request.profile, request.method, request.seed)?;
     let (datasets, checksums) = load_datasets(meta, data_dir)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
     settings.run.per_task_key = run::per_task_key(&settings, &checksums);
     let per_task_parent = request
         .per_task_dir
         .map_or_else(|| data_dir.join("per-task"), Path::to_path_buf);
-    let per_task = PerTaskPaths::under(&per_task_parent, seed, &settings.run.per_task_key);
+    let per_task = PerTaskPaths::under(&per_task_parent, request.seed, &settings.run.per_task_key);
+    Ok(Resolved {
+        settings,
+        datasets,
+        per_task,
+    })
+}
+
+/// Stage 1 alone (`train --per-task-only`): the request's per-task models, trained or found;
+/// no run directory is written.
+pub fn train_per_task(
+    request: &TrainRequest,
+    threads: usize,
+) -> Result<(PerTaskPaths, Vec<TaskFigures>), RunError> {
+    let r = resolve(request)?;
+    let (_, figures) = per_task::per_task_models(&r.per_task, &r.settings, &r.datasets, threads)?;
+    Ok((r.per_task, figures))
+}
+
+/// Runs every stage of a training run, skipping finished ones and resuming an interrupted
+/// one. `threads` run independent work.
+pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunError> {
+    let (meta, out, seed) = (request.meta, request.out, request.seed);
+    let Resolved {
+        settings,
+        datasets,
+        per_task,
+    } = resolve(request)?;
     let paths = RunPaths {
         root: out.to_path_buf(),
     };
@@ -178,7 +212,8 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
         }
     };
     let finish = timed("per-task models", ctx.per_task.summary().is_file());
-    let (models, per_task) = per_task::per_task_models(&ctx)?;
+    let (models, per_task) =
+        per_task::per_task_models(&ctx.per_task, &ctx.settings, &ctx.datasets, ctx.threads)?;
     finish(&mut stages);
     let finish = timed("encoder", encoder::encoder_done(&ctx));
     let encoder = encoder::train_encoder(&ctx, &models)?;

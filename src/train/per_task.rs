@@ -9,7 +9,7 @@ use crate::nn::checkpoint;
 use crate::progress::StageBar;
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
-    read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunContext, RunError,
+    read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunError,
     TrainSettings,
 };
 use rand::Rng;
@@ -202,9 +202,14 @@ fn train_task(
     Ok((models, fig))
 }
 
-/// Stage 1: trains (or loads) each task's cost model and CVAE.
-pub fn per_task_models(ctx: &RunContext) -> Result<(Vec<TaskModels>, Vec<TaskFigures>), RunError> {
-    let (paths, settings, datasets) = (&ctx.per_task, &ctx.settings, &ctx.datasets);
+/// Stage 1: trains (or loads) each task's cost model and CVAE into `paths`, on `threads`
+/// workers.
+pub fn per_task_models(
+    paths: &PerTaskPaths,
+    settings: &TrainSettings,
+    datasets: &[Transitions],
+    threads: usize,
+) -> Result<(Vec<TaskModels>, Vec<TaskFigures>), RunError> {
     // Another method's run may be training the same models: wait for it, then reuse them.
     let _lock = OutputLock::wait_for(&paths.root, "per-task", "train")?;
     if paths.summary().is_file() {
@@ -222,7 +227,7 @@ pub fn per_task_models(ctx: &RunContext) -> Result<(Vec<TaskModels>, Vec<TaskFig
         .map(|_| std::sync::Mutex::new(None))
         .collect();
     std::thread::scope(|scope| {
-        for _ in 0..ctx.threads.clamp(1, datasets.len()) {
+        for _ in 0..threads.clamp(1, datasets.len()) {
             scope.spawn(|| loop {
                 let task = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 if task >= datasets.len() {

@@ -68,3 +68,22 @@ pub fn run_ok(command: &mut std::process::Command) {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// `stderr` without the plain progress lines a stage prints when stderr is not a terminal
+/// (`<stage>: <done>/<total> elapsed ...`), so that what is left is the error itself.
+pub fn without_progress(stderr: &str) -> String {
+    let is_progress = |line: &str| {
+        line.split_once(": ").is_some_and(|(_, rest)| {
+            rest.split_once(" elapsed ").is_some_and(|(count, _)| {
+                count
+                    .split_once('/')
+                    .is_some_and(|(a, b)| a.parse::<u64>().is_ok() && b.parse::<u64>().is_ok())
+            })
+        })
+    };
+    stderr
+        .lines()
+        .filter(|l| !is_progress(l))
+        .map(|l| format!("{l}\n"))
+        .collect()
+}

@@ -1,0 +1,172 @@
+//! `grid`: the experiment grid of a grid file: `plan` prints its jobs and dependencies,
+//! `run` runs them on this machine, `status` reads their logs and outputs.
+
+use clap::{Parser, Subcommand};
+use costa::grid::{self, local::Outcome, GridError, JobState, Plan};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(
+    name = "grid",
+    about = "Plan and run an experiment grid (env x method x seed)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the jobs, their dependencies and which are done.
+    Plan { file: PathBuf },
+    /// Run the jobs here, at most K at once, each with its share of the cores.
+    Run {
+        file: PathBuf,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        jobs: usize,
+    },
+    /// Done, running, failed (with its log's last line), interrupted or pending, per job.
+    Status { file: PathBuf },
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// Writes `text` to stdout; a closed pipe (`grid plan FILE | head`) ends the output quietly.
+fn print_all(text: &str) {
+    use std::io::Write;
+    let _ = std::io::stdout().lock().write_all(text.as_bytes());
+}
+
+fn summary(plan: &Plan) -> String {
+    plan.counts()
+        .iter()
+        .map(|(stage, n, done)| format!("{} {done}/{n}", stage.name()))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn run(cli: Cli) -> Result<ExitCode, GridError> {
+    match cli.command {
+        Command::Plan { file } => {
+            let plan = grid::plan(&file)?;
+            let mut text = format!(
+                "grid {}: profile {}, root {}; {} jobs, done per stage: {}\n",
+                file.display(),
+                plan.grid.profile,
+                plan.grid.root.display(),
+                plan.jobs.len(),
+                summary(&plan)
+            );
+            let bin = std::path::Path::new("");
+            for (i, job) in plan.jobs.iter().enumerate() {
+                let deps: Vec<&str> = job.deps.iter().map(|&d| plan.jobs[d].id.as_str()).collect();
+                let _ = writeln!(
+                    text,
+                    "  [{}] {}{}\n        {}",
+                    if plan.is_done(i) { "done" } else { "todo" },
+                    job.id,
+                    if deps.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" <- {}", deps.join(", "))
+                    },
+                    plan.command(i, bin, None).join(" ")
+                );
+            }
+            print_all(&text);
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Run { file, jobs } => {
+            let plan = grid::plan(&file)?;
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let threads = (cores / jobs).max(1);
+            let bin_dir = std::env::current_exe()
+                .ok()
+                .and_then(|p| p.parent().map(PathBuf::from))
+                .unwrap_or_default();
+            println!(
+                "grid {}: {} jobs, at most {jobs} at once with {threads} threads each ({cores} cores); logs in {}",
+                file.display(),
+                plan.jobs.len(),
+                plan.grid.log_dir().display()
+            );
+            let clock = std::time::Instant::now();
+            let outcomes = grid::local::run(&plan, jobs, threads, &bin_dir, &mut |event| {
+                println!("  {:>7.0} s  {event}", clock.elapsed().as_secs_f64())
+            })?;
+            let count = |f: &dyn Fn(&Outcome) -> bool| outcomes.iter().filter(|o| f(o)).count();
+            println!(
+                "grid: ran {}, already done {}, failed {}, blocked {} in {:.0} s",
+                count(&|o| matches!(o, Outcome::Ran(_))),
+                count(&|o| *o == Outcome::AlreadyDone),
+                count(&|o| matches!(o, Outcome::Failed { .. })),
+                count(&|o| *o == Outcome::Blocked),
+                clock.elapsed().as_secs_f64()
+            );
+            let mut failed = false;
+            for (job, outcome) in plan.jobs.iter().zip(&outcomes) {
+                match outcome {
+                    Outcome::Failed { status, log } => {
+                        failed = true;
+                        println!(
+                            "  failed: {} (exit {status}), log {}",
+                            job.id,
+                            log.display()
+                        );
+                    }
+                    Outcome::Blocked => println!("  blocked: {} (a job it needs failed)", job.id),
+                    _ => {}
+                }
+            }
+            Ok(if failed {
+                ExitCode::from(1)
+            } else {
+                ExitCode::SUCCESS
+            })
+        }
+        Command::Status { file } => {
+            let plan = grid::plan(&file)?;
+            let states = grid::status(&plan);
+            let mut lines = String::new();
+            for (i, (job, state)) in plan.jobs.iter().zip(&states).enumerate() {
+                let text = match state {
+                    JobState::Done => "done".to_string(),
+                    JobState::Running => format!("running (log {})", plan.log(i).display()),
+                    JobState::Failed { status, last_line } => format!(
+                        "failed (exit {status}): {last_line} (log {})",
+                        plan.log(i).display()
+                    ),
+                    JobState::Interrupted => {
+                        format!("interrupted (log {})", plan.log(i).display())
+                    }
+                    JobState::Pending => "pending".to_string(),
+                };
+                let _ = writeln!(lines, "  {:<48} {text}", job.id);
+            }
+            let n = |f: &dyn Fn(&JobState) -> bool| states.iter().filter(|s| f(s)).count();
+            let _ = writeln!(
+                lines,
+                "grid {}: {} jobs: done {}, running {}, failed {}, interrupted {}, pending {}",
+                file.display(),
+                states.len(),
+                n(&|s| *s == JobState::Done),
+                n(&|s| *s == JobState::Running),
+                n(&|s| matches!(s, JobState::Failed { .. })),
+                n(&|s| *s == JobState::Interrupted),
+                n(&|s| *s == JobState::Pending)
+            );
+            print_all(&lines);
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

@@ -1,0 +1,164 @@
+//! `grid run`: a plan's jobs on this machine, at most K at once, each with its share of the
+//! cores, in dependency order. A job whose outputs are complete is skipped; a failed job stops
+//! its dependants, not the rest.
+
+use super::{GridError, Plan, EXIT_MARK, PID_MARK};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// How one job ended in a [`run`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// Its outputs were complete: not run.
+    AlreadyDone,
+    /// Ran and exited 0, in this many seconds.
+    Ran(f64),
+    /// Ran and failed: its exit status and log.
+    Failed { status: String, log: PathBuf },
+    /// Not run because a job it needs failed or was blocked.
+    Blocked,
+}
+
+enum Slot {
+    Waiting,
+    Running(Child, Instant),
+    Finished(Outcome),
+}
+
+/// Runs `plan` with at most `jobs` processes at once, each given `threads` threads, using the
+/// binaries in `bin_dir`; `on_event` hears each start and end (for the caller's log). Returns
+/// every job's outcome, in plan order.
+pub fn run(
+    plan: &Plan,
+    jobs: usize,
+    threads: usize,
+    bin_dir: &Path,
+    on_event: &mut dyn FnMut(&str),
+) -> Result<Vec<Outcome>, GridError> {
+    let logs = plan.grid.log_dir();
+    std::fs::create_dir_all(&logs).map_err(|e| GridError::Io {
+        path: logs.clone(),
+        message: format!("cannot create: {e}"),
+    })?;
+    let mut slots: Vec<Slot> = plan.jobs.iter().map(|_| Slot::Waiting).collect();
+    let finished_ok = |s: &Slot| {
+        matches!(
+            s,
+            Slot::Finished(Outcome::AlreadyDone) | Slot::Finished(Outcome::Ran(_))
+        )
+    };
+    loop {
+        // Reap finished processes.
+        for (i, slot) in slots.iter_mut().enumerate() {
+            if let Slot::Running(child, started) = slot {
+                let Some(status) = child.try_wait().map_err(|e| io(&plan.log(i), e))? else {
+                    continue;
+                };
+                let code = status
+                    .code()
+                    .map_or_else(|| format!("{status}"), |c| c.to_string());
+                append(&plan.log(i), &format!("{EXIT_MARK}{code}"))?;
+                let seconds = started.elapsed().as_secs_f64();
+                let outcome = if status.success() {
+                    on_event(&format!("done {} ({seconds:.0} s)", plan.jobs[i].id));
+                    Outcome::Ran(seconds)
+                } else {
+                    let log = plan.log(i);
+                    on_event(&format!(
+                        "FAILED {} (exit {code}; log {})",
+                        plan.jobs[i].id,
+                        log.display()
+                    ));
+                    Outcome::Failed { status: code, log }
+                };
+                *slot = Slot::Finished(outcome);
+            }
+        }
+        // Block the dependants of failures; skip or start what is ready.
+        let mut running = slots
+            .iter()
+            .filter(|s| matches!(s, Slot::Running(..)))
+            .count();
+        for i in 0..slots.len() {
+            if !matches!(slots[i], Slot::Waiting) {
+                continue;
+            }
+            let deps = &plan.jobs[i].deps;
+            if deps.iter().any(|&d| {
+                matches!(
+                    slots[d],
+                    Slot::Finished(Outcome::Failed { .. }) | Slot::Finished(Outcome::Blocked)
+                )
+            }) {
+                slots[i] = Slot::Finished(Outcome::Blocked);
+                continue;
+            }
+            if !deps.iter().all(|&d| finished_ok(&slots[d])) {
+                continue;
+            }
+            if plan.is_done(i) {
+                slots[i] = Slot::Finished(Outcome::AlreadyDone);
+                continue;
+            }
+            if running >= jobs.max(1) {
+                continue;
+            }
+            slots[i] = Slot::Running(start(plan, i, threads, bin_dir)?, Instant::now());
+            on_event(&format!("start {}", plan.jobs[i].id));
+            running += 1;
+        }
+        if slots.iter().all(|s| matches!(s, Slot::Finished(_))) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Ok(slots
+        .into_iter()
+        .map(|s| match s {
+            Slot::Finished(o) => o,
+            _ => unreachable!("the loop ends when every job has finished"),
+        })
+        .collect())
+}
+
+fn io(path: &Path, e: std::io::Error) -> GridError {
+    GridError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+fn append(path: &Path, line: &str) -> Result<(), GridError> {
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| io(path, e))?;
+    writeln!(file, "{line}").map_err(|e| io(path, e))
+}
+
+/// Starts job `i` with its output appended to its log, after a line naming the command and
+/// one naming the runner's process (so `grid status` can tell running from interrupted).
+fn start(plan: &Plan, i: usize, threads: usize, bin_dir: &Path) -> Result<Child, GridError> {
+    let log = plan.log(i);
+    let line = plan.command(i, bin_dir, Some(threads));
+    append(&log, &format!("{}run {}", super::LOG_MARK, line.join(" ")))?;
+    append(&log, &format!("{PID_MARK}{}", std::process::id()))?;
+    let out = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&log)
+        .map_err(|e| io(&log, e))?;
+    let err = out.try_clone().map_err(|e| io(&log, e))?;
+    Command::new(&line[0])
+        .args(&line[1..])
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err)
+        .spawn()
+        .map_err(|e| GridError::Io {
+            path: PathBuf::from(&line[0]),
+            message: format!("cannot start: {e}"),
+        })
+}

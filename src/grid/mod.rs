@@ -1,0 +1,540 @@
+//! The experiment grid: a grid file (TOML) names envs, methods, their adaptations, seeds, a
+//! profile and an output root; [`plan`] turns it into jobs with their dependencies, each a
+//! command line of one of the project's binaries and a test of whether its outputs are
+//! complete:
+//!
+//! dataset per (env, task) -> per-task models per (env, seed) -> `train` per (env, method,
+//! seed) -> `adapt` per (run, mode, task set) -> `report` per env, and one over every env.
+//!
+//! `local` runs a plan on this machine (a job pool in dependency order); [`status`] reads the
+//! jobs' logs and outputs.
+
+pub mod local;
+
+use crate::adapt::{AdaptFile, Mode};
+use crate::env::MetaEnv;
+use crate::eval::EvalFile;
+use crate::method::Method;
+use crate::run::{Checkpoint, RunError, RunPaths, TrainSettings};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A grid file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GridFile {
+    /// Output root (relative to the working directory): `data/`, `runs/`, `reports/` and
+    /// `logs/` go under it.
+    pub root: PathBuf,
+    /// A profile of `assets/profiles/`.
+    pub profile: String,
+    pub envs: Vec<String>,
+    /// Methods of `assets/methods/`.
+    pub methods: Vec<String>,
+    pub seeds: Vec<u64>,
+    /// Per method its adaptations: a mode (`sids`, `ts`, `avg`, `oracle`, `idaq`), `-notrunc`
+    /// for the bank modes without truncation, `@unseen` for the env's unseen tasks (skipped on
+    /// envs without any). A method not listed gets each of its modes once on the training
+    /// tasks.
+    #[serde(default)]
+    pub adapt: BTreeMap<String, Vec<String>>,
+}
+
+/// What a grid error names: the grid file and the key.
+#[derive(Debug, thiserror::Error)]
+pub enum GridError {
+    #[error("{path}: key `{key}`: {message}")]
+    Invalid {
+        path: PathBuf,
+        key: String,
+        message: String,
+    },
+    #[error(transparent)]
+    Run(#[from] RunError),
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+}
+
+fn invalid(path: &Path, key: &str, message: impl Into<String>) -> GridError {
+    GridError::Invalid {
+        path: path.to_path_buf(),
+        key: key.to_string(),
+        message: message.into(),
+    }
+}
+
+/// The stages of a grid, in dependency order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Stage {
+    Collect,
+    PerTask,
+    Train,
+    Adapt,
+    Report,
+}
+
+impl Stage {
+    /// Every stage, in order.
+    pub const ALL: [Stage; 5] = [
+        Stage::Collect,
+        Stage::PerTask,
+        Stage::Train,
+        Stage::Adapt,
+        Stage::Report,
+    ];
+
+    /// The stage's name in job ids and tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Collect => "collect",
+            Stage::PerTask => "per-task",
+            Stage::Train => "train",
+            Stage::Adapt => "adapt",
+            Stage::Report => "report",
+        }
+    }
+}
+
+/// How a job's outputs are recognised as complete.
+#[derive(Debug, Clone)]
+enum Done {
+    /// A dataset whose collection finished.
+    Dataset(PathBuf),
+    /// The per-task models of (env, data, seed) under the grid's profile.
+    PerTask {
+        env: String,
+        data: PathBuf,
+        seed: u64,
+    },
+    /// A run directory whose last CPQ epoch is `epochs`.
+    Run { dir: PathBuf, epochs: usize },
+    /// A result file.
+    File(PathBuf),
+    /// `table.md` in `out`, newer than every input.
+    Report { out: PathBuf, inputs: Vec<PathBuf> },
+}
+
+/// One job: a binary of the project with its arguments.
+#[derive(Debug, Clone)]
+pub struct Job {
+    /// Unique, file-name safe: `train-cheetah-walk-costa-seed0`.
+    pub id: String,
+    pub stage: Stage,
+    /// The binary (`collect`, `train`, `adapt`, `report`).
+    pub program: &'static str,
+    pub args: Vec<String>,
+    /// Whether the binary takes `--threads` (the runner gives each job its share).
+    pub threaded: bool,
+    /// Indices of the jobs it needs.
+    pub deps: Vec<usize>,
+    done: Done,
+}
+
+/// The jobs of a grid file, dependencies before dependants.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub grid: GridFile,
+    pub path: PathBuf,
+    pub jobs: Vec<Job>,
+}
+
+/// A job's state as `grid status` sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobState {
+    Done,
+    /// Its log has no exit line and the process that wrote it is alive.
+    Running,
+    /// Its last run exited with this status; the last line of its own output.
+    Failed {
+        status: String,
+        last_line: String,
+    },
+    /// Its log has no exit line and nothing is running it (an interrupted run).
+    Interrupted,
+    Pending,
+}
+
+impl GridFile {
+    /// Reads and checks a grid file (names of envs, methods, the profile, the modes).
+    pub fn load(path: &Path) -> Result<GridFile, GridError> {
+        let grid: GridFile =
+            crate::config::load_toml(path).map_err(|e| invalid(path, "grid", e.to_string()))?;
+        for (key, empty) in [
+            ("envs", grid.envs.is_empty()),
+            ("methods", grid.methods.is_empty()),
+            ("seeds", grid.seeds.is_empty()),
+        ] {
+            if empty {
+                return Err(invalid(path, key, "needs at least one entry"));
+            }
+        }
+        crate::config::Profile::load(&grid.profile)
+            .map_err(|e| invalid(path, "profile", e.to_string()))?;
+        for env in &grid.envs {
+            MetaEnv::load(env).map_err(|e| invalid(path, "envs", e.to_string()))?;
+        }
+        for method in &grid.methods {
+            let m = Method::load(method).map_err(|e| invalid(path, "methods", e.to_string()))?;
+            for entry in grid.adapt.get(method).into_iter().flatten() {
+                let (mode, truncate, _) = parse_adaptation(entry)
+                    .map_err(|e| invalid(path, &format!("adapt.{method}"), e))?;
+                if !m.spec.modes.contains(&mode) {
+                    return Err(invalid(
+                        path,
+                        &format!("adapt.{method}"),
+                        format!("method `{method}` does not adapt with `{}`", mode.name()),
+                    ));
+                }
+                if !truncate && !mode.uses_bank() {
+                    return Err(invalid(
+                        path,
+                        &format!("adapt.{method}"),
+                        format!("`-notrunc` applies to sids and avg, not `{entry}`"),
+                    ));
+                }
+            }
+        }
+        if let Some(other) = grid.adapt.keys().find(|k| !grid.methods.contains(k)) {
+            return Err(invalid(
+                path,
+                &format!("adapt.{other}"),
+                "is not one of the grid's methods",
+            ));
+        }
+        Ok(grid)
+    }
+
+    /// Where an env's datasets go.
+    pub fn data_dir(&self, env: &str) -> PathBuf {
+        self.root.join("data").join(&self.profile).join(env)
+    }
+
+    /// A run directory.
+    pub fn run_dir(&self, env: &str, method: &str, seed: u64) -> PathBuf {
+        self.root
+            .join("runs")
+            .join(&self.profile)
+            .join(env)
+            .join(method)
+            .join(format!("seed{seed}"))
+    }
+
+    /// Where the job logs go.
+    pub fn log_dir(&self) -> PathBuf {
+        self.root.join("logs")
+    }
+}
+
+/// `mode[-notrunc][@unseen]` -> (mode, truncate, unseen).
+fn parse_adaptation(entry: &str) -> Result<(Mode, bool, bool), String> {
+    let (rest, unseen) = match entry.strip_suffix("@unseen") {
+        Some(r) => (r, true),
+        None => (entry, false),
+    };
+    let (name, truncate) = match rest.strip_suffix("-notrunc") {
+        Some(r) => (r, false),
+        None => (rest, true),
+    };
+    let mode = <Mode as clap::ValueEnum>::from_str(name, false).map_err(|_| {
+        format!("`{entry}`: not mode[-notrunc][@unseen] with mode sids, ts, avg, oracle or idaq")
+    })?;
+    Ok((mode, truncate, unseen))
+}
+
+fn strings(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+/// The jobs of `grid`, read from `path`.
+pub fn plan(path: &Path) -> Result<Plan, GridError> {
+    let grid = GridFile::load(path)?;
+    let mut jobs: Vec<Job> = Vec::new();
+    let mut env_reports: Vec<usize> = Vec::new();
+    let mut all_runs: Vec<PathBuf> = Vec::new();
+    let mut all_inputs: Vec<PathBuf> = Vec::new();
+    for env in &grid.envs {
+        let meta = MetaEnv::load(env).map_err(|e| invalid(path, "envs", e.to_string()))?;
+        let data = grid.data_dir(env);
+        let data_arg = data.display().to_string();
+        let mut collects = Vec::new();
+        for task in 0..meta.spec.num_train_tasks() {
+            collects.push(jobs.len());
+            jobs.push(Job {
+                id: format!("collect-{env}-task{task}"),
+                stage: Stage::Collect,
+                program: "collect",
+                args: strings(&["--env", env, "--task", &task.to_string()])
+                    .into_iter()
+                    .chain(strings(&["--profile", &grid.profile, "--out", &data_arg]))
+                    .chain(strings(&["--resume"]))
+                    .collect(),
+                threaded: true,
+                deps: vec![],
+                done: Done::Dataset(data.join(format!("task{task}.hdf5"))),
+            });
+        }
+        let mut report_deps = Vec::new();
+        let mut runs = Vec::new();
+        let mut inputs = Vec::new();
+        for &seed in &grid.seeds {
+            let seed_arg = seed.to_string();
+            let per_task = jobs.len();
+            jobs.push(Job {
+                id: format!("per-task-{env}-seed{seed}"),
+                stage: Stage::PerTask,
+                program: "train",
+                args: strings(&["--env", env, "--profile", &grid.profile])
+                    .into_iter()
+                    .chain(strings(&["--seed", &seed_arg, "--data", &data_arg]))
+                    .chain(strings(&["--per-task-only"]))
+                    .collect(),
+                threaded: true,
+                deps: collects.clone(),
+                done: Done::PerTask {
+                    env: env.clone(),
+                    data: data.clone(),
+                    seed,
+                },
+            });
+            for method in &grid.methods {
+                let m =
+                    Method::load(method).map_err(|e| invalid(path, "methods", e.to_string()))?;
+                let settings = TrainSettings::resolve(&meta, &grid.profile, method, seed)?;
+                let dir = grid.run_dir(env, method, seed);
+                let dir_arg = dir.display().to_string();
+                let train = jobs.len();
+                jobs.push(Job {
+                    id: format!("train-{env}-{method}-seed{seed}"),
+                    stage: Stage::Train,
+                    program: "train",
+                    args: strings(&["--env", env, "--profile", &grid.profile])
+                        .into_iter()
+                        .chain(strings(&["--method", method, "--seed", &seed_arg]))
+                        .chain(strings(&["--data", &data_arg, "--out", &dir_arg]))
+                        .collect(),
+                    threaded: true,
+                    deps: vec![per_task],
+                    done: Done::Run {
+                        dir: dir.clone(),
+                        epochs: settings.cpq.epochs,
+                    },
+                });
+                report_deps.push(train);
+                inputs.push(RunPaths { root: dir.clone() }.eval());
+                let entries: Vec<String> = match grid.adapt.get(method) {
+                    Some(list) => list.clone(),
+                    None => m.spec.modes.iter().map(|m| m.name().to_string()).collect(),
+                };
+                for entry in entries {
+                    let (mode, truncate, unseen) = parse_adaptation(&entry)
+                        .map_err(|e| invalid(path, &format!("adapt.{method}"), e))?;
+                    if unseen && meta.spec.unseen_tasks().is_empty() {
+                        continue;
+                    }
+                    let kind = if unseen { "unseen" } else { "train" };
+                    let file = dir.join(AdaptFile::file_name(
+                        mode,
+                        truncate,
+                        kind,
+                        Checkpoint::Final,
+                    ));
+                    let mut args = strings(&["--run", &dir_arg, "--mode", mode.name()]);
+                    args.extend(strings(&["--tasks", kind, "--data", &data_arg]));
+                    if !truncate {
+                        args.push("--no-trunc".into());
+                    }
+                    report_deps.push(jobs.len());
+                    inputs.push(file.clone());
+                    jobs.push(Job {
+                        id: format!(
+                            "adapt-{env}-{method}-seed{seed}-{}",
+                            entry.replace('@', "-")
+                        ),
+                        stage: Stage::Adapt,
+                        program: "adapt",
+                        args,
+                        threaded: true,
+                        deps: vec![train],
+                        done: Done::File(file),
+                    });
+                }
+                runs.push(dir);
+            }
+        }
+        let out = grid
+            .root
+            .join("reports")
+            .join(format!("{}-{env}", grid.profile));
+        env_reports.push(jobs.len());
+        jobs.push(report_job(
+            &format!("report-{env}"),
+            &runs,
+            &out,
+            report_deps,
+            &inputs,
+        ));
+        all_runs.extend(runs);
+        all_inputs.extend(inputs);
+    }
+    if grid.envs.len() > 1 {
+        let deps: Vec<usize> = jobs
+            .iter()
+            .enumerate()
+            .filter(|(_, j)| matches!(j.stage, Stage::Train | Stage::Adapt))
+            .map(|(i, _)| i)
+            .collect();
+        let out = grid
+            .root
+            .join("reports")
+            .join(format!("{}-all", grid.profile));
+        jobs.push(report_job("report-all", &all_runs, &out, deps, &all_inputs));
+    }
+    Ok(Plan {
+        grid,
+        path: path.to_path_buf(),
+        jobs,
+    })
+}
+
+fn report_job(id: &str, runs: &[PathBuf], out: &Path, deps: Vec<usize>, inputs: &[PathBuf]) -> Job {
+    let mut args: Vec<String> = runs.iter().map(|r| r.display().to_string()).collect();
+    args.extend(strings(&["--out", &out.display().to_string()]));
+    Job {
+        id: id.to_string(),
+        stage: Stage::Report,
+        program: "report",
+        args,
+        threaded: false,
+        deps,
+        done: Done::Report {
+            out: out.to_path_buf(),
+            inputs: inputs.to_vec(),
+        },
+    }
+}
+
+fn modified(path: &Path) -> Option<std::time::SystemTime> {
+    std::fs::metadata(path).and_then(|m| m.modified()).ok()
+}
+
+impl Plan {
+    /// Whether job `i`'s outputs are complete (then running it again changes nothing).
+    pub fn is_done(&self, i: usize) -> bool {
+        match &self.jobs[i].done {
+            Done::Dataset(file) => file.is_file() && crate::collect::finished(file),
+            Done::PerTask { env, data, seed } => {
+                let datasets_done = self.jobs[i].deps.iter().all(|&d| self.is_done(d));
+                datasets_done && self.per_task_done(env, data, *seed)
+            }
+            Done::Run { dir, epochs } => {
+                let paths = RunPaths { root: dir.clone() };
+                !paths.failed().exists()
+                    && crate::run::read_json::<EvalFile>(&paths.eval(), "")
+                        .is_ok_and(|e| e.latest.epoch >= *epochs)
+            }
+            Done::File(file) => file.is_file(),
+            Done::Report { out, inputs } => {
+                let Some(table) = modified(&out.join("table.md")) else {
+                    return false;
+                };
+                inputs
+                    .iter()
+                    .all(|input| modified(input).is_some_and(|t| t <= table))
+            }
+        }
+    }
+
+    fn per_task_done(&self, env: &str, data: &Path, seed: u64) -> bool {
+        let Ok(meta) = MetaEnv::load(env) else {
+            return false;
+        };
+        let request = crate::train::TrainRequest {
+            meta: &meta,
+            data,
+            profile: &self.grid.profile,
+            method: "costa",
+            seed,
+            out: data,
+            per_task_dir: None,
+        };
+        crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
+    }
+
+    /// The log file of job `i`.
+    pub fn log(&self, i: usize) -> PathBuf {
+        self.grid.log_dir().join(format!("{}.log", self.jobs[i].id))
+    }
+
+    /// Job `i`'s command line for a binary in `bin_dir`, with `--threads` where it takes them
+    /// and `threads` is given.
+    pub fn command(&self, i: usize, bin_dir: &Path, threads: Option<usize>) -> Vec<String> {
+        let job = &self.jobs[i];
+        let mut line = vec![bin_dir.join(job.program).display().to_string()];
+        line.extend(job.args.iter().cloned());
+        if let Some(threads) = threads.filter(|_| job.threaded) {
+            line.extend(["--threads".to_string(), threads.max(1).to_string()]);
+        }
+        line
+    }
+
+    /// The state of job `i` from its outputs and its log.
+    pub fn state(&self, i: usize) -> JobState {
+        if self.is_done(i) {
+            return JobState::Done;
+        }
+        let Ok(text) = std::fs::read_to_string(self.log(i)) else {
+            return JobState::Pending;
+        };
+        let own: Vec<&str> = text.lines().filter(|l| !l.starts_with(LOG_MARK)).collect();
+        let last_line = own.last().map_or(String::new(), |l| l.trim().to_string());
+        match text.lines().rev().find_map(|l| l.strip_prefix(EXIT_MARK)) {
+            Some(status) if status.trim() == "0" => JobState::Failed {
+                status: "0, but its outputs are incomplete".into(),
+                last_line,
+            },
+            Some(status) => JobState::Failed {
+                status: status.trim().to_string(),
+                last_line,
+            },
+            None => {
+                let alive = text
+                    .lines()
+                    .find_map(|l| l.strip_prefix(PID_MARK))
+                    .and_then(|p| p.trim().parse::<u32>().ok())
+                    .is_some_and(|pid| Path::new(&format!("/proc/{pid}")).exists());
+                if alive {
+                    JobState::Running
+                } else {
+                    JobState::Interrupted
+                }
+            }
+        }
+    }
+
+    /// Jobs per stage, and how many of them are done.
+    pub fn counts(&self) -> Vec<(Stage, usize, usize)> {
+        Stage::ALL
+            .iter()
+            .map(|&stage| {
+                let of: Vec<usize> = (0..self.jobs.len())
+                    .filter(|&i| self.jobs[i].stage == stage)
+                    .collect();
+                let done = of.iter().filter(|&&i| self.is_done(i)).count();
+                (stage, of.len(), done)
+            })
+            .collect()
+    }
+}
+
+/// Every line the grid writes into a job's log starts with this.
+pub const LOG_MARK: &str = "grid: ";
+/// The line that names the process running a job: `grid: pid <pid>`.
+pub const PID_MARK: &str = "grid: pid ";
+/// The line written when a job ends: `grid: exit <status>`.
+pub const EXIT_MARK: &str = "grid: exit ";
+
+/// The states of every job of `plan`.
+pub fn status(plan: &Plan) -> Vec<JobState> {
+    (0..plan.jobs.len()).map(|i| plan.state(i)).collect()
+}

@@ -1,0 +1,281 @@
+//! The experiment grid: the plan's jobs and dependency edges, a local run of a smoke grid
+//! (everything once, then nothing), and a failed job that stops its dependants only.
+
+mod common;
+
+use common::temp_dir;
+use costa::grid::{self, JobState, Stage};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// Writes a grid file rooted at `root` with `body` after the root line.
+fn grid_file(dir: &Path, root: &Path, body: &str) -> PathBuf {
+    let path = dir.join("grid.toml");
+    std::fs::write(
+        &path,
+        format!("root = {:?}\n{body}", root.display().to_string()),
+    )
+    .unwrap();
+    path
+}
+
+fn grid(args: &[&str], file: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_grid"))
+        .args(args)
+        .arg(file)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_plan_has_a_job_per_dataset_seed_run_adaptation_and_report_with_their_edges() {
+    let dir = temp_dir("grid-plan");
+    let file = grid_file(
+        &dir,
+        &dir.join("out"),
+        r#"profile = "smoke"
+envs = ["cheetah-walk", "ant-dir"]
+methods = ["costa", "vanilla"]
+seeds = [0, 1]
+[adapt]
+costa = ["sids", "ts", "sids-notrunc", "sids@unseen"]
+"#,
+    );
+    let plan = grid::plan(&file).unwrap();
+    let count = |stage: Stage| plan.jobs.iter().filter(|j| j.stage == stage).count();
+    // Datasets: 2 + 3 tasks; per-task models per env and seed; runs per env, method, seed;
+    // COSTA's adaptations per seed: 3 on CheetahWalk (no unseen tasks), 4 on AntDir; Vanilla
+    // none; a report per env and one over both.
+    assert_eq!(count(Stage::Collect), 5);
+    assert_eq!(count(Stage::PerTask), 4);
+    assert_eq!(count(Stage::Train), 8);
+    assert_eq!(count(Stage::Adapt), 2 * 3 + 2 * 4);
+    assert_eq!(count(Stage::Report), 3);
+    let index = |id: &str| {
+        plan.jobs
+            .iter()
+            .position(|j| j.id == id)
+            .unwrap_or_else(|| panic!("{id}"))
+    };
+    let deps = |id: &str| -> Vec<&str> {
+        plan.jobs[index(id)]
+            .deps
+            .iter()
+            .map(|&d| plan.jobs[d].id.as_str())
+            .collect()
+    };
+    assert_eq!(
+        deps("per-task-ant-dir-seed1"),
+        [
+            "collect-ant-dir-task0",
+            "collect-ant-dir-task1",
+            "collect-ant-dir-task2"
+        ]
+    );
+    assert_eq!(
+        deps("train-ant-dir-vanilla-seed1"),
+        ["per-task-ant-dir-seed1"]
+    );
+    assert_eq!(
+        deps("adapt-ant-dir-costa-seed0-sids-unseen"),
+        ["train-ant-dir-costa-seed0"]
+    );
+    let report = deps("report-cheetah-walk");
+    assert_eq!(report.len(), 4 + 6, "4 runs and 6 adaptations");
+    assert!(report.iter().all(|d| d.contains("cheetah-walk")));
+    assert_eq!(deps("report-all").len(), 8 + 14);
+    // Every dependency comes first, and nothing is done in an empty root.
+    for (i, job) in plan.jobs.iter().enumerate() {
+        assert!(job.deps.iter().all(|&d| d < i), "{}", job.id);
+        assert!(!plan.is_done(i), "{}", job.id);
+    }
+    let adapt = &plan.jobs[index("adapt-cheetah-walk-costa-seed1-sids-notrunc")];
+    assert!(adapt.args.windows(2).any(|w| w == ["--mode", "sids"]));
+    assert!(adapt.args.iter().any(|a| a == "--no-trunc"));
+
+    let out = grid(&["plan"], &file);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("34 jobs"), "{stdout}");
+    assert!(stdout.contains("collect 0/5, per-task 0/4, train 0/8, adapt 0/14, report 0/3"));
+}
+
+#[test]
+fn bad_grid_files_are_one_line_errors_naming_the_key() {
+    let dir = temp_dir("grid-bad");
+    let root = dir.join("out");
+    for (body, expected) in [
+        (
+            "profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"costa\", \"nope\"]\nseeds = [0]\n",
+            "key `methods`",
+        ),
+        (
+            "profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"vanilla\"]\nseeds = [0]\n[adapt]\nvanilla = [\"sids\"]\n",
+            "key `adapt.vanilla`: method `vanilla` does not adapt with `sids`",
+        ),
+        (
+            "profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"costa\"]\nseeds = [0]\n[adapt]\ncosta = [\"ts-notrunc\"]\n",
+            "`-notrunc` applies to sids and avg",
+        ),
+        (
+            "profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"costa\"]\nseeds = []\n",
+            "key `seeds`: needs at least one entry",
+        ),
+        (
+            "profile = \"nope\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"costa\"]\nseeds = [0]\n",
+            "key `profile`",
+        ),
+    ] {
+        let file = grid_file(&dir, &root, body);
+        let out = grid(&["plan"], &file);
+        assert_eq!(out.status.code(), Some(1), "{body}");
+        let err = text(&out.stderr);
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains("grid.toml") && err.contains(expected), "{err}");
+    }
+}
+
+const SMOKE: &str = r#"profile = "smoke"
+envs = ["cheetah-walk"]
+methods = ["costa"]
+seeds = [0, 1]
+[adapt]
+costa = ["sids"]
+"#;
+
+#[test]
+fn a_local_run_does_every_job_once_in_order_and_then_nothing() {
+    let dir = temp_dir("grid-run");
+    let root = dir.join("out");
+    let file = grid_file(&dir, &root, SMOKE);
+    let out = grid(&["run", "--jobs", "2"], &file);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
+    assert!(
+        stdout.contains("ran 9, already done 0, failed 0, blocked 0"),
+        "{stdout}"
+    );
+    let plan = grid::plan(&file).unwrap();
+    assert!(grid::status(&plan).iter().all(|s| *s == JobState::Done));
+    // Order: a job starts only after what it needs is done.
+    let position = |event: &str| {
+        stdout
+            .find(event)
+            .unwrap_or_else(|| panic!("{event}: {stdout}"))
+    };
+    for (before, after) in [
+        (
+            "done collect-cheetah-walk-task1",
+            "start per-task-cheetah-walk-seed0",
+        ),
+        (
+            "done per-task-cheetah-walk-seed1",
+            "start train-cheetah-walk-costa-seed1",
+        ),
+        (
+            "done train-cheetah-walk-costa-seed0",
+            "start adapt-cheetah-walk-costa-seed0-sids",
+        ),
+        (
+            "done adapt-cheetah-walk-costa-seed1-sids",
+            "start report-cheetah-walk",
+        ),
+    ] {
+        assert!(
+            position(before) < position(after),
+            "{before} / {after}: {stdout}"
+        );
+    }
+    // The per-task job made the models; train found them. Logs hold headless progress.
+    let log =
+        |id: &str| std::fs::read_to_string(root.join("logs").join(format!("{id}.log"))).unwrap();
+    let train = log("train-cheetah-walk-costa-seed0");
+    assert!(
+        train.contains("stage per-task models  already done, skipped"),
+        "{train}"
+    );
+    assert!(train.contains("cpq: 2/2 "), "{train}");
+    assert!(train.contains("--threads 1"), "{train}");
+    assert!(train.lines().last().unwrap() == "grid: exit 0", "{train}");
+    assert!(root.join("reports/smoke-cheetah-walk/table.md").is_file());
+    assert!(root
+        .join("runs/smoke/cheetah-walk/costa/seed1/adapt.json")
+        .is_file());
+
+    let again = grid(&["run", "--jobs", "2"], &file);
+    assert!(again.status.success());
+    assert!(
+        text(&again.stdout).contains("ran 0, already done 9, failed 0, blocked 0"),
+        "{}",
+        text(&again.stdout)
+    );
+    let status = grid(&["status"], &file);
+    assert!(
+        text(&status.stdout).contains("9 jobs: done 9, running 0, failed 0"),
+        "{}",
+        text(&status.stdout)
+    );
+}
+
+#[test]
+fn a_failed_job_stops_its_dependants_and_not_the_rest() {
+    let dir = temp_dir("grid-fail");
+    let root = dir.join("out");
+    let file = grid_file(&dir, &root, SMOKE);
+    // Seed 1's run directory belongs to other settings: its train refuses it.
+    let seed1 = root.join("runs/smoke/cheetah-walk/costa/seed1");
+    std::fs::create_dir_all(&seed1).unwrap();
+    std::fs::write(seed1.join("config.toml"), "[run]\nenv = \"other\"\n").unwrap();
+    let out = grid(&["run", "--jobs", "2"], &file);
+    let stdout = text(&out.stdout);
+    assert_eq!(out.status.code(), Some(1), "{stdout}");
+    assert!(
+        stdout.contains("ran 6, already done 0, failed 1, blocked 2"),
+        "{stdout}"
+    );
+    let log = root.join("logs/train-cheetah-walk-costa-seed1.log");
+    assert!(
+        stdout.contains(&format!(
+            "failed: train-cheetah-walk-costa-seed1 (exit 1), log {}",
+            log.display()
+        )),
+        "{stdout}"
+    );
+    assert!(stdout.contains("blocked: adapt-cheetah-walk-costa-seed1-sids"));
+    assert!(stdout.contains("blocked: report-cheetah-walk"));
+    assert!(root
+        .join("runs/smoke/cheetah-walk/costa/seed0/adapt.json")
+        .is_file());
+    let status = text(&grid(&["status"], &file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains("train-cheetah-walk-costa-seed1"))
+        .unwrap();
+    assert!(
+        line.contains("failed (exit 1)") && line.contains("config.toml"),
+        "{status}"
+    );
+    assert!(status.contains("9 jobs: done 6, running 0, failed 1, interrupted 0, pending 2"));
+}
+
+#[test]
+fn the_shipped_grid_files_plan() {
+    let dir = costa::config::assets_dir().join("grids");
+    let paper = grid::plan(&dir.join("paper.toml")).unwrap();
+    let count = |stage: Stage| paper.jobs.iter().filter(|j| j.stage == stage).count();
+    // 17 training tasks over the six envs; 6 envs x 5 methods x 5 seeds runs; per env and
+    // seed 10 adaptations, 11 on the two envs with unseen tasks; a report per env and one
+    // over all.
+    assert_eq!(count(Stage::Collect), 17);
+    assert_eq!(count(Stage::PerTask), 30);
+    assert_eq!(count(Stage::Train), 150);
+    assert_eq!(count(Stage::Adapt), 6 * 5 * 10 + 2 * 5);
+    assert_eq!(count(Stage::Report), 7);
+    let demo = grid::plan(&dir.join("demo-costa.toml")).unwrap();
+    assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 4 + 1);
+}
