@@ -264,11 +264,17 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                 id: format!("collect-{env}-task{task}"),
                 stage: Stage::Collect,
                 program: "collect",
-                args: strings(&["--env", env, "--task", &task.to_string()])
-                    .into_iter()
-                    .chain(strings(&["--profile", &grid.profile, "--out", &data_arg]))
-                    .chain(strings(&["--resume"]))
-                    .collect(),
+                args: strings(&[
+                    "--env",
+                    env,
+                    "--task",
+                    &task.to_string(),
+                    "--profile",
+                    &grid.profile,
+                    "--out",
+                    &data_arg,
+                    "--resume",
+                ]),
                 threaded: true,
                 deps: vec![],
                 done: Done::Dataset(data.join(format!("task{task}.hdf5"))),
@@ -284,11 +290,17 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                 id: format!("per-task-{env}-seed{seed}"),
                 stage: Stage::PerTask,
                 program: "train",
-                args: strings(&["--env", env, "--profile", &grid.profile])
-                    .into_iter()
-                    .chain(strings(&["--seed", &seed_arg, "--data", &data_arg]))
-                    .chain(strings(&["--per-task-only"]))
-                    .collect(),
+                args: strings(&[
+                    "--env",
+                    env,
+                    "--profile",
+                    &grid.profile,
+                    "--seed",
+                    &seed_arg,
+                    "--data",
+                    &data_arg,
+                    "--per-task-only",
+                ]),
                 threaded: true,
                 deps: collects.clone(),
                 done: Done::PerTask {
@@ -308,11 +320,20 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                     id: format!("train-{env}-{method}-seed{seed}"),
                     stage: Stage::Train,
                     program: "train",
-                    args: strings(&["--env", env, "--profile", &grid.profile])
-                        .into_iter()
-                        .chain(strings(&["--method", method, "--seed", &seed_arg]))
-                        .chain(strings(&["--data", &data_arg, "--out", &dir_arg]))
-                        .collect(),
+                    args: strings(&[
+                        "--env",
+                        env,
+                        "--profile",
+                        &grid.profile,
+                        "--method",
+                        method,
+                        "--seed",
+                        &seed_arg,
+                        "--data",
+                        &data_arg,
+                        "--out",
+                        &dir_arg,
+                    ]),
                     threaded: true,
                     deps: vec![per_task],
                     done: Done::Run {
@@ -339,8 +360,16 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                         kind,
                         Checkpoint::Final,
                     ));
-                    let mut args = strings(&["--run", &dir_arg, "--mode", mode.name()]);
-                    args.extend(strings(&["--tasks", kind, "--data", &data_arg]));
+                    let mut args = strings(&[
+                        "--run",
+                        &dir_arg,
+                        "--mode",
+                        mode.name(),
+                        "--tasks",
+                        kind,
+                        "--data",
+                        &data_arg,
+                    ]);
                     if !truncate {
                         args.push("--no-trunc".into());
                     }
