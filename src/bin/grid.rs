@@ -47,8 +47,8 @@ fn print_all(text: &str) {
     let _ = std::io::stdout().lock().write_all(text.as_bytes());
 }
 
-fn summary(plan: &Plan) -> String {
-    plan.counts()
+fn summary(plan: &Plan, done: &[bool]) -> String {
+    plan.counts(done)
         .iter()
         .map(|(stage, n, done)| format!("{} {done}/{n}", stage.name()))
         .collect::<Vec<_>>()
@@ -59,13 +59,14 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
     match cli.command {
         Command::Plan { file } => {
             let plan = grid::plan(&file)?;
+            let done = plan.done();
             let mut text = format!(
                 "grid {}: profile {}, root {}; {} jobs, done per stage: {}\n",
                 file.display(),
                 plan.grid.profile,
                 plan.grid.root.display(),
                 plan.jobs.len(),
-                summary(&plan)
+                summary(&plan, &done)
             );
             let bin = std::path::Path::new("");
             for (i, job) in plan.jobs.iter().enumerate() {
@@ -73,7 +74,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                 let _ = writeln!(
                     text,
                     "  [{}] {}{}\n        {}",
-                    if plan.is_done(i) { "done" } else { "todo" },
+                    if done[i] { "done" } else { "todo" },
                     job.id,
                     if deps.is_empty() {
                         String::new()

@@ -450,10 +450,26 @@ fn modified(path: &Path) -> Option<std::time::SystemTime> {
 impl Plan {
     /// Whether job `i`'s outputs are complete (then running it again changes nothing).
     pub fn is_done(&self, i: usize) -> bool {
+        self.complete(i, &|d| self.is_done(d))
+    }
+
+    /// [`Plan::is_done`] of every job, each checked once (dependencies first, so a per-task
+    /// job reuses its datasets' answers and reads the datasets only when they are complete).
+    pub fn done(&self) -> Vec<bool> {
+        let mut done = Vec::with_capacity(self.jobs.len());
+        for i in 0..self.jobs.len() {
+            let complete = self.complete(i, &|d| done[d]);
+            done.push(complete);
+        }
+        done
+    }
+
+    /// Whether job `i`'s outputs are complete, `deps_done` answering for its dependencies.
+    fn complete(&self, i: usize, deps_done: &dyn Fn(usize) -> bool) -> bool {
         match &self.jobs[i].done {
             Done::Dataset(file) => file.is_file() && crate::collect::finished(file),
             Done::PerTask { env, data, seed } => {
-                let datasets_done = self.jobs[i].deps.iter().all(|&d| self.is_done(d));
+                let datasets_done = self.jobs[i].deps.iter().all(|&d| deps_done(d));
                 datasets_done && self.per_task_done(env, data, *seed)
             }
             Done::Run { dir, epochs } => {
@@ -507,9 +523,9 @@ impl Plan {
         line
     }
 
-    /// The state of job `i` from its outputs and its log.
-    pub fn state(&self, i: usize) -> JobState {
-        if self.is_done(i) {
+    /// The state of job `i` from whether its outputs are `done` and from its log.
+    fn state(&self, i: usize, done: bool) -> JobState {
+        if done {
             return JobState::Done;
         }
         let Ok(text) = std::fs::read_to_string(self.log(i)) else {
@@ -541,16 +557,13 @@ impl Plan {
         }
     }
 
-    /// Jobs per stage, and how many of them are done.
-    pub fn counts(&self) -> Vec<(Stage, usize, usize)> {
+    /// Jobs per stage, and how many of them are `done` (from [`Plan::done`]).
+    pub fn counts(&self, done: &[bool]) -> Vec<(Stage, usize, usize)> {
         Stage::ALL
             .iter()
             .map(|&stage| {
-                let of: Vec<usize> = (0..self.jobs.len())
-                    .filter(|&i| self.jobs[i].stage == stage)
-                    .collect();
-                let done = of.iter().filter(|&&i| self.is_done(i)).count();
-                (stage, of.len(), done)
+                let of = || (0..self.jobs.len()).filter(|&i| self.jobs[i].stage == stage);
+                (stage, of().count(), of().filter(|&i| done[i]).count())
             })
             .collect()
     }
@@ -565,5 +578,8 @@ pub const EXIT_MARK: &str = "grid: exit ";
 
 /// The states of every job of `plan`.
 pub fn status(plan: &Plan) -> Vec<JobState> {
-    (0..plan.jobs.len()).map(|i| plan.state(i)).collect()
+    let done = plan.done();
+    (0..plan.jobs.len())
+        .map(|i| plan.state(i, done[i]))
+        .collect()
 }
