@@ -284,23 +284,23 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
         let mut runs = Vec::new();
         let mut inputs = Vec::new();
         for &seed in &grid.seeds {
-            let seed_arg = seed.to_string();
+            // What the per-task job and every method's train share.
+            let train_args = strings(&[
+                "--env",
+                env,
+                "--profile",
+                &grid.profile,
+                "--seed",
+                &seed.to_string(),
+                "--data",
+                &data_arg,
+            ]);
             let per_task = jobs.len();
             jobs.push(Job {
                 id: format!("per-task-{env}-seed{seed}"),
                 stage: Stage::PerTask,
                 program: "train",
-                args: strings(&[
-                    "--env",
-                    env,
-                    "--profile",
-                    &grid.profile,
-                    "--seed",
-                    &seed_arg,
-                    "--data",
-                    &data_arg,
-                    "--per-task-only",
-                ]),
+                args: [train_args.clone(), strings(&["--per-task-only"])].concat(),
                 threaded: true,
                 deps: collects.clone(),
                 done: Done::PerTask {
@@ -320,20 +320,11 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                     id: format!("train-{env}-{method}-seed{seed}"),
                     stage: Stage::Train,
                     program: "train",
-                    args: strings(&[
-                        "--env",
-                        env,
-                        "--profile",
-                        &grid.profile,
-                        "--method",
-                        method,
-                        "--seed",
-                        &seed_arg,
-                        "--data",
-                        &data_arg,
-                        "--out",
-                        &dir_arg,
-                    ]),
+                    args: [
+                        train_args.clone(),
+                        strings(&["--method", method, "--out", &dir_arg]),
+                    ]
+                    .concat(),
                     threaded: true,
                     deps: vec![per_task],
                     done: Done::Run {
