@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Installs the Debian packages the build and report's plot font need, when missing (idempotent;
-# a no-op when present).
+# a no-op when present). `--slurm` adds Slurm and munge (the grid's Slurm test, and
+# scripts/slurm-local.sh).
 set -euo pipefail
 packages=(libmujoco-dev libclang-dev libhdf5-dev pkg-config fonts-dejavu-core)
+[ "${1:-}" = "--slurm" ] && packages+=(slurm-wlm munge)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

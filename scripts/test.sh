@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, in release mode (debug builds are far too slow for the physics and the
-# neural code), after installing what the build needs.
+# neural code), after installing what the build and the grid's Slurm test need (that test starts
+# its own one-node cluster on localhost and stops it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --slurm
 cargo test --release --all-targets

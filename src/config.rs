@@ -237,6 +237,13 @@ impl Profile {
     }
 }
 
+/// The cores this process may use: its CPU affinity (as Slurm or `taskset` set it) within
+/// any cgroup quota, which `std::thread::available_parallelism` reads; 1 when unknown. The
+/// default of every `--threads`.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// Command-line value parser of counts that must be at least 1 (threads, episodes, steps):
 /// 0 is a usage error.
 pub fn parse_positive(text: &str) -> Result<usize, String> {

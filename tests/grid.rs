@@ -148,19 +148,36 @@ seeds = [0, 1]
 costa = ["sids"]
 "#;
 
+/// The smoke grid run locally with `--jobs 2`, once per test process (the Slurm test compares
+/// its own run with it): (grid file, root, `grid run`'s output).
+fn local_smoke_grid() -> &'static (PathBuf, PathBuf, std::process::Output) {
+    static RUN: std::sync::OnceLock<(PathBuf, PathBuf, std::process::Output)> =
+        std::sync::OnceLock::new();
+    RUN.get_or_init(|| {
+        let dir = temp_dir("grid-run");
+        let root = dir.join("out");
+        let file = grid_file(&dir, &root, SMOKE);
+        let out = grid(&["run", "--jobs", "2"], &file);
+        (file, root, out)
+    })
+}
+
+/// The threads `grid run --jobs 2` gives each job here.
+fn threads_of_two_jobs() -> usize {
+    (costa::config::available_cores() / 2).max(1)
+}
+
 #[test]
 fn a_local_run_does_every_job_once_in_order_and_then_nothing() {
-    let dir = temp_dir("grid-run");
-    let root = dir.join("out");
-    let file = grid_file(&dir, &root, SMOKE);
-    let out = grid(&["run", "--jobs", "2"], &file);
+    let (file, root, out) = local_smoke_grid();
+    let (file, root) = (file.as_path(), root.as_path());
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
     assert!(
         stdout.contains("ran 9, already done 0, failed 0, blocked 0"),
         "{stdout}"
     );
-    let plan = grid::plan(&file).unwrap();
+    let plan = grid::plan(file).unwrap();
     assert!(grid::status(&plan).iter().all(|s| *s == JobState::Done));
     // Order: a job starts only after what it needs is done.
     let position = |event: &str| {
@@ -200,21 +217,22 @@ fn a_local_run_does_every_job_once_in_order_and_then_nothing() {
         "{train}"
     );
     assert!(train.contains("cpq: 2/2 "), "{train}");
-    assert!(train.contains("--threads 1"), "{train}");
+    let threads = format!("--threads {}", threads_of_two_jobs());
+    assert!(train.contains(&threads), "{train}");
     assert!(train.lines().last().unwrap() == "grid: exit 0", "{train}");
     assert!(root.join("reports/smoke-cheetah-walk/table.md").is_file());
     assert!(root
         .join("runs/smoke/cheetah-walk/costa/seed1/adapt.json")
         .is_file());
 
-    let again = grid(&["run", "--jobs", "2"], &file);
+    let again = grid(&["run", "--jobs", "2"], file);
     assert!(again.status.success());
     assert!(
         text(&again.stdout).contains("ran 0, already done 9, failed 0, blocked 0"),
         "{}",
         text(&again.stdout)
     );
-    let status = grid(&["status"], &file);
+    let status = grid(&["status"], file);
     assert!(
         text(&status.stdout).contains("9 jobs: done 9, running 0, failed 0"),
         "{}",
@@ -278,4 +296,250 @@ fn the_shipped_grid_files_plan() {
     assert_eq!(count(Stage::Report), 7);
     let demo = grid::plan(&dir.join("demo-costa.toml")).unwrap();
     assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 4 + 1);
+}
+
+/// A one-node Slurm cluster on localhost with its state in `dir` (`scripts/slurm-local.sh`),
+/// stopped when dropped: also when the test fails.
+struct LocalCluster {
+    dir: PathBuf,
+    conf: PathBuf,
+}
+
+fn cluster_script() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/slurm-local.sh")
+}
+
+impl LocalCluster {
+    fn start(dir: &Path) -> LocalCluster {
+        let cluster = LocalCluster {
+            dir: dir.to_path_buf(),
+            conf: dir.join("slurm.conf"),
+        };
+        let out = Command::new("bash")
+            .arg(cluster_script())
+            .arg("start")
+            .arg(dir)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "cannot start a local Slurm cluster (scripts/test.sh installs slurm-wlm and munge): {}",
+            text(&out.stderr)
+        );
+        cluster
+    }
+
+    /// A Slurm client command (or `grid`) talking to this cluster.
+    fn command(&self, program: impl AsRef<std::ffi::OsStr>) -> Command {
+        let mut cmd = Command::new(program);
+        cmd.env("SLURM_CONF", &self.conf)
+            .env("HDF5_USE_FILE_LOCKING", "FALSE");
+        cmd
+    }
+
+    /// Waits until the cluster has no job left, at most `limit`.
+    fn wait_idle(&self, limit: std::time::Duration) -> bool {
+        let clock = std::time::Instant::now();
+        while clock.elapsed() < limit {
+            let out = self.command("squeue").args(["-h", "-o", "%i"]).output();
+            if out.is_ok_and(|o| o.status.success() && o.stdout.trim_ascii().is_empty()) {
+                return true;
+            }
+            std::thread::sleep(std::time::Duration::from_secs(1));
+        }
+        false
+    }
+}
+
+impl Drop for LocalCluster {
+    fn drop(&mut self) {
+        let _ = Command::new("bash")
+            .arg(cluster_script())
+            .arg("stop")
+            .arg(&self.dir)
+            .status();
+    }
+}
+
+/// Every output file under `root` (datasets, runs, reports; not the logs, the batch scripts
+/// or the hidden lock files, which name the last process that held them), relative to it,
+/// sorted.
+fn output_files(root: &Path) -> Vec<PathBuf> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<PathBuf>) {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                walk(root, &path, out);
+            } else if !path.file_name().unwrap().to_string_lossy().starts_with('.') {
+                out.push(path.strip_prefix(root).unwrap().to_path_buf());
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for sub in ["data", "runs", "reports"] {
+        walk(root, &root.join(sub), &mut out);
+    }
+    out.sort();
+    out
+}
+
+/// A file's content as compared between two roots (HDF5 datasets aside): CSV files without
+/// their timing columns (seconds, rates), other files by their bytes, text with the root's own
+/// path replaced.
+fn comparable(root: &Path, name: &Path) -> Vec<String> {
+    let path = root.join(name);
+    match name.extension().and_then(|x| x.to_str()) {
+        Some("png" | "safetensors") => vec![format!("{:?}", std::fs::read(&path).unwrap())],
+        ext => {
+            let body = std::fs::read_to_string(&path)
+                .unwrap()
+                .replace(&root.display().to_string(), "<root>");
+            if ext != Some("csv") {
+                return vec![body];
+            }
+            let mut lines = body.lines();
+            let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+            let keep: Vec<bool> = header
+                .iter()
+                .map(|h| !(h.contains("seconds") || h.contains("per_s")))
+                .collect();
+            std::iter::once(body.lines().next().unwrap_or(""))
+                .chain(lines)
+                .map(|l| {
+                    l.split(',')
+                        .zip(&keep)
+                        .filter(|(_, k)| **k)
+                        .map(|(f, _)| f)
+                        .collect::<Vec<_>>()
+                        .join(",")
+                })
+                .collect()
+        }
+    }
+}
+
+#[test]
+fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
+    let dir = temp_dir("grid-slurm");
+    let cluster = LocalCluster::start(&dir.join("cluster"));
+    let root = dir.join("out");
+    let file = grid_file(&dir, &root, SMOKE);
+    let cpus = threads_of_two_jobs().to_string();
+    let slurm = |extra: &[&str]| {
+        cluster
+            .command(env!("CARGO_BIN_EXE_grid"))
+            .arg("slurm")
+            .arg(&file)
+            .args(["--cpus-per-job", &cpus, "--time", "00:20:00"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+
+    // A dry run writes a script per stage and submits nothing.
+    let dry = slurm(&["--dry-run"]);
+    let stdout = text(&dry.stdout);
+    assert!(dry.status.success(), "{stdout}{}", text(&dry.stderr));
+    assert!(stdout.contains("5 batch scripts"), "{stdout}");
+    assert!(
+        stdout.contains(
+            "train=$(sbatch --parsable --dependency=afterok:$collect:$per_task \
+             --kill-on-invalid-dep=yes"
+        ),
+        "{stdout}"
+    );
+    let script = |stage: &str| {
+        std::fs::read_to_string(root.join("slurm").join(format!("{stage}.sbatch"))).unwrap()
+    };
+    for (stage, jobs) in [
+        ("collect", 2),
+        ("per-task", 2),
+        ("train", 2),
+        ("adapt", 2),
+        ("report", 1),
+    ] {
+        let body = script(stage);
+        assert!(
+            body.contains(&format!("#SBATCH --array=0-{}\n", jobs - 1)),
+            "{body}"
+        );
+        assert!(
+            body.contains(&format!("#SBATCH --cpus-per-task={cpus}\n")),
+            "{body}"
+        );
+        assert!(body.contains("#SBATCH --time=00:20:00\n"), "{body}");
+    }
+    assert!(
+        script("train").contains("'--seed' '1'"),
+        "{}",
+        script("train")
+    );
+    assert!(
+        cluster.wait_idle(std::time::Duration::from_secs(1)),
+        "a dry run submitted jobs"
+    );
+
+    let submitted = slurm(&[]);
+    let stdout = text(&submitted.stdout);
+    assert!(
+        submitted.status.success(),
+        "{stdout}{}",
+        text(&submitted.stderr)
+    );
+    assert!(
+        stdout.contains("train     job ") && stdout.contains(": array of 2"),
+        "{stdout}"
+    );
+    let finished = cluster.wait_idle(std::time::Duration::from_secs(900));
+    let status = text(
+        &cluster
+            .command(env!("CARGO_BIN_EXE_grid"))
+            .arg("status")
+            .arg(&file)
+            .output()
+            .unwrap()
+            .stdout,
+    );
+    assert!(finished, "the grid did not finish within 15 min: {status}");
+    assert!(
+        status.contains("9 jobs: done 9, running 0, failed 0"),
+        "{status}"
+    );
+    let log =
+        std::fs::read_to_string(root.join("logs/train-cheetah-walk-costa-seed1.log")).unwrap();
+    assert!(
+        log.contains("grid: slurm ") && log.contains("cpq: 2/2 "),
+        "{log}"
+    );
+    assert!(log.ends_with("grid: exit 0\n"), "{log}");
+
+    // The same files as the local run, file for file.
+    let (_, local_root, local) = local_smoke_grid();
+    assert!(local.status.success(), "{}", text(&local.stdout));
+    let (ours, theirs) = (output_files(&root), output_files(local_root));
+    assert_eq!(ours, theirs, "the Slurm and local runs wrote other files");
+    assert!(ours.len() > 20, "{ours:?}");
+    for name in &ours {
+        if name.extension().is_some_and(|x| x == "hdf5") {
+            // Compared by their transitions: HDF5 stamps its objects with their times.
+            let read = |root: &Path| costa::data::read(&root.join(name)).unwrap().0;
+            assert!(
+                read(&root) == read(local_root),
+                "{}: the datasets differ",
+                name.display()
+            );
+            continue;
+        }
+        assert!(
+            comparable(&root, name) == comparable(local_root, name),
+            "{}: the Slurm and local runs differ",
+            name.display()
+        );
+    }
+    // Everything is done: nothing more to submit.
+    let again = text(&slurm(&[]).stdout);
+    assert!(
+        again.contains("nothing to submit: every job is done"),
+        "{again}"
+    );
 }

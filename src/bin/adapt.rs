@@ -40,7 +40,7 @@ struct Cli {
     /// training evaluation episodes (labelled so in the report; file names end in `-best`).
     #[arg(long, value_enum, default_value_t = Checkpoint::Final)]
     checkpoint: Checkpoint,
-    /// Threads for the evaluation episodes (default: all cores).
+    /// Threads for the evaluation episodes (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
@@ -58,9 +58,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> Result<(), RunError> {
-    let threads = cli
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = cli.threads.unwrap_or_else(costa::config::available_cores);
     let run = TrainedRun::load(&cli.run, cli.checkpoint)?;
     let spec = &run.meta.spec;
     let (kind, tasks): (&str, Vec<usize>) = match cli.tasks {

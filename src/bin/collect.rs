@@ -46,7 +46,7 @@ struct RunArgs {
     /// Continue an interrupted collection from its last saved learner state.
     #[arg(long)]
     resume: bool,
-    /// Rollout threads, each acting for and stepping its block of envs (default: all cores).
+    /// Rollout threads, each acting for and stepping its block of envs (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
@@ -168,9 +168,7 @@ fn run(args: RunArgs) -> Result<(), CliError> {
         meta.spec.check_task(task)?;
         vec![task]
     };
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads = args.threads.unwrap_or_else(costa::config::available_cores);
     let settings = CollectSettings::resolve(&meta, &args.profile, args.seed, threads)
         .map_err(CollectError::from)?;
     let dir = args

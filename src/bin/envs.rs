@@ -40,7 +40,7 @@ enum Command {
         seed: u64,
         #[arg(long, value_enum, default_value_t = SimplePolicy::Random)]
         policy: SimplePolicy,
-        /// Worker threads (default: all cores).
+        /// Worker threads (default: the cores this process may use, its CPU affinity).
         #[arg(long, value_parser = costa::config::parse_positive)]
         threads: Option<usize>,
         /// Also write episode<k>_init.json, episode<k>_actions.csv and episode<k>_steps.csv
@@ -127,7 +127,7 @@ fn run(command: Command) -> Result<(), EnvError> {
             threads,
             record,
         } => {
-            let threads = threads.unwrap_or_else(default_threads);
+            let threads = threads.unwrap_or_else(costa::config::available_cores);
             rollout(&env, task, episodes, seed, policy, threads, record)
         }
         Command::Replay {
@@ -148,10 +148,6 @@ fn run(command: Command) -> Result<(), EnvError> {
             rounds.max(1),
         ),
     }
-}
-
-fn default_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 fn load(env: &str, task: usize) -> Result<MetaEnv, EnvError> {

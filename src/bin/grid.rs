@@ -1,8 +1,9 @@
 //! `grid`: the experiment grid of a grid file: `plan` prints its jobs and dependencies,
-//! `run` runs them on this machine, `status` reads their logs and outputs.
+//! `run` runs them on this machine, `slurm` submits them to a Slurm cluster, `status` reads
+//! their logs and outputs.
 
 use clap::{Parser, Subcommand};
-use costa::grid::{self, local::Outcome, GridError, JobState, Plan};
+use costa::grid::{self, local::Outcome, slurm, slurm::SlurmOptions, GridError, JobState, Plan};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -27,6 +28,23 @@ enum Command {
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         jobs: usize,
     },
+    /// Write one Slurm batch script per stage (a job array over its jobs not done) and submit
+    /// them with sbatch, each stage after the ones before it (afterok).
+    Slurm {
+        file: PathBuf,
+        /// Partition of every job (default: the cluster's default).
+        #[arg(long)]
+        partition: Option<String>,
+        /// Time limit of every job, HH:MM:SS (default: the partition's).
+        #[arg(long)]
+        time: Option<String>,
+        /// Cores of every job (its --cpus-per-task and --threads).
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 2)]
+        cpus_per_job: usize,
+        /// Write the scripts and print the sbatch commands without submitting.
+        #[arg(long)]
+        dry_run: bool,
+    },
     /// Done, running, failed (with its log's last line), interrupted or pending, per job.
     Status { file: PathBuf },
 }
@@ -45,6 +63,14 @@ fn main() -> ExitCode {
 fn print_all(text: &str) {
     use std::io::Write;
     let _ = std::io::stdout().lock().write_all(text.as_bytes());
+}
+
+/// The directory of this binary, where its siblings (`collect`, `train`, ...) are.
+fn bin_dir() -> PathBuf {
+    std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(PathBuf::from))
+        .unwrap_or_default()
 }
 
 fn summary(plan: &Plan, done: &[bool]) -> String {
@@ -89,12 +115,9 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
         }
         Command::Run { file, jobs } => {
             let plan = grid::plan(&file)?;
-            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let cores = costa::config::available_cores();
             let threads = (cores / jobs).max(1);
-            let bin_dir = std::env::current_exe()
-                .ok()
-                .and_then(|p| p.parent().map(PathBuf::from))
-                .unwrap_or_default();
+            let bin_dir = bin_dir();
             println!(
                 "grid {}: {} jobs, at most {jobs} at once with {threads} threads each ({cores} cores); logs in {}",
                 file.display(),
@@ -134,6 +157,71 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
             } else {
                 ExitCode::SUCCESS
             })
+        }
+        Command::Slurm {
+            file,
+            partition,
+            time,
+            cpus_per_job,
+            dry_run,
+        } => {
+            let plan = grid::plan(&file)?;
+            let done = plan.done();
+            let options = SlurmOptions {
+                partition,
+                time,
+                cpus_per_job,
+            };
+            let work_dir = std::env::current_dir().map_err(|e| GridError::Io {
+                path: ".".into(),
+                message: format!("no working directory: {e}"),
+            })?;
+            let scripts = slurm::write_scripts(&plan, &done, &options, &bin_dir(), &work_dir)?;
+            let mut text = format!(
+                "grid {}: {} jobs, {} done; {} batch scripts in {}\n",
+                file.display(),
+                plan.jobs.len(),
+                done.iter().filter(|&&d| d).count(),
+                scripts.len(),
+                slurm::script_dir(&plan).display()
+            );
+            if scripts.is_empty() {
+                text.push_str("nothing to submit: every job is done\n");
+                print_all(&text);
+                return Ok(ExitCode::SUCCESS);
+            }
+            if dry_run {
+                // Each stage's job id stands as its shell variable.
+                let names: Vec<String> = scripts
+                    .iter()
+                    .map(|s| format!("${}", s.stage.name().replace('-', "_")))
+                    .collect();
+                for (k, script) in scripts.iter().enumerate() {
+                    let args = slurm::sbatch_args(script, &names[..k]).join(" ");
+                    let _ = writeln!(text, "  {}=$(sbatch {args})", &names[k][1..]);
+                }
+                text.push_str("dry run: nothing submitted\n");
+                print_all(&text);
+                return Ok(ExitCode::SUCCESS);
+            }
+            let ids = slurm::submit(&scripts)?;
+            for (script, id) in scripts.iter().zip(&ids) {
+                let _ = writeln!(
+                    text,
+                    "  {:<9} job {id}: array of {} ({})",
+                    script.stage.name(),
+                    script.jobs.len(),
+                    script.path.display()
+                );
+            }
+            let _ = writeln!(
+                text,
+                "submitted; `grid status {}` follows them, logs in {}",
+                file.display(),
+                plan.grid.log_dir().display()
+            );
+            print_all(&text);
+            Ok(ExitCode::SUCCESS)
         }
         Command::Status { file } => {
             let plan = grid::plan(&file)?;

@@ -45,7 +45,7 @@ struct Cli {
     #[arg(long)]
     per_task_only: bool,
     /// Threads for independent work: per-task models, the losses of a CPQ update, evaluation
-    /// episodes (default: all cores).
+    /// episodes (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
 }
@@ -73,7 +73,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let threads = cli
         .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .unwrap_or_else(costa::config::available_cores)
         .max(1);
     // Every matmul runs on one core; the cores go to independent work instead (per-task models,
     // the four losses of a CPQ update, evaluation episodes), which scales better at these

@@ -2,7 +2,7 @@
 //! cores, in dependency order. A job whose outputs are complete is skipped; a failed job stops
 //! its dependants, not the rest.
 
-use super::{GridError, Plan, EXIT_MARK, PID_MARK};
+use super::{GridError, Plan, EXIT_MARK, PID_MARK, RUN_MARK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -144,7 +144,7 @@ fn append(path: &Path, line: &str) -> Result<(), GridError> {
 fn start(plan: &Plan, i: usize, threads: usize, bin_dir: &Path) -> Result<Child, GridError> {
     let log = plan.log(i);
     let line = plan.command(i, bin_dir, Some(threads));
-    append(&log, &format!("{}run {}", super::LOG_MARK, line.join(" ")))?;
+    append(&log, &format!("{RUN_MARK}{}", line.join(" ")))?;
     append(&log, &format!("{PID_MARK}{}", std::process::id()))?;
     let out = std::fs::OpenOptions::new()
         .append(true)

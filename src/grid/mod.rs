@@ -10,6 +10,7 @@
 //! jobs' logs and outputs.
 
 pub mod local;
+pub mod slurm;
 
 use crate::adapt::{AdaptFile, Mode};
 use crate::env::MetaEnv;
@@ -522,23 +523,36 @@ impl Plan {
         let Ok(text) = std::fs::read_to_string(self.log(i)) else {
             return JobState::Pending;
         };
-        let own: Vec<&str> = text.lines().filter(|l| !l.starts_with(LOG_MARK)).collect();
-        let last_line = own.last().map_or(String::new(), |l| l.trim().to_string());
-        match text.lines().rev().find_map(|l| l.strip_prefix(EXIT_MARK)) {
-            Some(status) if status.trim() == "0" => JobState::Failed {
+        // Only the last run counts (a log keeps every run of its job).
+        let lines: Vec<&str> = text.lines().collect();
+        let start = lines
+            .iter()
+            .rposition(|l| l.starts_with(RUN_MARK))
+            .unwrap_or(0);
+        let last_run = &lines[start..];
+        let marked = |mark: &str| last_run.iter().rev().find_map(|l| l.strip_prefix(mark));
+        let last_line = last_run
+            .iter()
+            .rev()
+            .find(|l| !l.starts_with(LOG_MARK))
+            .map_or(String::new(), |l| l.trim().to_string());
+        match marked(EXIT_MARK).map(str::trim) {
+            Some("0") => JobState::Failed {
                 status: "0, but its outputs are incomplete".into(),
                 last_line,
             },
             Some(status) => JobState::Failed {
-                status: status.trim().to_string(),
+                status: status.to_string(),
                 last_line,
             },
             None => {
-                let alive = text
-                    .lines()
-                    .find_map(|l| l.strip_prefix(PID_MARK))
-                    .and_then(|p| p.trim().parse::<u32>().ok())
-                    .is_some_and(|pid| Path::new(&format!("/proc/{pid}")).exists());
+                let alive = match marked(SLURM_MARK) {
+                    // On a cluster the process may be on another node: ask Slurm.
+                    Some(job) => slurm_job_alive(job.trim()),
+                    None => marked(PID_MARK)
+                        .and_then(|p| p.trim().parse::<u32>().ok())
+                        .is_some_and(|pid| Path::new(&format!("/proc/{pid}")).exists()),
+                };
                 if alive {
                     JobState::Running
                 } else {
@@ -566,6 +580,19 @@ pub const LOG_MARK: &str = "grid: ";
 pub const PID_MARK: &str = "grid: pid ";
 /// The line written when a job ends: `grid: exit <status>`.
 pub const EXIT_MARK: &str = "grid: exit ";
+/// The line that names the Slurm job running a job: `grid: slurm <array job>_<task>`.
+pub const SLURM_MARK: &str = "grid: slurm ";
+/// The line that starts each run of a job: `grid: run <command line>`.
+pub const RUN_MARK: &str = "grid: run ";
+
+/// Whether Slurm still knows the job `id` as pending or running (`squeue` prints its state);
+/// without `squeue`, or when it has forgotten the job, it is not alive.
+fn slurm_job_alive(id: &str) -> bool {
+    std::process::Command::new("squeue")
+        .args(["-h", "-o", "%T", "-j", id])
+        .output()
+        .is_ok_and(|out| out.status.success() && !out.stdout.trim_ascii().is_empty())
+}
 
 /// The states of every job of `plan`.
 pub fn status(plan: &Plan) -> Vec<JobState> {

@@ -1,0 +1,189 @@
+//! `grid slurm`: a plan's jobs as one Slurm batch script per stage, a job array over the
+//! stage's jobs that are not done, each stage submitted with `--dependency=afterok` on every
+//! stage submitted before it. A task of an array runs exactly the command `grid run` would,
+//! into the same log, between the same marker lines.
+
+use super::{GridError, Plan, Stage, EXIT_MARK, LOG_MARK, PID_MARK, SLURM_MARK};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// What every batch script asks Slurm for.
+#[derive(Debug, Clone)]
+pub struct SlurmOptions {
+    /// `--partition`, or the cluster's default.
+    pub partition: Option<String>,
+    /// `--time` (HH:MM:SS, or any form sbatch takes), or the partition's default.
+    pub time: Option<String>,
+    /// `--cpus-per-task` of each job, also its `--threads`.
+    pub cpus_per_job: usize,
+}
+
+/// One stage's batch script and the plan's jobs it runs (array task k runs `jobs[k]`).
+#[derive(Debug, Clone)]
+pub struct StageScript {
+    pub stage: Stage,
+    pub path: PathBuf,
+    pub jobs: Vec<usize>,
+}
+
+/// Where the batch scripts go: `<root>/slurm/`.
+pub fn script_dir(plan: &Plan) -> PathBuf {
+    plan.grid.root.join("slurm")
+}
+
+/// `text` as one single-quoted shell word.
+fn quoted(text: &str) -> String {
+    format!("'{}'", text.replace('\'', r"'\''"))
+}
+
+fn io(path: &Path, e: std::io::Error) -> GridError {
+    GridError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes a batch script per stage with jobs not `done` (stages without any get none), for
+/// the binaries in `bin_dir`, run from `work_dir` (the grid file's relative paths resolve
+/// there, as for `grid run`). Returns the scripts in stage order.
+pub fn write_scripts(
+    plan: &Plan,
+    done: &[bool],
+    options: &SlurmOptions,
+    bin_dir: &Path,
+    work_dir: &Path,
+) -> Result<Vec<StageScript>, GridError> {
+    let dir = script_dir(plan);
+    let slurm_logs = work_dir.join(plan.grid.log_dir()).join("slurm");
+    for d in [&dir, &slurm_logs] {
+        std::fs::create_dir_all(d).map_err(|e| io(d, e))?;
+    }
+    let mut scripts = Vec::new();
+    for stage in Stage::ALL {
+        let jobs: Vec<usize> = (0..plan.jobs.len())
+            .filter(|&i| plan.jobs[i].stage == stage && !done[i])
+            .collect();
+        if jobs.is_empty() {
+            continue;
+        }
+        let path = dir.join(format!("{}.sbatch", stage.name()));
+        let text = script(plan, stage, &jobs, options, bin_dir, work_dir, &slurm_logs);
+        crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))?;
+        scripts.push(StageScript { stage, path, jobs });
+    }
+    Ok(scripts)
+}
+
+fn script(
+    plan: &Plan,
+    stage: Stage,
+    jobs: &[usize],
+    options: &SlurmOptions,
+    bin_dir: &Path,
+    work_dir: &Path,
+    slurm_logs: &Path,
+) -> String {
+    let name = stage.name();
+    let mut s = format!(
+        "#!/bin/bash\n# grid {}: stage {name}, {} jobs (written by `grid slurm`: the commands of `grid run`)\n",
+        plan.path.display(),
+        jobs.len()
+    );
+    let mut directive = |line: String| {
+        let _ = writeln!(s, "#SBATCH {line}");
+    };
+    directive(format!("--job-name=costa-{name}"));
+    directive(format!("--array=0-{}", jobs.len() - 1));
+    directive("--ntasks=1".into());
+    directive(format!("--cpus-per-task={}", options.cpus_per_job));
+    directive(format!("--chdir={}", work_dir.display()));
+    directive(format!(
+        "--output={}",
+        slurm_logs.join(format!("{name}-%A_%a.out")).display()
+    ));
+    if let Some(p) = &options.partition {
+        directive(format!("--partition={p}"));
+    }
+    if let Some(t) = &options.time {
+        directive(format!("--time={t}"));
+    }
+    s.push_str("set -u\ncase \"$SLURM_ARRAY_TASK_ID\" in\n");
+    for (k, &i) in jobs.iter().enumerate() {
+        let words: Vec<String> = plan
+            .command(i, bin_dir, Some(options.cpus_per_job))
+            .iter()
+            .map(|w| quoted(w))
+            .collect();
+        let _ = writeln!(
+            s,
+            "  {k}) log={}\n     set -- {} ;;",
+            quoted(&plan.log(i).display().to_string()),
+            words.join(" ")
+        );
+    }
+    let _ = write!(
+        s,
+        r#"  *) echo "grid: no job $SLURM_ARRAY_TASK_ID in this array" >&2; exit 2 ;;
+esac
+printf '%s\n' "{LOG_MARK}run $*" "{PID_MARK}$$" "{SLURM_MARK}${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}" >>"$log"
+"$@" >>"$log" 2>&1 </dev/null
+status=$?
+printf '%s\n' "{EXIT_MARK}$status" >>"$log"
+exit "$status"
+"#
+    );
+    s
+}
+
+/// The `sbatch` arguments that submit `script` after the stages `after` (their job ids).
+pub fn sbatch_args(script: &StageScript, after: &[String]) -> Vec<String> {
+    let mut args = vec!["--parsable".to_string()];
+    if !after.is_empty() {
+        args.push(format!("--dependency=afterok:{}", after.join(":")));
+        args.push("--kill-on-invalid-dep=yes".into());
+    }
+    args.push(script.path.display().to_string());
+    args
+}
+
+/// Submits `scripts` in order, each after every one before it; returns their job ids.
+pub fn submit(scripts: &[StageScript]) -> Result<Vec<String>, GridError> {
+    let mut ids: Vec<String> = Vec::new();
+    for script in scripts {
+        let args = sbatch_args(script, &ids);
+        let out = Command::new("sbatch")
+            .args(&args)
+            .output()
+            .map_err(|e| GridError::Io {
+                path: "sbatch".into(),
+                message: format!("cannot run (is Slurm installed?): {e}"),
+            })?;
+        if !out.status.success() {
+            return Err(GridError::Io {
+                path: script.path.clone(),
+                message: format!(
+                    "sbatch failed ({}): {}{}",
+                    out.status,
+                    String::from_utf8_lossy(&out.stderr).trim(),
+                    if ids.is_empty() {
+                        String::new()
+                    } else {
+                        format!("; stages already submitted: {}", ids.join(", "))
+                    }
+                ),
+            });
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        // `--parsable` prints `jobid` or `jobid;cluster`.
+        let id = text.trim().split(';').next().unwrap_or("").to_string();
+        if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
+            return Err(GridError::Io {
+                path: script.path.clone(),
+                message: format!("sbatch printed no job id: `{}`", text.trim()),
+            });
+        }
+        ids.push(id);
+    }
+    Ok(ids)
+}
