@@ -543,3 +543,69 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
         "{again}"
     );
 }
+
+#[test]
+fn the_estimate_counts_each_jobs_work_from_its_settings() {
+    let dir = temp_dir("grid-estimate");
+    let file = grid_file(&dir, &dir.join("out"), SMOKE);
+    let rates_path = dir.join("rates.toml");
+    std::fs::write(
+        &rates_path,
+        "[robots.cheetah]\ncpo_epoch = 1.0\nper_task_transition_epoch = 1e-3\nencoder_step = 2.0\ncpq_update = 3.0\npolicy_env_step = 1e-2\n",
+    )
+    .unwrap();
+    let plan = grid::plan(&file).unwrap();
+    let rates = grid::estimate::RatesFile::load(&rates_path).unwrap();
+    let rows = grid::estimate::estimate(&plan, &vec![false; plan.jobs.len()], &rates, &rates_path)
+        .unwrap();
+    // The smoke profile on CheetahWalk (300-step episodes, 2 tasks): collection 600:3000:600
+    // (checkpoints at 600, 1200, 1800, 2400: the end is exclusive) at 600 steps per CPO epoch =
+    // 4 epochs, 4 checkpoints x 2 trajectories x 300 = 2400 transitions per task; per-task
+    // models 2 tasks x 2400 x (2 + 2 epochs); encoder 2 x 3
+    // steps; CPQ 2 epochs x 5 steps x 2 tasks, evaluation 2 epochs x 2 episodes x 2 tasks x 300
+    // steps; sids 10 evaluation + 5 x 2 bank episodes per task, 2 tasks x 300 steps. Two seeds.
+    let expected = [
+        (Stage::Collect, 2, 2.0 * 4.0),
+        (Stage::PerTask, 2, 2.0 * 2.0 * 2400.0 * 4.0 * 1e-3),
+        (
+            Stage::Train,
+            2,
+            2.0 * (6.0 * 2.0 + 20.0 * 3.0 + 2400.0 * 1e-2),
+        ),
+        (Stage::Adapt, 2, 2.0 * 20.0 * 2.0 * 300.0 * 1e-2),
+        (Stage::Report, 1, 0.0),
+    ];
+    for (row, (stage, jobs, seconds)) in rows.iter().zip(expected) {
+        assert_eq!((row.stage, row.jobs, row.todo), (stage, jobs, jobs));
+        let hours = seconds / 3600.0;
+        assert!((row.core_hours - hours).abs() < 1e-12, "{row:?}: {hours}");
+    }
+    let out = grid(&["plan", "--rates", rates_path.to_str().unwrap()], &file);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(
+        stdout.contains("  train          2      2          0.1\n"),
+        "{stdout}"
+    );
+
+    // Done jobs count for nothing.
+    let (done_file, _, local) = local_smoke_grid();
+    assert!(local.status.success());
+    let done_plan = grid::plan(done_file).unwrap();
+    let rows =
+        grid::estimate::estimate(&done_plan, &done_plan.done(), &rates, &rates_path).unwrap();
+    assert!(
+        rows.iter().all(|r| r.todo == 0 && r.core_hours == 0.0),
+        "{rows:?}"
+    );
+
+    // A robot without rates is named.
+    std::fs::write(&rates_path, "[robots.ant]\ncpo_epoch = 1.0\nper_task_transition_epoch = 1.0\nencoder_step = 1.0\ncpq_update = 1.0\npolicy_env_step = 1.0\n").unwrap();
+    let out = grid(&["plan", "--rates", rates_path.to_str().unwrap()], &file);
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        err.contains("rates.toml") && err.contains("no rates for robot `cheetah`"),
+        "{err}"
+    );
+}

@@ -3,6 +3,7 @@
 //! their logs and outputs.
 
 use clap::{Parser, Subcommand};
+use costa::grid::estimate::{self, RatesFile};
 use costa::grid::{self, local::Outcome, slurm, slurm::SlurmOptions, GridError, JobState, Plan};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -21,7 +22,13 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Print the jobs, their dependencies and which are done.
-    Plan { file: PathBuf },
+    Plan {
+        file: PathBuf,
+        /// A rates file (assets/grids/rates.toml): add the estimated hours and core-hours of
+        /// the jobs not done, per stage.
+        #[arg(long)]
+        rates: Option<PathBuf>,
+    },
     /// Run the jobs here, at most K at once, each with its share of the cores.
     Run {
         file: PathBuf,
@@ -83,7 +90,7 @@ fn summary(plan: &Plan, done: &[bool]) -> String {
 
 fn run(cli: Cli) -> Result<ExitCode, GridError> {
     match cli.command {
-        Command::Plan { file } => {
+        Command::Plan { file, rates } => {
             let plan = grid::plan(&file)?;
             let done = plan.done();
             let mut text = format!(
@@ -108,6 +115,38 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                         format!(" <- {}", deps.join(", "))
                     },
                     plan.command(i, bin, None).join(" ")
+                );
+            }
+            if let Some(path) = rates {
+                let rates = RatesFile::load(&path)?;
+                let rows = estimate::estimate(&plan, &done, &rates, &path)?;
+                let _ = writeln!(
+                    text,
+                    "estimated core-hours of the jobs not done, from the rates of {} (upper bounds: episodes at full length, datasets at their most transitions):",
+                    path.display()
+                );
+                let _ = writeln!(
+                    text,
+                    "  {:<9} {:>6} {:>6} {:>12}",
+                    "stage", "jobs", "todo", "core-hours"
+                );
+                for r in &rows {
+                    let _ = writeln!(
+                        text,
+                        "  {:<9} {:>6} {:>6} {:>12.1}",
+                        r.stage.name(),
+                        r.jobs,
+                        r.todo,
+                        r.core_hours
+                    );
+                }
+                let _ = writeln!(
+                    text,
+                    "  {:<9} {:>6} {:>6} {:>12.1}",
+                    "all",
+                    plan.jobs.len(),
+                    rows.iter().map(|r| r.todo).sum::<usize>(),
+                    rows.iter().map(|r| r.core_hours).sum::<f64>()
                 );
             }
             print_all(&text);

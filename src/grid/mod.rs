@@ -9,6 +9,7 @@
 //! `local` runs a plan on this machine (a job pool in dependency order); [`status`] reads the
 //! jobs' logs and outputs.
 
+pub mod estimate;
 pub mod local;
 pub mod slurm;
 
@@ -57,7 +58,7 @@ pub enum GridError {
     Io { path: PathBuf, message: String },
 }
 
-fn invalid(path: &Path, key: &str, message: impl Into<String>) -> GridError {
+pub(crate) fn invalid(path: &Path, key: &str, message: impl Into<String>) -> GridError {
     GridError::Invalid {
         path: path.to_path_buf(),
         key: key.to_string(),
@@ -129,7 +130,32 @@ pub struct Job {
     pub threaded: bool,
     /// Indices of the jobs it needs.
     pub deps: Vec<usize>,
+    /// What it works on (none for reports).
+    pub subject: Option<Subject>,
     done: Done,
+}
+
+/// What a job works on: its env, seed (0 for a collection), method and adaptation.
+#[derive(Debug, Clone)]
+pub struct Subject {
+    pub env: String,
+    pub seed: u64,
+    pub method: String,
+    pub mode: Option<Mode>,
+    /// Whether an adaptation is to the env's unseen tasks.
+    pub unseen: bool,
+}
+
+impl Subject {
+    fn new(env: &str, seed: u64, method: &str) -> Subject {
+        Subject {
+            env: env.to_string(),
+            seed,
+            method: method.to_string(),
+            mode: None,
+            unseen: false,
+        }
+    }
 }
 
 /// The jobs of a grid file, dependencies before dependants.
@@ -278,6 +304,7 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                 ]),
                 threaded: true,
                 deps: vec![],
+                subject: Some(Subject::new(env, 0, "")),
                 done: Done::Dataset(data.join(format!("task{task}.hdf5"))),
             });
         }
@@ -304,6 +331,7 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                 args: [train_args.clone(), strings(&["--per-task-only"])].concat(),
                 threaded: true,
                 deps: collects.clone(),
+                subject: Some(Subject::new(env, seed, "costa")),
                 done: Done::PerTask {
                     env: env.clone(),
                     data: data.clone(),
@@ -328,6 +356,7 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                     .concat(),
                     threaded: true,
                     deps: vec![per_task],
+                    subject: Some(Subject::new(env, seed, method)),
                     done: Done::Run {
                         dir: dir.clone(),
                         epochs: settings.cpq.epochs,
@@ -377,6 +406,11 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                         args,
                         threaded: true,
                         deps: vec![train],
+                        subject: Some(Subject {
+                            mode: Some(mode),
+                            unseen,
+                            ..Subject::new(env, seed, method)
+                        }),
                         done: Done::File(file),
                     });
                 }
@@ -428,6 +462,7 @@ fn report_job(id: &str, runs: &[PathBuf], out: &Path, deps: Vec<usize>, inputs: 
         args,
         threaded: false,
         deps,
+        subject: None,
         done: Done::Report {
             out: out.to_path_buf(),
             inputs: inputs.to_vec(),
