@@ -90,6 +90,7 @@ impl TrainedRun {
             o + encoder.latent(),
             a,
         )?;
+        crate::train::cpq::restore_context(&paths.policy(checkpoint), encoder.as_ref())?;
         let bank = match settings.method.encoder {
             EncoderKind::None => None,
             _ => Some(train::load_bank(&paths)?),
@@ -443,11 +444,13 @@ fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Fou
     })
 }
 
-/// Thompson sampling (SPEC section 9): from z = 0, each exploration episode is driven by the
-/// latest encoding with stochastic actions; after episode i the last `context_size`
-/// transitions collected in this task are encoded, and the embedding evaluated after episode
-/// i is the mean of the encodings after episodes 0..i. Returns the episodes too (IDAQ ranks
-/// them).
+/// Thompson sampling (SPEC section 9): from the prior (z = 0; PEARL z ~ N(0, I)), each
+/// exploration episode is driven by the latest encoding with stochastic actions. FOCAL and
+/// COSTA-ts: after episode i the last `context_size` transitions collected in this task are
+/// encoded, and the embedding evaluated after episode i is the mean of the encodings after
+/// episodes 0..i. CORRO and PEARL: the embedding after episode i is that of episode i alone
+/// (PEARL's drawn from its posterior), and it is evaluated. Returns the episodes too (IDAQ
+/// ranks them).
 fn thompson(
     run: &TrainedRun,
     env: &mut Env,
@@ -457,7 +460,19 @@ fn thompson(
     let cfg = &run.settings.adapt;
     let (seed, width) = (run.settings.run.seed, run.width());
     let context_rows = run.settings.encoder.context_size * width;
-    let mut z = vec![0f32; run.encoder.latent()];
+    let latent = run.encoder.latent();
+    // CORRO and PEARL re-encode the last episode alone and act with that embedding (PEARL's a
+    // draw from its posterior); FOCAL and COSTA-ts encode the last context-size transitions
+    // and evaluate the mean of the encodings so far.
+    let last_episode_alone = run.settings.method.encoder.learns_in_cpq();
+    let mut draws = derived_rng(seed, purpose::ADAPT_POSTERIOR, task as u64);
+    let mut noise = || -> Vec<f32> {
+        use rand::Rng;
+        (0..latent)
+            .map(|_| draws.sample(rand_distr::StandardNormal))
+            .collect()
+    };
+    let mut z = run.encoder.prior_embedding(&noise());
     let mut encodings: Vec<Vec<f32>> = Vec::new();
     let mut collected: Vec<f32> = Vec::new();
     let (mut rollouts, mut trajectories, mut curve) = (Vec::new(), Vec::new(), Vec::new());
@@ -471,30 +486,49 @@ fn thompson(
             stochastic: true,
         };
         let index = (task * cfg.exploration_episodes + episode) as u64;
-        let mut noise = derived_rng(seed, purpose::ADAPT_THOMPSON, index);
-        let t = rollout(env, &policy, &mut noise, None);
+        let mut action_noise = derived_rng(seed, purpose::ADAPT_THOMPSON, index);
+        let t = rollout(env, &policy, &mut action_noise, None);
         rollouts.push(t.summary(episode, None, None));
         spent += rollouts[episode].cost;
-        // Only the last context-size transitions are ever encoded.
-        collected.extend_from_slice(&t.rows);
-        collected.drain(..collected.len().saturating_sub(context_rows));
-        z = embed(run.encoder.as_ref(), &collected, width)?;
+        z = if last_episode_alone {
+            let n = t.rows.len() / width;
+            let contexts =
+                candle_core::Tensor::from_slice(&t.rows, (1, n, width), &candle_core::Device::Cpu)?;
+            let draw =
+                candle_core::Tensor::from_vec(noise(), (1, latent), &candle_core::Device::Cpu)?;
+            let (z, _) = run.encoder.cpq_embedding(&contexts, &draw)?;
+            z.flatten_all()?.to_vec1::<f32>()?
+        } else {
+            // Only the last context-size transitions are ever encoded.
+            collected.extend_from_slice(&t.rows);
+            collected.drain(..collected.len().saturating_sub(context_rows));
+            embed(run.encoder.as_ref(), &collected, width)?
+        };
         encodings.push(z.clone());
-        let (eval, traces) = evaluate(run, task, &mean_of(&encodings), threads)?;
+        let evaluated = if last_episode_alone {
+            z.clone()
+        } else {
+            mean_of(&encodings)
+        };
+        let (eval, traces) = evaluate(run, task, &evaluated, threads)?;
         curve.push(CurvePoint {
             episodes: episode + 1,
             reward: eval.reward,
             normalised_cost: eval.normalised_cost,
             cumulative_cost: spent,
         });
-        evaluation = Some((eval, traces));
+        evaluation = Some((eval, traces, evaluated));
         trajectories.push(t);
     }
+    let (evaluation, z) = match evaluation {
+        Some((eval, traces, z)) => (Some((eval, traces)), z),
+        None => (None, vec![0.0; latent]),
+    };
     let found = Found {
         chosen: (0..rollouts.len()).collect(),
         chosen_source_tasks: Vec::new(),
         rollouts,
-        z: mean_of(&encodings),
+        z,
         curve,
         evaluation,
     };

@@ -17,8 +17,22 @@ pub enum EncoderKind {
     Costa,
     /// FOCAL's mean-pooled per-transition encoder trained with L_dml alone.
     Focal,
+    /// CORRO: a per-transition encoder trained with InfoNCE, then frozen, and an attention
+    /// aggregator over its embeddings trained by the critics during CPQ.
+    Corro,
+    /// PEARL: per-transition Gaussian factors multiplied into a posterior, z sampled from it;
+    /// trained by the critics and a KL term during CPQ, no pre-training.
+    Pearl,
     /// No encoder: CPQ on s alone (Vanilla).
     None,
+}
+
+impl EncoderKind {
+    /// Whether the critics' losses train (part of) the encoder during CPQ, so that the CPQ
+    /// stage carries its variables, optimiser and checkpoint.
+    pub fn learns_in_cpq(self) -> bool {
+        matches!(self, EncoderKind::Corro | EncoderKind::Pearl)
+    }
 }
 
 /// The `[method]` section of a method file, recorded in a run's `config.toml`.

@@ -53,6 +53,8 @@ pub mod purpose {
     pub const ADAPT_THOMPSON: u64 = 500;
     /// The oracle's offline context of the test task (index: task).
     pub const ADAPT_ORACLE: u64 = 501;
+    /// A probabilistic encoder's draws of z during Thompson sampling (PEARL), per task.
+    pub const ADAPT_POSTERIOR: u64 = 502;
 }
 
 /// The first env-reset stream of each purpose under a seed (`Env::reseed(seed, first + k)`).

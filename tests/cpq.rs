@@ -211,6 +211,7 @@ fn small_batch(seed: u64) -> CpqBatch {
         costs: m(n, 1).ge(0.6).unwrap().to_dtype(DType::F32).unwrap(),
         dones: m(n, 1).ge(0.9).unwrap().to_dtype(DType::F32).unwrap(),
         episode_ends: m(n, 1).ge(0.8).unwrap().to_dtype(DType::F32).unwrap(),
+        z: None,
     }
 }
 

@@ -245,6 +245,11 @@ pub struct CpqBatch {
     /// 1 where the trajectory ended there, by failure or time limit (n, 1): the cost critic's
     /// cost-to-go is the cost until the episode ends, the quantity the budget b bounds.
     pub episode_ends: Tensor,
+    /// The embedding (1, latent) that `x` and `x_next` were built from, as a leaf, when an
+    /// encoder learns through the critics (CORRO's aggregator, PEARL):
+    /// [`CpqLearner::update_with_z_grad`] then returns the critics' gradient with respect to
+    /// it. `None` when z is a constant of the update (COSTA, FOCAL, Vanilla).
+    pub z: Option<Var>,
 }
 
 /// What one update measured.
@@ -363,6 +368,20 @@ impl CpqLearner {
         cvae: &crate::algo::cvae::Cvae,
         rng: &mut ChaCha8Rng,
     ) -> Result<CpqMetrics> {
+        Ok(self.update_with_z_grad(b, cvae, rng)?.0)
+    }
+
+    /// [`CpqLearner::update`], and when the batch carries its embedding as a leaf
+    /// ([`CpqBatch::z`]) the gradient (1, latent) of the critics' losses (both reward
+    /// critics', CQL included, and the cost critic's) with respect to it: the targets and the
+    /// policy's samples are constants, and the actor's loss contributes nothing (the actor
+    /// sees z detached).
+    pub fn update_with_z_grad(
+        &mut self,
+        b: &CpqBatch,
+        cvae: &crate::algo::cvae::Cvae,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(CpqMetrics, Option<Tensor>)> {
         let cfg = &self.config;
         let (n, _) = b.x.dims2()?;
         let act_dim = self.actor.act_dim;
@@ -508,6 +527,18 @@ impl CpqLearner {
         let (loss_actor, actor_grads, logp, qc_pi) = actor_out?;
         let ((loss_q0, grads_q0), (loss_q1, grads_q1)) = (reward0?, reward1?);
         let (loss_qc, cost_grads) = cost_out?;
+        let z_grad = match &b.z {
+            Some(z) => {
+                let mut sum = z.zeros_like()?;
+                for grads in [&grads_q0, &grads_q1, &cost_grads] {
+                    if let Some(g) = grads.get(z) {
+                        sum = (sum + g)?;
+                    }
+                }
+                Some(sum)
+            }
+            None => None,
+        };
 
         self.actor_opt.step(&self.actor.net.vars(), &actor_grads)?;
         let loss_alpha = temperature_loss(&self.log_alpha, &logp, -(act_dim as f64))?;
@@ -522,7 +553,7 @@ impl CpqLearner {
         for (t, c) in self.targets.iter().zip(&self.critics) {
             soft_update(&t.vars(), &c.vars(), tau)?;
         }
-        Ok(CpqMetrics {
+        let metrics = CpqMetrics {
             actor_loss: loss_actor.to_scalar::<f32>()? as f64,
             reward_critic_loss: (loss_q0.to_scalar::<f32>()? + loss_q1.to_scalar::<f32>()?) as f64,
             cost_critic_loss: loss_qc.to_scalar::<f32>()? as f64,
@@ -534,7 +565,8 @@ impl CpqLearner {
                 .mean_all()?
                 .to_scalar::<f32>()? as f64,
             policy_cost_value: qc_pi.mean_all()?.to_scalar::<f32>()? as f64,
-        })
+        };
+        Ok((metrics, z_grad))
     }
 }
 

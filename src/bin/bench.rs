@@ -39,6 +39,11 @@ enum Command {
         /// sizes, batch, OOD samples), as `train --profile` does.
         #[arg(long, default_value = "paper")]
         profile: String,
+        /// Methods (assets/methods/), measured back to back: each update embeds a context of
+        /// the method's size with its encoder, in the update's graph for CORRO and PEARL
+        /// (their encoder's step included), as a constant otherwise.
+        #[arg(long, value_delimiter = ',', default_value = "costa")]
+        method: Vec<String>,
     },
     /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
     /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
@@ -77,7 +82,10 @@ fn main() -> ExitCode {
             updates,
             sizes,
             profile,
-        } => bench_cpq(threads, updates, sizes, &profile),
+            method,
+        } => method
+            .iter()
+            .try_for_each(|m| bench_cpq(threads, updates, sizes, &profile, m)),
         Command::Encoder {
             threads,
             steps,
@@ -176,15 +184,20 @@ fn bench_cpq(
     updates: usize,
     sizes: Sizes,
     profile: &str,
+    method: &str,
 ) -> candle_core::Result<()> {
+    use costa::train::cpq::EncoderThroughCritics;
     let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
-    let settings = costa::run::TrainSettings::resolve(&meta, profile, "costa", 0)
+    let settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
         .map_err(|e| msg(e.to_string()))?;
+    let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
+        .map_err(|e| msg(e.to_string()))?;
+    let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);
     let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
-    let latent = 16;
+    let latent = encoder.latent();
     let batch_size = config.batch_size;
     let mut rng = derived_rng(0, 0, 0);
     let cvae = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
@@ -216,49 +229,81 @@ fn bench_cpq(
     let dones: Vec<f32> = (0..buf)
         .map(|_| f32::from(u8::from(rng.random_bool(0.01))))
         .collect();
-    let make_batch = |rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<CpqBatch> {
-        let z: Vec<f32> = (0..latent)
-            .map(|_| rng.random_range(-1.0f32..1.0))
-            .collect();
+    // A context of the method's size: (1, n, [s, a, c, s']).
+    let (n, width) = (settings.encoder.context_size, 2 * s_dim + a_dim + 1);
+    let contexts = Tensor::from_vec(normal(&mut rng, n * width), (1, n, width), &Device::Cpu)?;
+    // A batch of s alone; `attach` joins an embedding (1, latent) to every row.
+    let base_batch = |rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<CpqBatch> {
         let rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..buf)).collect();
         let gather = |src: &[f32], w: usize| -> Vec<f32> {
             rows.iter()
                 .flat_map(|&r| src[r * w..(r + 1) * w].iter().copied())
                 .collect()
         };
-        let with_z = |s: Vec<f32>| -> Vec<f32> {
-            s.chunks(s_dim)
-                .flat_map(|row| row.iter().chain(&z).copied().collect::<Vec<_>>())
-                .collect()
-        };
-        let obs = gather(&states, s_dim);
-        let x = with_z(obs.clone());
-        let x_next = with_z(gather(&next_states, s_dim));
+        let obs = Tensor::from_vec(gather(&states, s_dim), (batch_size, s_dim), &Device::Cpu)?;
+        let next = Tensor::from_vec(
+            gather(&next_states, s_dim),
+            (batch_size, s_dim),
+            &Device::Cpu,
+        )?;
         let column = |src: &[f32]| Tensor::from_vec(gather(src, 1), (batch_size, 1), &Device::Cpu);
         Ok(CpqBatch {
-            x: Tensor::from_vec(x, (batch_size, s_dim + latent), &Device::Cpu)?,
-            x_next: Tensor::from_vec(x_next, (batch_size, s_dim + latent), &Device::Cpu)?,
-            obs: Tensor::from_vec(obs, (batch_size, s_dim), &Device::Cpu)?,
+            x: obs.clone(),
+            x_next: next,
+            obs,
             actions: Tensor::from_vec(gather(&actions, a_dim), (batch_size, a_dim), &Device::Cpu)?,
             rewards: column(&rewards)?,
             costs: column(&costs)?,
             dones: column(&dones)?,
             episode_ends: column(&dones)?,
+            z: None,
         })
     };
+    let attach = |mut b: CpqBatch, z: &Tensor| -> candle_core::Result<CpqBatch> {
+        let zs = z.broadcast_as((batch_size, latent))?;
+        b.x = Tensor::cat(&[&b.x, &zs], 1)?;
+        b.x_next = Tensor::cat(&[&b.x_next, &zs], 1)?;
+        Ok(b)
+    };
+    // Timed: the embedding, the update (and the encoder's step); not the batch's gathering.
+    let mut update =
+        |base: CpqBatch, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<()> {
+            match &mut through_critics {
+                Some(t) => {
+                    t.update(
+                        &mut learner,
+                        encoder.as_ref(),
+                        &contexts,
+                        &cvae,
+                        rng,
+                        |leaf| {
+                            let mut b = attach(base, leaf.as_tensor())?;
+                            b.z = Some(leaf.clone());
+                            Ok(b)
+                        },
+                    )
+                    .map_err(|e| msg(e.to_string()))?;
+                }
+                None => {
+                    let z = encoder.encode(&contexts)?.detach();
+                    learner.update(&attach(base, &z)?, &cvae, rng)?;
+                }
+            }
+            Ok(())
+        };
     for _ in 0..3 {
-        let b = make_batch(&mut rng)?;
-        learner.update(&b, &cvae, &mut rng)?;
+        let base = base_batch(&mut rng)?;
+        update(base, &mut rng)?;
     }
     let mut seconds = 0.0;
     for _ in 0..updates {
-        let b = make_batch(&mut rng)?;
-        let t = Instant::now();
-        learner.update(&b, &cvae, &mut rng)?;
-        seconds += t.elapsed().as_secs_f64();
+        let base = base_batch(&mut rng)?;
+        let clock = Instant::now();
+        update(base, &mut rng)?;
+        seconds += clock.elapsed().as_secs_f64();
     }
     println!(
-        "cpq sizes={name} profile={profile} threads={threads} batch={batch_size} {:.2} updates/s",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} {:.2} updates/s",
         updates as f64 / seconds
     );
     Ok(())

@@ -165,14 +165,18 @@ pub fn method_label(method: &str) -> String {
 }
 
 /// The paper's name of a method's adaptation variant (Tables 1 and 2: `COSTA`, `COSTA-ts`,
-/// `COSTA-wo-iid`, `COSTA-wo-trunc`, `COSTA-ts-wo-cc`, `FOCAL`, `FOCAL_oracle`, `IDAQ`) and
-/// the phase (`Adaptation`, or on unseen tasks).
+/// `COSTA-wo-iid`, `COSTA-wo-trunc`, `COSTA-ts-wo-cc`, `FOCAL`, `FOCAL_oracle`, `IDAQ`,
+/// `CORRO`, `PEARL`: their Thompson sampling; their bank modes `-sids`, `-wo-iid`) and the
+/// phase (`Adaptation`, or on unseen tasks).
 pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
     let base = method_label(method);
     let name = match (method, adapt.mode) {
         ("focal", Mode::Ts) => "FOCAL".to_string(),
         ("focal", Mode::Oracle) => "FOCAL_oracle".to_string(),
         ("focal", Mode::Idaq) => "IDAQ".to_string(),
+        // CORRO and PEARL adapt by Thompson sampling in the paper: their plain names.
+        ("corro" | "pearl", Mode::Ts) => base.clone(),
+        ("corro" | "pearl", Mode::Sids) => format!("{base}-sids"),
         (_, Mode::Ts) => match base.split_once("-wo-") {
             Some((head, ablation)) => format!("{head}-ts-wo-{ablation}"),
             None => format!("{base}-ts"),

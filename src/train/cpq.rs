@@ -17,6 +17,11 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 use std::time::Instant;
 
+/// Names of the encoder's CPQ-trained variables in the policy files and the CPQ checkpoint.
+pub const CONTEXT_PREFIX: &str = "context";
+/// Name of their optimiser's state in the CPQ checkpoint.
+const CONTEXT_ADAM: &str = "context.adam";
+
 /// A CPQ batch of transitions `rows` of `data` with embedding `z` joined to s and s'.
 pub fn cpq_batch(data: &Transitions, rows: &[usize], z: &[f32]) -> candle_core::Result<CpqBatch> {
     let (o, a, n) = (data.obs_dim, data.act_dim, rows.len());
@@ -54,7 +59,83 @@ pub fn cpq_batch(data: &Transitions, rows: &[usize], z: &[f32]) -> candle_core::
         // at every episode end (it is compared with the episode budget).
         dones: column(&|r| f32::from(u8::from(data.terminals[r])))?,
         episode_ends: column(&|r| f32::from(u8::from(data.terminals[r] || data.timeouts[r])))?,
+        z: None,
     })
+}
+
+/// A CPQ batch of transitions `rows` of `data` whose embedding is the leaf `z` (1, latent),
+/// broadcast to every row of `[s, z]` and `[s', z]`, so the update returns the critics'
+/// gradient with respect to it (an encoder that learns through the critics).
+pub fn cpq_batch_with_leaf(
+    data: &Transitions,
+    rows: &[usize],
+    z: &candle_core::Var,
+) -> candle_core::Result<CpqBatch> {
+    let mut batch = cpq_batch(data, rows, &[])?;
+    let (n, latent) = (rows.len(), z.dim(1)?);
+    let zs = z.as_tensor().broadcast_as((n, latent))?;
+    batch.x = Tensor::cat(&[&batch.x, &zs], 1)?;
+    batch.x_next = Tensor::cat(&[&batch.x_next, &zs], 1)?;
+    batch.z = Some(z.clone());
+    Ok(batch)
+}
+
+/// The optimiser of an encoder whose embedding the critics train during CPQ (CORRO's
+/// aggregator, PEARL's encoder) and the weight of its own loss term (PEARL's KL). The actor
+/// sees z detached: only the critics' gradient reaches the encoder.
+pub struct EncoderThroughCritics {
+    pub vars: Vec<candle_core::Var>,
+    pub opt: crate::nn::adam::Adam,
+    pub own_loss_weight: f64,
+}
+
+impl EncoderThroughCritics {
+    /// For `encoder`'s [`ContextEncoder::cpq_vars`]; `None` when it has none (z constant).
+    pub fn new<E: ContextEncoder + ?Sized>(
+        encoder: &E,
+        settings: &crate::run::TrainSettings,
+    ) -> Option<Self> {
+        let vars = encoder.cpq_vars();
+        if vars.is_empty() {
+            return None;
+        }
+        let cfg = &settings.encoder;
+        Some(EncoderThroughCritics {
+            opt: crate::nn::adam::Adam::new(&vars, cfg.cpq_encoder_lr),
+            vars,
+            own_loss_weight: cfg.pearl_kl_weight,
+        })
+    }
+
+    /// One CPQ update on the batch `make_batch` builds around the embedding of `contexts`
+    /// (1, n, width) as a leaf, then one step of the encoder on the critics' gradient through z
+    /// (chain rule: the loss `sum(z * dL/dz)` has the critics' gradient in the encoder's
+    /// variables) plus its own weighted loss term.
+    pub fn update<E: ContextEncoder + ?Sized>(
+        &mut self,
+        learner: &mut CpqLearner,
+        encoder: &E,
+        contexts: &Tensor,
+        cvae: &crate::algo::cvae::Cvae,
+        rng: &mut rand_chacha::ChaCha8Rng,
+        make_batch: impl FnOnce(&candle_core::Var) -> candle_core::Result<CpqBatch>,
+    ) -> Result<CpqMetrics, RunError> {
+        let latent = encoder.latent();
+        let draws: Vec<f32> = (0..latent)
+            .map(|_| rng.sample(rand_distr::StandardNormal))
+            .collect();
+        let noise = Tensor::from_vec(draws, (1, latent), &Device::Cpu)?;
+        let (z, own_loss) = encoder.cpq_embedding(contexts, &noise)?;
+        let leaf = candle_core::Var::from_tensor(&z.detach())?;
+        let (metrics, z_grad) = learner.update_with_z_grad(&make_batch(&leaf)?, cvae, rng)?;
+        let z_grad = z_grad.ok_or_else(|| candle_core::Error::Msg("no gradient in z".into()))?;
+        let mut loss = (z * z_grad)?.sum_all()?;
+        if let Some(own) = own_loss {
+            loss = (loss + (own * self.own_loss_weight)?)?;
+        }
+        self.opt.step(&self.vars, &loss.backward()?)?;
+        Ok(metrics)
+    }
 }
 
 /// What the CPQ stage did in this invocation.
@@ -68,7 +149,8 @@ pub struct CpqOutcome {
 
 /// Reads a saved actor (`policy.latest` or `policy.best`) for a policy input of `input`
 /// values (observation and embedding) and `act_dim` actions; a missing, truncated or
-/// misshapen file is an error naming it.
+/// misshapen file is an error naming it. (The encoder's CPQ-trained part beside it:
+/// [`restore_context`].)
 pub fn load_actor(
     path: &std::path::Path,
     settings: &crate::run::TrainSettings,
@@ -89,6 +171,19 @@ pub fn load_actor(
         &checkpoint::named("actor", &actor.net.vars()),
     )?;
     Ok(actor)
+}
+
+/// Sets the encoder's CPQ-trained variables (CORRO's aggregator, PEARL's encoder) from a
+/// policy file; nothing for encoders without any.
+pub fn restore_context<E: ContextEncoder + ?Sized>(
+    path: &std::path::Path,
+    encoder: &E,
+) -> Result<(), RunError> {
+    let vars = checkpoint::named(CONTEXT_PREFIX, &encoder.cpq_vars());
+    if !vars.is_empty() {
+        checkpoint::restore(path, &checkpoint::load(path)?, &vars)?;
+    }
+    Ok(())
 }
 
 /// Stops with [`crate::run::RunPaths::fail`] when an epoch's mean losses (sums over `n`
@@ -148,6 +243,10 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         &mut derived_rng(seed, purpose::CPQ_INIT, 0),
     )?;
     learner.threads = ctx.threads;
+    let mut through_critics = EncoderThroughCritics::new(encoder, settings);
+    // The policy files hold what acting needs: the actor, and the encoder's CPQ-trained part.
+    let mut policy_vars = checkpoint::named("actor", &learner.actor.net.vars());
+    policy_vars.extend(checkpoint::named(CONTEXT_PREFIX, &encoder.cpq_vars()));
     let ckpt = paths.cpq_checkpoint();
     let flat_len = tasks * 2 * episodes;
     let mut start = 0usize;
@@ -158,6 +257,12 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     if ckpt.is_file() {
         let tensors = checkpoint::load(&ckpt)?;
         learner.restore(&ckpt, &tensors)?;
+        if let Some(t) = &mut through_critics {
+            checkpoint::restore(&ckpt, &tensors, &checkpoint::named(CONTEXT_PREFIX, &t.vars))?;
+            t.opt
+                .restore(CONTEXT_ADAM, &tensors)
+                .ok_or_else(|| run_error(&ckpt, "missing the encoder's optimiser state"))?;
+        }
         let counters = checkpoint::read_values(&ckpt, &tensors, "counters", 2)?;
         start = counters[0] as usize;
         let read = |name: &str| checkpoint::read_values(&ckpt, &tensors, name, flat_len);
@@ -177,7 +282,6 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         ));
         policy_ood_shares = checkpoint::read_values(&ckpt, &tensors, "ood.latest", tasks)?;
     }
-    let actor_vars = checkpoint::named("actor", &learner.actor.net.vars());
     let mut header = String::from(
         "epoch,updates,update_seconds,actor_loss,reward_critic_loss,cost_critic_loss,alpha,ood_share",
     );
@@ -204,9 +308,20 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
                     .collect();
                 let context =
                     context::sample_context(data, settings.encoder.context_size, &mut rng);
-                let z = embed(encoder, &context, width)?;
-                let batch = cpq_batch(data, &rows, &z)?;
-                let m = learner.update(&batch, &models[task].cvae, &mut rng)?;
+                let cvae = &models[task].cvae;
+                let m = match &mut through_critics {
+                    Some(t) => {
+                        let n = context.len() / width;
+                        let contexts = Tensor::from_slice(&context, (1, n, width), &Device::Cpu)?;
+                        t.update(&mut learner, encoder, &contexts, cvae, &mut rng, |leaf| {
+                            cpq_batch_with_leaf(data, &rows, leaf)
+                        })?
+                    }
+                    None => {
+                        let z = embed(encoder, &context, width)?;
+                        learner.update(&cpq_batch(data, &rows, &z)?, cvae, &mut rng)?
+                    }
+                };
                 sum.actor_loss += m.actor_loss;
                 sum.reward_critic_loss += m.reward_critic_loss;
                 sum.cost_critic_loss += m.cost_critic_loss;
@@ -225,12 +340,12 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         let eval = evaluate(ctx, &learner.actor, encoder, epoch)?;
         checkpoint::save(
             &paths.policy_latest(),
-            &checkpoint::collect(&actor_vars, vec![]),
+            &checkpoint::collect(&policy_vars, vec![]),
         )?;
         if best.as_ref().is_none_or(|b| eval.badness() < b.badness()) {
             checkpoint::save(
                 &paths.policy_best(),
-                &checkpoint::collect(&actor_vars, vec![]),
+                &checkpoint::collect(&policy_vars, vec![]),
             )?;
             best = Some(eval.clone());
         }
@@ -238,6 +353,14 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         policy_ood_shares = per_task.iter().map(|t| t.2 / steps).collect();
         let best_eval = best.as_ref().expect("set above");
         let mut extra = learner.state()?;
+        if let Some(t) = &through_critics {
+            extra.extend(
+                checkpoint::named(CONTEXT_PREFIX, &t.vars)
+                    .into_iter()
+                    .map(|(name, v)| (name, v.as_tensor().clone())),
+            );
+            extra.extend(t.opt.state(CONTEXT_ADAM)?);
+        }
         extra.push(checkpoint::values(
             "counters",
             &[epoch as f64, best_eval.epoch as f64],

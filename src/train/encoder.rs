@@ -5,7 +5,9 @@
 use super::per_task::TaskModels;
 use super::progress::ProgressCsv;
 use crate::algo::cost_model;
+use crate::algo::encoder::corro::{self, CorroEncoder};
 use crate::algo::encoder::focal::{self, MeanPoolEncoder};
+use crate::algo::encoder::pearl::PearlEncoder;
 use crate::algo::encoder::{
     self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape, NoContext,
 };
@@ -41,8 +43,27 @@ fn fresh_encoder(
             cfg.latent,
             &mut rng,
         )?),
+        EncoderKind::Corro => EncoderNets::Corro(CorroEncoder::new(
+            width,
+            &cfg.hidden,
+            &cfg.aggregator_hidden,
+            cfg.latent,
+            &mut rng,
+        )?),
+        EncoderKind::Pearl => {
+            EncoderNets::Pearl(PearlEncoder::new(width, &cfg.hidden, cfg.latent, &mut rng)?)
+        }
         EncoderKind::None => EncoderNets::None,
     })
+}
+
+/// A fresh encoder of the run's method, initialised from its seed (benchmarks and tests).
+pub fn new_encoder(
+    settings: &TrainSettings,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<Box<dyn ContextEncoder>, RunError> {
+    Ok(fresh_encoder(settings, obs_dim, act_dim)?.into_encoder())
 }
 
 /// The networks the encoder stage trains, per encoder kind.
@@ -54,6 +75,10 @@ pub enum EncoderNets {
     },
     /// FOCAL's mean-pooled encoder.
     Focal(MeanPoolEncoder),
+    /// CORRO's transition encoder (trained here, by InfoNCE) and aggregator (trained in CPQ).
+    Corro(CorroEncoder),
+    /// PEARL's encoder: nothing to train here (the critics train it in CPQ).
+    Pearl(PearlEncoder),
     /// Vanilla: nothing to train.
     None,
 }
@@ -64,6 +89,8 @@ impl EncoderNets {
         match self {
             EncoderNets::Costa { encoder, .. } => encoder,
             EncoderNets::Focal(encoder) => encoder,
+            EncoderNets::Corro(encoder) => encoder,
+            EncoderNets::Pearl(encoder) => encoder,
             EncoderNets::None => &NoContext,
         }
     }
@@ -72,10 +99,12 @@ impl EncoderNets {
         match self {
             EncoderNets::Costa { encoder, .. } => Box::new(encoder),
             EncoderNets::Focal(encoder) => Box::new(encoder),
+            EncoderNets::Corro(encoder) => Box::new(encoder),
+            EncoderNets::Pearl(encoder) => Box::new(encoder),
             EncoderNets::None => Box::new(NoContext),
         }
     }
-    /// The encoder's variables, then the decoder's: the optimiser's and the checkpoint's order.
+    /// The encoder's variables, then the decoder's: the checkpoint's order.
     pub fn named_vars(&self) -> Vec<(String, Var)> {
         let mut named = checkpoint::named("encoder", &self.encoder().vars());
         if let EncoderNets::Costa { decoder, .. } = self {
@@ -83,9 +112,14 @@ impl EncoderNets {
         }
         named
     }
-    /// [`EncoderNets::named_vars`] without the names.
+    /// What this stage trains, in [`EncoderNets::named_vars`]'s order: everything but CORRO's
+    /// aggregator and PEARL's encoder (the critics train those in CPQ).
     pub fn vars(&self) -> Vec<Var> {
-        self.named_vars().into_iter().map(|(_, v)| v).collect()
+        match self {
+            EncoderNets::Corro(encoder) => encoder.transition.vars(),
+            EncoderNets::Pearl(_) => Vec::new(),
+            _ => self.named_vars().into_iter().map(|(_, v)| v).collect(),
+        }
     }
 }
 
@@ -118,7 +152,8 @@ pub fn load_encoder(
 }
 
 /// One AdamW step of the encoder (and its cost decoder) on a fresh meta-batch: Eq. 7 for
-/// COSTA, L_dml for FOCAL; `opt` holds [`EncoderNets::vars`]. Returns the losses of the step.
+/// COSTA, L_dml for FOCAL, InfoNCE on single transitions for CORRO; `opt` holds
+/// [`EncoderNets::vars`]. Returns the losses of the step.
 pub fn encoder_step(
     nets: &EncoderNets,
     opt: &mut Adam,
@@ -127,6 +162,11 @@ pub fn encoder_step(
     rng: &mut ChaCha8Rng,
 ) -> Result<encoder::EncoderLosses, RunError> {
     let (datasets, table) = (data.datasets, data.table);
+    if let EncoderNets::Corro(encoder) = nets {
+        let losses = corro_losses(encoder, datasets, cfg, rng)?;
+        opt.step(&nets.vars(), &losses.total.backward()?)?;
+        return Ok(losses);
+    }
     let shape = MetaBatchShape {
         per_task: cfg.meta_batch,
         obs_dim: datasets[0].obs_dim,
@@ -162,12 +202,64 @@ pub fn encoder_step(
         EncoderNets::Focal(encoder) => {
             focal::focal_losses(encoder, &contexts, shape, &cfg.losses())?
         }
-        EncoderNets::None => {
-            return Err(candle_core::Error::Msg("Vanilla has no encoder to train".into()).into())
+        EncoderNets::None | EncoderNets::Pearl(_) | EncoderNets::Corro(_) => {
+            return Err(candle_core::Error::Msg("no encoder to pre-train".into()).into())
         }
     };
     opt.step(&nets.vars(), &losses.total.backward()?)?;
     Ok(losses)
+}
+
+/// CORRO's InfoNCE on single transitions: per task `infonce_anchors` anchors, each with a
+/// positive of its own task and `infonce_negatives` transitions of the other tasks (each
+/// drawn from a uniformly chosen other task). Reported as the total (the other terms are 0).
+fn corro_losses(
+    encoder: &CorroEncoder,
+    datasets: &[Transitions],
+    cfg: &EncoderConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<encoder::EncoderLosses, RunError> {
+    use rand::Rng;
+    let tasks = datasets.len();
+    if tasks < 2 {
+        return Err(candle_core::Error::Msg("CORRO's negatives need two tasks".into()).into());
+    }
+    let (a, k) = (cfg.infonce_anchors, cfg.infonce_negatives);
+    let width = transition_width(datasets[0].obs_dim, datasets[0].act_dim);
+    let (mut anchors, mut positives, mut negatives) = (Vec::new(), Vec::new(), Vec::new());
+    for (task, data) in datasets.iter().enumerate() {
+        let rows = |ix: &[usize]| context::context_rows(data, ix, &data.costs);
+        anchors.extend(rows(&context::sample_indices(data.len(), a, rng)));
+        positives.extend(rows(&context::sample_indices(data.len(), a, rng)));
+        for _ in 0..a * k {
+            let other = (task + rng.random_range(1..tasks)) % tasks;
+            let d = &datasets[other];
+            negatives.extend(context::context_rows(
+                d,
+                &[rng.random_range(0..d.len())],
+                &d.costs,
+            ));
+        }
+    }
+    let embed = |rows: Vec<f32>| -> candle_core::Result<Tensor> {
+        let n = rows.len() / width;
+        let t = Tensor::from_vec(rows, (1, n, width), &Device::Cpu)?;
+        encoder.transition.transition_embeddings(&t)?.squeeze(0)
+    };
+    let latent = encoder.latent();
+    let negatives = embed(negatives)?.reshape((tasks * a, k, latent))?;
+    let total = corro::info_nce(
+        &embed(anchors)?,
+        &embed(positives)?,
+        &negatives,
+        cfg.infonce_temperature,
+    )?;
+    Ok(encoder::EncoderLosses {
+        dml: 0.0,
+        cc: 0.0,
+        dec: 0.0,
+        total,
+    })
 }
 
 /// `table[i][j]`: task i's cost-model labels of every transition of task j (the data's own
@@ -260,6 +352,11 @@ pub fn train_encoder(
     let cfg = &settings.encoder;
     let seed = settings.run.seed;
     let nets = fresh_encoder(settings, o, a)?;
+    if let EncoderNets::Pearl(_) = nets {
+        // No pre-training: the CPQ stage starts from the initialisation.
+        save_encoder(paths, &nets)?;
+        return Ok(nets.into_encoder());
+    }
     let named = nets.named_vars();
     let mut opt = Adam::with_weight_decay(&nets.vars(), cfg.lr, cfg.weight_decay);
     let ckpt = paths.encoder_checkpoint();
@@ -328,13 +425,16 @@ pub fn train_encoder(
         ));
         bar.inc();
     }
-    checkpoint::save(
-        &paths.encoder(),
-        &checkpoint::collect(
-            &checkpoint::named("encoder", &nets.encoder().vars()),
-            vec![],
-        ),
-    )?;
+    save_encoder(paths, &nets)?;
     bar.finish();
     Ok(nets.into_encoder())
+}
+
+/// Writes the encoder stage's result (its trained encoder, without the cost decoder).
+fn save_encoder(paths: &RunPaths, nets: &EncoderNets) -> Result<(), RunError> {
+    let named = checkpoint::named("encoder", &nets.encoder().vars());
+    Ok(checkpoint::save(
+        &paths.encoder(),
+        &checkpoint::collect(&named, vec![]),
+    )?)
 }

@@ -232,6 +232,9 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     for policy in [paths.policy_latest(), paths.policy_best()] {
         cpq::load_actor(&policy, &ctx.settings, input, ctx.act_dim())?;
     }
+    // The bank and the figures below use the encoder as the final policy does (when CPQ was
+    // skipped, its CPQ-trained part is read back).
+    cpq::restore_context(&paths.policy_latest(), encoder.as_ref())?;
     let has_encoder = ctx.settings.method.encoder != EncoderKind::None;
     let tasks = ctx.datasets.len();
     let bank_ok = || {

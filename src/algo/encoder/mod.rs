@@ -3,8 +3,10 @@
 //! cost-aware attention encoder in `cost_aware.rs`, FOCAL's in `focal.rs`; Vanilla has
 //! [`NoContext`].
 
+pub mod corro;
 pub mod cost_aware;
 pub mod focal;
+pub mod pearl;
 
 pub use cost_aware::{
     cc_loss, encoder_losses, model_relabelling, relabel, AttentionEncoder, CostDecoder,
@@ -24,6 +26,27 @@ pub trait ContextEncoder {
     fn vars(&self) -> Vec<Var>;
     /// Size of an embedding.
     fn latent(&self) -> usize;
+    /// The variables the critics' losses train during CPQ (CORRO's aggregator, PEARL's whole
+    /// encoder); empty when z is a constant of the CPQ update.
+    fn cpq_vars(&self) -> Vec<Var> {
+        Vec::new()
+    }
+    /// The embedding a CPQ update (or a Thompson-sampling episode) acts with, for contexts
+    /// (B, n, width), with its graph into [`ContextEncoder::cpq_vars`], and the encoder's own
+    /// loss term beside the critics' (PEARL's KL to the prior); `noise` (B, latent) ~ N(0, I)
+    /// is used by probabilistic encoders only. Deterministic encoders: their embedding.
+    fn cpq_embedding(
+        &self,
+        contexts: &Tensor,
+        _noise: &Tensor,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        Ok((self.encode(contexts)?, None))
+    }
+    /// The embedding before any context (Thompson sampling's first episode): zeros, or for a
+    /// probabilistic encoder a draw `noise` from its prior N(0, I).
+    fn prior_embedding(&self, noise: &[f32]) -> Vec<f32> {
+        vec![0.0; noise.len()]
+    }
 }
 
 /// No encoder (Vanilla): embeddings of width 0, so the policy and the critics see s alone.
@@ -184,6 +207,18 @@ pub struct EncoderConfig {
     pub alpha_dml: f64,
     pub alpha_cc: f64,
     pub alpha_dec: f64,
+    /// CORRO's InfoNCE: anchors per task and step, negatives per anchor (transitions of the
+    /// other tasks), the scores' temperature.
+    pub infonce_anchors: usize,
+    pub infonce_negatives: usize,
+    pub infonce_temperature: f64,
+    /// Hidden sizes of CORRO's attention aggregator over transition embeddings.
+    pub aggregator_hidden: Vec<usize>,
+    /// Adam's learning rate for the encoder parts trained by the critics during CPQ (CORRO's
+    /// aggregator, PEARL's encoder).
+    pub cpq_encoder_lr: f64,
+    /// Weight of PEARL's KL(posterior || N(0, I)) in its CPQ-stage loss.
+    pub pearl_kl_weight: f64,
 }
 
 impl EncoderConfig {
@@ -193,7 +228,12 @@ impl EncoderConfig {
         if self.hidden.contains(&0) || self.decoder_hidden.contains(&0) {
             return bad("hidden", "layer sizes must be >= 1");
         }
+        if self.aggregator_hidden.contains(&0) {
+            return bad("aggregator_hidden", "layer sizes must be >= 1");
+        }
         check::counts(&[
+            ("infonce_anchors", self.infonce_anchors),
+            ("infonce_negatives", self.infonce_negatives),
             ("latent", self.latent),
             ("context_size", self.context_size),
             ("epochs", self.epochs),
@@ -205,7 +245,11 @@ impl EncoderConfig {
                 "must be >= 2 (L_dml needs pairs of the same task)",
             );
         }
-        check::positive(&[("lr", self.lr)])?;
+        check::positive(&[
+            ("lr", self.lr),
+            ("cpq_encoder_lr", self.cpq_encoder_lr),
+            ("infonce_temperature", self.infonce_temperature),
+        ])?;
         if !(0.0..=1.0).contains(&self.lr_decay_factor) || self.lr_decay_factor == 0.0 {
             return bad("lr_decay_factor", "must be in (0, 1]");
         }
@@ -217,6 +261,7 @@ impl EncoderConfig {
             ("alpha_cc", self.alpha_cc),
             ("alpha_dec", self.alpha_dec),
             ("weight_decay", self.weight_decay),
+            ("pearl_kl_weight", self.pearl_kl_weight),
         ])
     }
 
