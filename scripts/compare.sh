@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Every method of Tables 1 and 2 on one env: the datasets of PROFILE, then per seed COSTA and
-# its ablations (costa-wo-dml, costa-wo-cc), FOCAL and Vanilla trained on the same data (the
-# per-task models are trained once per seed and shared), every adaptation mode of each, and
-# the report over all of them (Table 1: COSTA, FOCAL, FOCAL_oracle, IDAQ, Vanilla; Table 2:
+# its ablations (costa-wo-dml, costa-wo-cc), FOCAL, CORRO, PEARL and Vanilla trained on the
+# same data (the per-task models are trained once per seed and shared), every adaptation mode
+# of each, and the report over all of them (Table 1: COSTA, FOCAL, FOCAL_oracle, IDAQ, CORRO,
+# PEARL, Vanilla; Table 2:
 # COSTA, COSTA-ts, COSTA-wo-iid, COSTA-wo-dml, COSTA-wo-cc, COSTA-wo-trunc, COSTA-ts-wo-cc).
 # Usage: scripts/compare.sh ENV PROFILE SEEDS, e.g. scripts/compare.sh cheetah-walk demo 1.
 # Every stage resumes or is skipped when done, so an interrupted comparison continues.
@@ -25,7 +26,7 @@ fi
 runs=()
 for ((seed = 0; seed < seeds; seed++)); do
   # method, then the adapt invocations (modes) it is reported with.
-  for method in costa costa-wo-dml costa-wo-cc focal vanilla; do
+  for method in costa costa-wo-dml costa-wo-cc focal corro pearl vanilla; do
     run=$root/$method/seed$seed
     $bin/train --env "$env" --profile "$profile" --method "$method" --seed "$seed" \
       --data "$data" --out "$run"
@@ -45,6 +46,8 @@ for ((seed = 0; seed < seeds; seed++)); do
         $bin/adapt --run "$run" --mode ts
         $bin/adapt --run "$run" --mode oracle --data "$data"
         $bin/adapt --run "$run" --mode idaq ;;
+      corro | pearl)
+        $bin/adapt --run "$run" --mode ts ;;
       vanilla) ;;
     esac
     runs+=("$run")

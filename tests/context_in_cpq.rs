@@ -283,6 +283,12 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
         for out in [&a, &b] {
             let done = train(None, out, method).output().unwrap();
             assert!(done.status.success(), "{method}: {}", text(&done.stderr));
+            let stdout = text(&done.stdout);
+            assert_eq!(
+                stdout.contains("posterior mean sigma^2 on offline contexts: "),
+                method == "pearl",
+                "{stdout}"
+            );
         }
         let (fa, fb) = (deterministic_files(&a), deterministic_files(&b));
         assert_eq!(fa.len(), fb.len());

@@ -177,6 +177,9 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
             "  encoder between/within distance ratio: offline contexts {offline:.2}, relabelled contexts {relabelled:.2}"
         );
     }
+    if let Some(variance) = report.posterior_variance {
+        println!("  posterior mean sigma^2 on offline contexts: {variance:.4e}");
+    }
     let cpq = &report.cpq;
     let eval = &cpq.eval;
     for (label, e) in [

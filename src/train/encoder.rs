@@ -334,6 +334,28 @@ pub fn separation<E: ContextEncoder + ?Sized>(
     Ok((ratio_offline, ratio_relabelled))
 }
 
+/// The mean posterior variance of a probabilistic encoder (PEARL) over `meta_batch` offline
+/// contexts per task; `None` for deterministic encoders.
+pub fn mean_posterior_variance<E: ContextEncoder + ?Sized>(
+    encoder: &E,
+    datasets: &[Transitions],
+    cfg: &EncoderConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<f64>, RunError> {
+    let (o, a) = (datasets[0].obs_dim, datasets[0].act_dim);
+    let (m, n, width) = (cfg.meta_batch, cfg.context_size, transition_width(o, a));
+    let (mut sum, mut count) = (0.0, 0usize);
+    for contexts in meta_batch(datasets, m, n, rng) {
+        let t = Tensor::from_vec(contexts, (m, n, width), &Device::Cpu)?;
+        let Some(variance) = encoder.posterior_variance(&t)? else {
+            return Ok(None);
+        };
+        sum += variance.sum_all()?.to_scalar::<f32>()? as f64;
+        count += variance.elem_count();
+    }
+    Ok(Some(sum / count.max(1) as f64))
+}
+
 /// Whether the run's encoder stage has nothing left to do.
 pub fn encoder_done(ctx: &RunContext) -> bool {
     ctx.settings.method.encoder == EncoderKind::None || ctx.paths.encoder().is_file()

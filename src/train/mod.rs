@@ -121,6 +121,8 @@ pub struct TrainReport {
     /// Final encoder's between/within ratio on offline and on relabelled contexts (none for
     /// Vanilla).
     pub separation: Option<(f64, f64)>,
+    /// A probabilistic encoder's (PEARL's) mean posterior variance on offline contexts.
+    pub posterior_variance: Option<f64>,
     pub cpq: cpq::CpqOutcome,
 }
 
@@ -255,12 +257,19 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     } else {
         None
     };
+    let posterior_variance = encoder::mean_posterior_variance(
+        encoder.as_ref(),
+        &ctx.datasets,
+        &ctx.settings.encoder,
+        &mut rng,
+    )?;
     Ok(TrainReport {
         settings: ctx.settings,
         stages,
         per_task,
         per_task_dir: ctx.per_task.root.clone(),
         separation,
+        posterior_variance,
         cpq,
     })
 }

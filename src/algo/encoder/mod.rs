@@ -42,6 +42,11 @@ pub trait ContextEncoder {
     ) -> Result<(Tensor, Option<Tensor>)> {
         Ok((self.encode(contexts)?, None))
     }
+    /// The posterior variances (B, latent) of contexts (B, n, width), for a probabilistic
+    /// encoder (PEARL); `None` for deterministic ones.
+    fn posterior_variance(&self, _contexts: &Tensor) -> Result<Option<Tensor>> {
+        Ok(None)
+    }
     /// The embedding before any context (Thompson sampling's first episode): zeros, or for a
     /// probabilistic encoder a draw `noise` from its prior N(0, I).
     fn prior_embedding(&self, noise: &[f32]) -> Vec<f32> {

@@ -138,6 +138,10 @@ impl ContextEncoder for PearlEncoder {
         Ok((posterior.sample(noise)?, Some(kl_to_prior(&posterior)?)))
     }
 
+    fn posterior_variance(&self, contexts: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(self.posterior(contexts)?.variance))
+    }
+
     fn prior_embedding(&self, noise: &[f32]) -> Vec<f32> {
         noise.to_vec()
     }
