@@ -308,13 +308,19 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
         let frozen = all.len() - in_cpq.len();
         let final_values = var_values(&all);
         let moved = |i: usize| final_values[i] != stage[&format!("encoder.{i}")];
-        assert!((0..frozen).all(|i| !moved(i)), "{method}: the frozen part moved");
+        assert!(
+            (0..frozen).all(|i| !moved(i)),
+            "{method}: the frozen part moved"
+        );
         let trained: Vec<usize> = (frozen..all.len()).filter(|&i| moved(i)).collect();
         if method == "pearl" {
             assert_eq!(trained.len(), all.len(), "PEARL: every variable moves");
         } else {
             // The aggregator as a whole (a ReLU unit dead on every embedding keeps its bias).
-            assert!(trained.len() * 2 > all.len() - frozen, "{method}: {trained:?}");
+            assert!(
+                trained.len() * 2 > all.len() - frozen,
+                "{method}: {trained:?}"
+            );
         }
         assert_eq!(frozen, if method == "corro" { 12 } else { 0 });
         // Thompson sampling adapts with it.

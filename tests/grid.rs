@@ -580,6 +580,27 @@ fn the_estimate_counts_each_jobs_work_from_its_settings() {
         let hours = seconds / 3600.0;
         assert!((row.core_hours - hours).abs() < 1e-12, "{row:?}: {hours}");
     }
+    // Thompson sampling: 10 exploration episodes, each followed by 10 evaluation episodes.
+    let ts = grid_file(
+        &dir,
+        &dir.join("out"),
+        &SMOKE.replace("[\"sids\"]", "[\"ts\"]"),
+    );
+    let ts_plan = grid::plan(&ts).unwrap();
+    let rows = grid::estimate::estimate(
+        &ts_plan,
+        &vec![false; ts_plan.jobs.len()],
+        &rates,
+        &rates_path,
+    )
+    .unwrap();
+    let hours = 2.0 * (10.0 * 11.0) * 2.0 * 300.0 * 1e-2 / 3600.0;
+    assert!(
+        (rows[3].core_hours - hours).abs() < 1e-12,
+        "{:?}: {hours}",
+        rows[3]
+    );
+    let file = grid_file(&dir, &dir.join("out"), SMOKE);
     let out = grid(&["plan", "--rates", rates_path.to_str().unwrap()], &file);
     let stdout = text(&out.stdout);
     assert!(out.status.success(), "{}", text(&out.stderr));

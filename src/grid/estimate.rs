@@ -93,15 +93,19 @@ impl RatesFile {
     }
 }
 
-/// Episodes an adaptation in `mode` runs per test task, its evaluation included.
+/// Episodes an adaptation in `mode` runs per test task, its evaluations included: the bank
+/// modes a rollout per bank entry, then the evaluation of z*; Thompson sampling its
+/// exploration episodes with an evaluation after each (the curve; the last is z*'s); IDAQ the
+/// same, then z*'s own evaluation; the oracle z*'s evaluation alone.
 fn adaptation_episodes(mode: Mode, settings: &TrainSettings, train_tasks: usize) -> usize {
     let a = &settings.adapt;
-    a.eval_episodes
-        + match mode {
-            Mode::Sids | Mode::Avg => a.bank_per_task * train_tasks,
-            Mode::Ts | Mode::Idaq => a.exploration_episodes,
-            Mode::Oracle => 0,
-        }
+    let exploring = a.exploration_episodes * (1 + a.eval_episodes);
+    match mode {
+        Mode::Sids | Mode::Avg => a.bank_per_task * train_tasks + a.eval_episodes,
+        Mode::Ts => exploring,
+        Mode::Idaq => exploring + a.eval_episodes,
+        Mode::Oracle => a.eval_episodes,
+    }
 }
 
 /// The work of job `job` of `plan`.
