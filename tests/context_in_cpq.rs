@@ -5,11 +5,11 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
+use costa::algo::cpq::{CpqBatch, CpqLearner};
 use costa::algo::encoder::corro::info_nce;
 use costa::algo::encoder::pearl::{kl_to_prior, product_of_gaussians, Posterior};
 use costa::rng::derived_rng;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
@@ -110,24 +110,7 @@ fn info_nce_by_hand_on_a_tiny_batch() {
 /// critics ignore the embedding (their weights from z are zero), so the critics' losses
 /// depend on z only through the critics' own inputs.
 fn learner(seed: u64) -> (CpqLearner, costa::algo::cvae::Cvae) {
-    use costa::algo::cvae::{Cvae, CvaeConfig};
-    let mut rng = derived_rng(seed, 0, 0);
-    let cvae_cfg = CvaeConfig {
-        hidden: vec![16],
-        latent: 4,
-        log_std_range: [-4.0, 15.0],
-        kl_weight: 0.01,
-        lr: 1e-3,
-        batch_size: 8,
-        epochs: 1,
-    };
-    let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
-    let mut config: CpqConfig =
-        costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
-    config.hidden = vec![32, 32];
-    config.ood_samples = 4;
-    config.kl_threshold = 0.5;
-    let learner = CpqLearner::new(3 + 2, 2, config, 10.0, 300.0, &mut rng).unwrap();
+    let (learner, cvae) = common::small_learner(seed);
     let zero_rows = |weight: &Var, rows: std::ops::Range<usize>| {
         let mut w = weight.as_tensor().to_vec2::<f32>().unwrap();
         for r in rows {
@@ -233,32 +216,6 @@ fn train(home: Option<&Path>, out: &Path, method: &str) -> Command {
     cmd
 }
 
-/// Every `.json` and `.safetensors` file of a run directory, with its bytes (none depends on
-/// timing).
-fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        entries.sort();
-        for p in entries {
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p
-                .extension()
-                .is_some_and(|x| x == "safetensors" || x == "json")
-            {
-                let name = p.strip_prefix(root).unwrap().display().to_string();
-                out.push((name, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(dir, dir, &mut out);
-    out
-}
-
 /// The tensors of a safetensors file, flattened, by name.
 fn tensors(path: &Path) -> std::collections::HashMap<String, Vec<f32>> {
     costa::nn::checkpoint::load(path)
@@ -290,7 +247,10 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
                 "{stdout}"
             );
         }
-        let (fa, fb) = (deterministic_files(&a), deterministic_files(&b));
+        let (fa, fb) = (
+            common::deterministic_files(&a),
+            common::deterministic_files(&b),
+        );
         assert_eq!(fa.len(), fb.len());
         for ((name, x), (_, y)) in fa.iter().zip(&fb) {
             assert!(
@@ -401,7 +361,10 @@ fn corro_and_pearl_resume_after_kill_to_the_uninterrupted_result() {
             "{}",
             text(&uninterrupted.stderr)
         );
-        let (fk, fw) = (deterministic_files(&killed), deterministic_files(&whole));
+        let (fk, fw) = (
+            common::deterministic_files(&killed),
+            common::deterministic_files(&whole),
+        );
         assert_eq!(fk.len(), fw.len());
         for ((name, x), (_, y)) in fk.iter().zip(&fw) {
             assert!(

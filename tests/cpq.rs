@@ -1,6 +1,9 @@
 //! CPQ's pieces (SPEC section 7) against hand computations, and the OOD penalty moving Q_c.
 
+mod common;
+
 use candle_core::{DType, Device, Tensor, Var};
+use common::small_learner;
 use costa::algo::cpq::*;
 use costa::nn::{adam::Adam, Activation, Mlp};
 use costa::rng::derived_rng;
@@ -168,30 +171,6 @@ fn actor_samples_are_squashed_and_reproducible() {
     assert_eq!(lp1.dims(), &[7]);
     let det = values(&actor.deterministic(&x).unwrap());
     assert!(det.iter().all(|a| a.abs() < 1.0));
-}
-
-fn small_learner(seed: u64) -> (CpqLearner, costa::algo::cvae::Cvae) {
-    use costa::algo::cvae::{Cvae, CvaeConfig};
-    let mut rng = derived_rng(seed, 0, 0);
-    let cvae_cfg = CvaeConfig {
-        hidden: vec![16],
-        latent: 4,
-        log_std_range: [-4.0, 15.0],
-        kl_weight: 0.01,
-        lr: 1e-3,
-        batch_size: 8,
-        epochs: 1,
-    };
-    let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
-    let mut config: CpqConfig =
-        costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
-    config.hidden = vec![32, 32];
-    config.ood_samples = 4;
-    config.kl_threshold = 0.5;
-    (
-        CpqLearner::new(3 + 2, 2, config, 10.0, 300.0, &mut rng).unwrap(),
-        cvae,
-    )
 }
 
 fn small_batch(seed: u64) -> CpqBatch {

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{project_copy, temp_dir};
+use common::{deterministic_files, project_copy, temp_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -45,32 +45,6 @@ fn train(home: Option<&Path>, data: &Path, out: &Path, extra: &[&str]) -> Comman
 
 fn run(cmd: &mut Command) -> Output {
     cmd.output().expect("train runs")
-}
-
-/// Every file of a run directory (its per-task models included) that must not depend on
-/// timing, with its bytes.
-fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .collect();
-        entries.sort();
-        for p in entries {
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else if p
-                .extension()
-                .is_some_and(|x| x == "safetensors" || x == "json")
-            {
-                let name = p.strip_prefix(root).unwrap().display().to_string();
-                out.push((name, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    let mut out = Vec::new();
-    walk(dir, dir, &mut out);
-    out
 }
 
 /// The run's per-task models directory (`<run>/per-task/seed<S>-<key>/`).

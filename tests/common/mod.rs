@@ -87,3 +87,57 @@ pub fn without_progress(stderr: &str) -> String {
         .map(|l| format!("{l}\n"))
         .collect()
 }
+
+/// Every file of a run directory (its per-task models included) that must not depend on
+/// timing, with its bytes.
+pub fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        entries.sort();
+        for p in entries {
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else if p
+                .extension()
+                .is_some_and(|x| x == "safetensors" || x == "json")
+            {
+                let name = p.strip_prefix(root).unwrap().display().to_string();
+                out.push((name, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+/// A small CPQ learner for 3 state dims + 2 embedding dims and 2 actions (the shipped
+/// `cpq.toml` with 32 x 32 networks, 4 OOD samples, d = 0.5) and a small CVAE, from `seed`.
+pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::Cvae) {
+    use costa::algo::cpq::{CpqConfig, CpqLearner};
+    use costa::algo::cvae::{Cvae, CvaeConfig};
+    use costa::rng::derived_rng;
+    let mut rng = derived_rng(seed, 0, 0);
+    let cvae_cfg = CvaeConfig {
+        hidden: vec![16],
+        latent: 4,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 8,
+        epochs: 1,
+    };
+    let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
+    let mut config: CpqConfig =
+        costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
+    config.hidden = vec![32, 32];
+    config.ood_samples = 4;
+    config.kl_threshold = 0.5;
+    (
+        CpqLearner::new(3 + 2, 2, config, 10.0, 300.0, &mut rng).unwrap(),
+        cvae,
+    )
+}
