@@ -79,7 +79,16 @@ impl TrainSettings {
     pub fn read(paths: &RunPaths) -> Result<Self, RunError> {
         let config = paths.config();
         let text = read_text(&config, "not a run directory written by `train`")?;
-        toml::from_str(&text).map_err(|e| run_error(&config, format!("malformed: {}", e.message())))
+        toml::from_str(&text).map_err(|e| {
+            let message = e.message().trim();
+            // A settings key added since the run was trained: an older build's run.
+            let hint = if message.starts_with("missing field") {
+                " (written by an older version of `train`, before that setting existed: train it again)"
+            } else {
+                ""
+            };
+            run_error(&config, format!("malformed: {message}{hint}"))
+        })
     }
 
     /// Resolves each algorithm file < the env file's section < the profile's section < the
