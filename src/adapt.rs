@@ -461,10 +461,10 @@ fn thompson(
     let (seed, width) = (run.settings.run.seed, run.width());
     let context_rows = run.settings.encoder.context_size * width;
     let latent = run.encoder.latent();
-    // CORRO and PEARL re-encode the last episode alone and act with that embedding (PEARL's a
+    // CORRO and PEARL (the encoders the critics train) re-encode the last episode alone and act with that embedding (PEARL's a
     // draw from its posterior); FOCAL and COSTA-ts encode the last context-size transitions
     // and evaluate the mean of the encodings so far.
-    let last_episode_alone = run.settings.method.encoder.learns_in_cpq();
+    let last_episode_alone = !run.encoder.cpq_vars().is_empty();
     let mut draws = derived_rng(seed, purpose::ADAPT_POSTERIOR, task as u64);
     let mut noise = || -> Vec<f32> {
         use rand::Rng;

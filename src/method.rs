@@ -27,14 +27,6 @@ pub enum EncoderKind {
     None,
 }
 
-impl EncoderKind {
-    /// Whether the critics' losses train (part of) the encoder during CPQ, so that the CPQ
-    /// stage carries its variables, optimiser and checkpoint.
-    pub fn learns_in_cpq(self) -> bool {
-        matches!(self, EncoderKind::Corro | EncoderKind::Pearl)
-    }
-}
-
 /// The `[method]` section of a method file, recorded in a run's `config.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

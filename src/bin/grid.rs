@@ -125,28 +125,26 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                     "estimated core-hours of the jobs not done, from the rates of {} (upper bounds: episodes at full length, datasets at their most transitions):",
                     path.display()
                 );
-                let _ = writeln!(
-                    text,
-                    "  {:<9} {:>6} {:>6} {:>12}",
-                    "stage", "jobs", "todo", "core-hours"
-                );
+                let mut row = |name: &str, jobs: String, todo: String, hours: String| {
+                    let _ = writeln!(text, "  {name:<9} {jobs:>6} {todo:>6} {hours:>12}");
+                };
+                row("stage", "jobs".into(), "todo".into(), "core-hours".into());
                 for r in &rows {
-                    let _ = writeln!(
-                        text,
-                        "  {:<9} {:>6} {:>6} {:>12.1}",
+                    let hours = format!("{:.1}", r.core_hours);
+                    row(
                         r.stage.name(),
-                        r.jobs,
-                        r.todo,
-                        r.core_hours
+                        r.jobs.to_string(),
+                        r.todo.to_string(),
+                        hours,
                     );
                 }
-                let _ = writeln!(
-                    text,
-                    "  {:<9} {:>6} {:>6} {:>12.1}",
+                let todo: usize = rows.iter().map(|r| r.todo).sum();
+                let hours: f64 = rows.iter().map(|r| r.core_hours).sum();
+                row(
                     "all",
-                    plan.jobs.len(),
-                    rows.iter().map(|r| r.todo).sum::<usize>(),
-                    rows.iter().map(|r| r.core_hours).sum::<f64>()
+                    plan.jobs.len().to_string(),
+                    todo.to_string(),
+                    format!("{hours:.1}"),
                 );
             }
             print_all(&text);

@@ -108,20 +108,19 @@ fn adaptation_episodes(mode: Mode, settings: &TrainSettings, train_tasks: usize)
     }
 }
 
-/// The work of job `job` of `plan`.
-pub fn work(plan: &Plan, job: &Job) -> Result<Work, GridError> {
+/// The work of job `job` of `plan`, on `meta`, the env of its subject.
+pub fn work(plan: &Plan, job: &Job, meta: &MetaEnv) -> Result<Work, GridError> {
     let Some(w) = &job.subject else {
         return Ok(Work::default());
     };
-    let meta = MetaEnv::load(&w.env).map_err(|e| invalid(&plan.path, "envs", e.to_string()))?;
     let spec = &meta.spec;
     let steps = spec.max_episode_steps as f64;
     let train_tasks = spec.num_train_tasks();
     let profile = &plan.grid.profile;
-    let settings = |method: &str| TrainSettings::resolve(&meta, profile, method, w.seed);
+    let settings = |method: &str| TrainSettings::resolve(meta, profile, method, w.seed);
     Ok(match job.stage {
         Stage::Collect => {
-            let c = CollectSettings::resolve(&meta, profile, w.seed, 1)
+            let c = CollectSettings::resolve(meta, profile, w.seed, 1)
                 .map_err(|e| invalid(&plan.path, "profile", e.to_string()))?;
             Work {
                 cpo_epochs: c.epochs() as f64,
@@ -129,7 +128,7 @@ pub fn work(plan: &Plan, job: &Job) -> Result<Work, GridError> {
             }
         }
         Stage::PerTask => {
-            let c = CollectSettings::resolve(&meta, profile, w.seed, 1)
+            let c = CollectSettings::resolve(meta, profile, w.seed, 1)
                 .map_err(|e| invalid(&plan.path, "profile", e.to_string()))?;
             let transitions = c.schedule.num_checkpoints(c.cpo.steps_per_epoch as u64) as f64
                 * c.trajectories as f64
@@ -174,14 +173,13 @@ pub fn work(plan: &Plan, job: &Job) -> Result<Work, GridError> {
 }
 
 /// The robot key of an env in a rates file (`ant`, `cheetah`).
-fn robot_key(env: &str) -> Result<String, String> {
-    let meta = MetaEnv::load(env).map_err(|e| e.to_string())?;
+fn robot_key(meta: &MetaEnv) -> String {
     let name = meta.spec.robot_name.to_lowercase();
-    Ok(if name.contains("cheetah") {
+    if name.contains("cheetah") {
         "cheetah".into()
     } else {
         name
-    })
+    }
 }
 
 /// The estimate of every stage of `plan` (jobs `done` count for nothing).
@@ -200,6 +198,8 @@ pub fn estimate(
             core_hours: 0.0,
         })
         .collect();
+    // Each env loaded once (its model is compiled), not once per job.
+    let mut envs: BTreeMap<&str, MetaEnv> = BTreeMap::new();
     for (i, job) in plan.jobs.iter().enumerate() {
         let row = &mut out[Stage::ALL
             .iter()
@@ -211,7 +211,13 @@ pub fn estimate(
         }
         row.todo += 1;
         let Some(w) = &job.subject else { continue };
-        let robot = robot_key(&w.env).map_err(|e| invalid(&plan.path, "envs", e))?;
+        if !envs.contains_key(w.env.as_str()) {
+            let meta =
+                MetaEnv::load(&w.env).map_err(|e| invalid(&plan.path, "envs", e.to_string()))?;
+            envs.insert(&w.env, meta);
+        }
+        let meta = &envs[w.env.as_str()];
+        let robot = robot_key(meta);
         let r = rates.robots.get(&robot).ok_or_else(|| {
             invalid(
                 rates_path,
@@ -219,7 +225,7 @@ pub fn estimate(
                 format!("has no rates for robot `{robot}` (env {})", w.env),
             )
         })?;
-        row.core_hours += work(plan, job)?.core_seconds(r) / 3600.0;
+        row.core_hours += work(plan, job, meta)?.core_seconds(r) / 3600.0;
     }
     Ok(out)
 }

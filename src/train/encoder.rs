@@ -345,7 +345,9 @@ pub fn mean_posterior_variance<E: ContextEncoder + ?Sized>(
     let (o, a) = (datasets[0].obs_dim, datasets[0].act_dim);
     let (m, n, width) = (cfg.meta_batch, cfg.context_size, transition_width(o, a));
     let (mut sum, mut count) = (0.0, 0usize);
-    for contexts in meta_batch(datasets, m, n, rng) {
+    // Task by task, so a deterministic encoder answers before any further context is drawn.
+    for data in datasets {
+        let contexts = meta_batch(std::slice::from_ref(data), m, n, rng).remove(0);
         let t = Tensor::from_vec(contexts, (m, n, width), &Device::Cpu)?;
         let Some(variance) = encoder.posterior_variance(&t)? else {
             return Ok(None);
