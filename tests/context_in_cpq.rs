@@ -11,7 +11,6 @@ use costa::algo::encoder::pearl::{kl_to_prior, product_of_gaussians, Posterior};
 use costa::rng::derived_rng;
 use std::path::Path;
 use std::process::{Command, Output};
-use std::time::{Duration, Instant};
 
 fn t3(v: &[f32], shape: (usize, usize, usize)) -> Tensor {
     Tensor::from_slice(v, shape, &Device::Cpu).unwrap()
@@ -247,17 +246,7 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
                 "{stdout}"
             );
         }
-        let (fa, fb) = (
-            common::deterministic_files(&a),
-            common::deterministic_files(&b),
-        );
-        assert_eq!(fa.len(), fb.len());
-        for ((name, x), (_, y)) in fa.iter().zip(&fb) {
-            assert!(
-                x == y,
-                "{method}: {name} differs between two runs of one seed"
-            );
-        }
+        common::assert_same_files(&a, &b, &format!("{method}: two runs of one seed differ"));
         // The encoder stage's file against the final policy's encoder: CPQ moved CORRO's
         // aggregator and PEARL's whole encoder, and left CORRO's transition network alone.
         let stage = tensors(&a.join("encoder.safetensors"));
@@ -307,12 +296,6 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
     );
 }
 
-fn csv_rows(path: &Path) -> usize {
-    std::fs::read_to_string(path)
-        .map(|t| t.lines().count().saturating_sub(1))
-        .unwrap_or(0)
-}
-
 #[test]
 fn corro_and_pearl_resume_after_kill_to_the_uninterrupted_result() {
     let home = common::project_copy("context-kill-home");
@@ -329,26 +312,9 @@ fn corro_and_pearl_resume_after_kill_to_the_uninterrupted_result() {
             root.join(format!("{method}-killed")),
             root.join(format!("{method}-whole")),
         );
-        let mut child = train(Some(&home), &killed, method)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
         let csv = killed.join("cpq.progress.csv");
-        let start = Instant::now();
-        while csv_rows(&csv) < 2 {
-            assert!(
-                start.elapsed() < Duration::from_secs(60),
-                "{method}: no progress"
-            );
-            if child.try_wait().unwrap().is_some() {
-                panic!("{method}: the run finished before it could be interrupted");
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        child.kill().unwrap(); // SIGKILL
-        child.wait().unwrap();
-        assert!(csv_rows(&csv) < 10, "{method}: killed too late");
+        common::kill_after_rows(&mut train(Some(&home), &killed, method), &csv, 2);
+        assert!(common::csv_rows(&csv) < 10, "{method}: killed too late");
         let resumed: Output = train(Some(&home), &killed, method).output().unwrap();
         assert!(
             resumed.status.success(),
@@ -361,16 +327,7 @@ fn corro_and_pearl_resume_after_kill_to_the_uninterrupted_result() {
             "{}",
             text(&uninterrupted.stderr)
         );
-        let (fk, fw) = (
-            common::deterministic_files(&killed),
-            common::deterministic_files(&whole),
-        );
-        assert_eq!(fk.len(), fw.len());
-        for ((name, x), (_, y)) in fk.iter().zip(&fw) {
-            assert!(
-                x == y,
-                "{method}: {name}: resumed and uninterrupted runs differ"
-            );
-        }
+        let what = format!("{method}: resumed and uninterrupted runs differ");
+        common::assert_same_files(&killed, &whole, &what);
     }
 }

@@ -4,10 +4,10 @@
 
 mod common;
 
-use common::{deterministic_files, project_copy, temp_dir};
+use common::{csv_rows, deterministic_files, kill_after_rows, project_copy, temp_dir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
@@ -55,12 +55,6 @@ fn per_task_dir(run: &Path) -> PathBuf {
         .collect();
     assert_eq!(dirs.len(), 1, "{dirs:?}");
     dirs[0].clone()
-}
-
-fn csv_rows(path: &Path) -> usize {
-    std::fs::read_to_string(path)
-        .map(|t| t.lines().count().saturating_sub(1))
-        .unwrap_or(0)
 }
 
 #[test]
@@ -214,25 +208,8 @@ fn a_killed_run_resumes_to_the_uninterrupted_result() {
     let root = temp_dir("train-kill");
     let (killed, whole) = (root.join("killed"), root.join("whole"));
 
-    let mut child = train(Some(&home), smoke_data(), &killed, &[])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
     let csv = killed.join("cpq.progress.csv");
-    let start = Instant::now();
-    while csv_rows(&csv) < 2 {
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "training did not progress"
-        );
-        if child.try_wait().unwrap().is_some() {
-            panic!("the run finished before it could be interrupted");
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    child.kill().unwrap(); // SIGKILL
-    child.wait().unwrap();
+    kill_after_rows(&mut train(Some(&home), smoke_data(), &killed, &[]), &csv, 2);
     let done_before = csv_rows(&csv);
     assert!(done_before < 10, "killed after {done_before} epochs");
 
@@ -251,11 +228,7 @@ fn a_killed_run_resumes_to_the_uninterrupted_result() {
         text(&uninterrupted.stderr)
     );
 
-    let (fk, fw) = (deterministic_files(&killed), deterministic_files(&whole));
-    assert_eq!(fk.len(), fw.len());
-    for ((name, x), (_, y)) in fk.iter().zip(&fw) {
-        assert!(x == y, "{name}: resumed and uninterrupted runs differ");
-    }
+    common::assert_same_files(&killed, &whole, "resumed and uninterrupted runs differ");
     // Every epoch once, with the same learning figures (the timing column aside).
     let strip = |p: &Path| -> Vec<String> {
         std::fs::read_to_string(p)

@@ -141,3 +141,43 @@ pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::c
         cvae,
     )
 }
+
+/// Data rows of a CSV file with a header (0 when it does not exist yet).
+pub fn csv_rows(path: &Path) -> usize {
+    std::fs::read_to_string(path)
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0)
+}
+
+/// Starts `command` (output discarded), waits until `csv` has `rows` data rows (at most 60 s;
+/// the run must not finish first) and kills it with SIGKILL.
+pub fn kill_after_rows(command: &mut std::process::Command, csv: &Path, rows: usize) {
+    let mut child = command
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while csv_rows(csv) < rows {
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(60),
+            "training did not progress"
+        );
+        if child.try_wait().unwrap().is_some() {
+            panic!("the run finished before it could be interrupted");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+}
+
+/// Asserts that two run directories hold the same [`deterministic_files`], byte for byte;
+/// `what` names the comparison in the failure.
+pub fn assert_same_files(a: &Path, b: &Path, what: &str) {
+    let (fa, fb) = (deterministic_files(a), deterministic_files(b));
+    assert_eq!(fa.len(), fb.len(), "{what}: other files");
+    for ((name, x), (_, y)) in fa.iter().zip(&fb) {
+        assert!(x == y, "{name}: {what}");
+    }
+}
