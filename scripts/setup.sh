@@ -3,7 +3,7 @@
 # a no-op when present). `--slurm` adds Slurm and munge (the grid's Slurm test, and
 # scripts/slurm-local.sh).
 set -euo pipefail
-packages=(libmujoco-dev libclang-dev libhdf5-dev pkg-config fonts-dejavu-core)
+packages=(libmujoco-dev libdnnl-dev libclang-dev libhdf5-dev pkg-config fonts-dejavu-core)
 [ "${1:-}" = "--slurm" ] && packages+=(slurm-wlm munge)
 missing=()
 for p in "${packages[@]}"; do

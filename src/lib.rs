@@ -1,6 +1,6 @@
 //! COSTA: offline safe meta reinforcement learning on native MuJoCo environments.
 //!
-//! `mujoco` wraps the C library (the crate's only unsafe code); `env` builds the robots and the
+//! `mujoco` wraps the C library (with `nn::dnnl`, the crate's only unsafe code); `env` builds the robots and the
 //! six meta-environments on it; `config` reads the TOML files under `assets/`.
 
 pub mod adapt;

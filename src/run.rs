@@ -149,6 +149,20 @@ impl TrainSettings {
         })
     }
 
+    /// Every stage's matrix products in `forced` (`train --precision`) or else its config's,
+    /// as [`crate::nn::Precision::effective`] resolves it on this machine: a bf16 request
+    /// where oneDNN has no bf16 product is recorded, keyed and run as float32.
+    pub fn resolve_precision(&mut self, forced: Option<crate::nn::Precision>) {
+        for precision in [
+            &mut self.cost_model.precision,
+            &mut self.cvae.precision,
+            &mut self.encoder.precision,
+            &mut self.cpq.precision,
+        ] {
+            *precision = forced.unwrap_or(*precision).effective();
+        }
+    }
+
     /// The TOML text of `config.toml`.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("settings serialise")

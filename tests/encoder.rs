@@ -178,6 +178,7 @@ fn small_cost_models() -> costa::algo::cost_model::CostModelConfig {
         epochs: 8,
         members: 1,
         validation_fraction: 0.2,
+        precision: Default::default(),
     }
 }
 

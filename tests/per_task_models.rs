@@ -42,6 +42,7 @@ fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
         lr: 1e-3,
         batch_size: 2,
         epochs: 1,
+        precision: Default::default(),
     };
     let model = Cvae::new(&cfg, 2, 3, &mut derived_rng(1, 0, 0)).unwrap();
     for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
@@ -98,6 +99,7 @@ fn cost_model_learns_a_synthetic_cost_function() {
         epochs: 15,
         members: 2,
         validation_fraction: 0.2,
+        precision: Default::default(),
     };
     cfg.validate().unwrap();
     let mut rng = derived_rng(2, 0, 0);
@@ -134,6 +136,7 @@ fn cost_model_config_names_a_bad_key() {
         epochs: 1,
         members: 1,
         validation_fraction: 0.2,
+        precision: Default::default(),
     };
     let (key, msg) = cfg.validate().unwrap_err();
     assert_eq!(key, "weight_decay");
@@ -171,6 +174,7 @@ fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
         lr: 1e-3,
         batch_size: 256,
         epochs: 12,
+        precision: Default::default(),
     };
     let mut rng = derived_rng(4, 0, 0);
     let (model, history) = cvae::train(&data, &cfg, &mut rng).unwrap();

@@ -24,6 +24,9 @@ pub struct CostModelConfig {
     pub members: usize,
     /// Share of transitions held out for validation.
     pub validation_fraction: f64,
+    /// Precision of the members' matrix products.
+    #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
+    pub precision: crate::nn::Precision,
 }
 
 impl CostModelConfig {
@@ -91,7 +94,10 @@ impl CostModel {
             .chain(std::iter::once(1))
             .collect();
         let members = (0..cfg.members)
-            .map(|_| Mlp::new(&sizes, Activation::Swish, rng, DType::F32))
+            .map(|_| {
+                Ok(Mlp::new(&sizes, Activation::Swish, rng, DType::F32)?
+                    .with_precision(cfg.precision))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(CostModel { members })
     }

@@ -33,6 +33,10 @@ pub struct CpoConfig {
     pub steps_per_epoch: usize,
     /// Parallel training envs (each runs steps_per_epoch / num_envs steps per epoch).
     pub num_envs: usize,
+    /// Precision of the value networks' matrix products (the policy's trust-region step
+    /// stays float32: its conjugate gradient needs the exact Fisher products).
+    #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
+    pub precision: crate::nn::Precision,
 }
 
 impl CpoConfig {
@@ -496,13 +500,19 @@ pub struct ValueNet {
 }
 
 impl ValueNet {
-    /// Layer sizes `[obs, hidden..., 1]`, tanh.
-    pub fn new(obs_dim: usize, hidden: &[usize], lr: f64, rng: &mut ChaCha8Rng) -> Result<Self> {
+    /// Layer sizes `[obs, hidden..., 1]`, tanh, products in `precision`.
+    pub fn new(
+        obs_dim: usize,
+        hidden: &[usize],
+        lr: f64,
+        precision: crate::nn::Precision,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
         let sizes: Vec<usize> = std::iter::once(obs_dim)
             .chain(hidden.iter().copied())
             .chain(std::iter::once(1))
             .collect();
-        let net = Mlp::new(&sizes, Activation::Tanh, rng, DType::F32)?;
+        let net = Mlp::new(&sizes, Activation::Tanh, rng, DType::F32)?.with_precision(precision);
         let optimiser = Adam::new(&net.vars(), lr);
         Ok(ValueNet { net, optimiser })
     }

@@ -186,6 +186,9 @@ pub struct CpqConfig {
     /// An epoch whose mean actor or critic loss exceeds this in magnitude (or is not finite)
     /// stops training as diverged.
     pub divergence_bound: f64,
+    /// Precision of the actor's and critics' matrix products.
+    #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
+    pub precision: crate::nn::Precision,
 }
 
 impl CpqConfig {
@@ -323,13 +326,19 @@ impl CpqLearner {
         cost_cap: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<Self> {
-        let actor =
+        let mut actor =
             TanhGaussianActor::new(input, act_dim, &config.hidden, config.log_std_range, rng)?;
+        actor.net.precision = config.precision.effective();
         let sizes: Vec<usize> = std::iter::once(input + act_dim)
             .chain(config.hidden.iter().copied())
             .chain(std::iter::once(1))
             .collect();
-        let critic = |rng: &mut ChaCha8Rng| Mlp::new(&sizes, Activation::Relu, rng, DType::F32);
+        let critic = |rng: &mut ChaCha8Rng| {
+            Ok::<_, candle_core::Error>(
+                Mlp::new(&sizes, Activation::Relu, rng, DType::F32)?
+                    .with_precision(config.precision),
+            )
+        };
         let critics = [critic(rng)?, critic(rng)?, critic(rng)?];
         let targets = [critic(rng)?, critic(rng)?, critic(rng)?];
         for (t, c) in targets.iter().zip(&critics) {

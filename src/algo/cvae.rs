@@ -27,6 +27,9 @@ pub struct CvaeConfig {
     pub lr: f64,
     pub batch_size: usize,
     pub epochs: usize,
+    /// Precision of the encoder's and decoder's matrix products.
+    #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
+    pub precision: crate::nn::Precision,
 }
 
 /// A conditional VAE over actions given states.
@@ -74,13 +77,15 @@ impl Cvae {
                 Activation::Relu,
                 rng,
                 DType::F32,
-            )?,
+            )?
+            .with_precision(cfg.precision),
             decoder: Mlp::new(
                 &sizes(obs_dim + cfg.latent, act_dim),
                 Activation::Relu,
                 rng,
                 DType::F32,
-            )?,
+            )?
+            .with_precision(cfg.precision),
             latent: cfg.latent,
             log_std_range: cfg.log_std_range,
         })

@@ -8,6 +8,7 @@ use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand, ValueEnum};
 use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
 use costa::algo::cvae::{Cvae, CvaeConfig};
+use costa::nn::Precision;
 use costa::rng::derived_rng;
 use rand::Rng;
 use std::process::ExitCode;
@@ -44,6 +45,10 @@ enum Command {
         /// (their encoder's step included), as a constant otherwise.
         #[arg(long, value_delimiter = ',', default_value = "costa")]
         method: Vec<String>,
+        /// Precisions of the matrix products, measured back to back (per method): fp32, bf16
+        /// (oneDNN; float32 with a notice where the CPU has no bf16 product).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
     },
     /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
     /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
@@ -83,9 +88,12 @@ fn main() -> ExitCode {
             sizes,
             profile,
             method,
-        } => method
-            .iter()
-            .try_for_each(|m| bench_cpq(threads, updates, sizes, &profile, m)),
+            precision,
+        } => method.iter().try_for_each(|m| {
+            precision
+                .iter()
+                .try_for_each(|&p| bench_cpq(threads, updates, sizes, &profile, m, p))
+        }),
         Command::Encoder {
             threads,
             steps,
@@ -185,17 +193,20 @@ fn bench_cpq(
     sizes: Sizes,
     profile: &str,
     method: &str,
+    precision: Precision,
 ) -> candle_core::Result<()> {
     use costa::train::cpq::EncoderThroughCritics;
     let name = sizes.env();
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
-    let settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
+    let mut settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
         .map_err(|e| msg(e.to_string()))?;
+    settings.resolve_precision(Some(precision));
     let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
         .map_err(|e| msg(e.to_string()))?;
     let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);
+    let precision_used = settings.cpq.precision;
     let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
     let latent = encoder.latent();
     let batch_size = config.batch_size;
@@ -303,7 +314,8 @@ fn bench_cpq(
         seconds += clock.elapsed().as_secs_f64();
     }
     println!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} {:.2} updates/s",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} precision={} {:.2} updates/s",
+        precision_used.name(),
         updates as f64 / seconds
     );
     Ok(())

@@ -49,6 +49,10 @@ struct RunArgs {
     /// Rollout threads, each acting for and stepping its block of envs (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
+    /// Matrix products of CPO's value fitting: fp32, or bf16 (oneDNN; float32 with a notice
+    /// where the CPU has no bf16 product). Default: cpo.toml's `precision`.
+    #[arg(long, value_enum)]
+    precision: Option<costa::nn::Precision>,
 }
 
 #[derive(Subcommand)]
@@ -169,8 +173,9 @@ fn run(args: RunArgs) -> Result<(), CliError> {
         vec![task]
     };
     let threads = args.threads.unwrap_or_else(costa::config::available_cores);
-    let settings = CollectSettings::resolve(&meta, &args.profile, args.seed, threads)
+    let mut settings = CollectSettings::resolve(&meta, &args.profile, args.seed, threads)
         .map_err(CollectError::from)?;
+    settings.cpo.precision = args.precision.unwrap_or(settings.cpo.precision).effective();
     let dir = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("data/{env}")));

@@ -48,6 +48,10 @@ struct Cli {
     /// episodes (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
+    /// Matrix products of every stage: fp32, or bf16 (oneDNN; float32 with a notice where the
+    /// CPU has no bf16 product). Default: each config's `precision`.
+    #[arg(long, value_enum)]
+    precision: Option<costa::nn::Precision>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -109,6 +113,7 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
         seed: cli.seed,
         out: &out,
         per_task_dir: cli.per_task_dir.as_deref(),
+        precision: cli.precision,
     };
     if cli.per_task_only {
         let (paths, figures) = train::train_per_task(&request, threads)?;

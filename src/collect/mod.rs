@@ -271,8 +271,9 @@ impl Learner {
             &mut rng,
             DType::F32,
         )?;
-        let value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, &mut rng)?;
-        let cost_value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, &mut rng)?;
+        let value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, cfg.precision, &mut rng)?;
+        let cost_value =
+            ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, cfg.precision, &mut rng)?;
         Ok(Learner {
             policy,
             value,
@@ -455,10 +456,14 @@ pub fn collect_task(
     let _lock = crate::run::OutputLock::acquire(dir, &format!("task{task}"), "collect")?;
     let cfg = &settings.cpo;
     let (obs_dim, act_dim) = (meta.obs_dim(), meta.act_dim());
-    let key = format!(
+    let mut key = format!(
         "env={} task={task} profile={} seed={} schedule={} trajectories={} steps_per_epoch={} hidden={:?}",
         meta.spec.name, settings.profile, settings.seed, settings.schedule_text, settings.trajectories, cfg.steps_per_epoch, cfg.hidden
     );
+    // Not resumed in another precision; float32 keeps the key it had before bf16 existed.
+    if cfg.precision.effective() == crate::nn::Precision::Bf16 {
+        key.push_str(" precision=bf16");
+    }
     let mut learner = Learner::new(obs_dim, act_dim, cfg, settings.seed)?;
     let state_exists = files.learner.is_file();
     if state_exists {

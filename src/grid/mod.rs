@@ -529,6 +529,7 @@ impl Plan {
             seed,
             out: data,
             per_task_dir: None,
+            precision: None,
         };
         crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
     }

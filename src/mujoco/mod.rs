@@ -1,4 +1,4 @@
-//! Safe wrappers over Debian's MuJoCo 2.2 C library: the only `unsafe` code of the crate.
+//! Safe wrappers over Debian's MuJoCo 2.2 C library: with `nn::dnnl`, the only `unsafe` code of the crate.
 //!
 //! MuJoCo reports fatal errors through `mju_user_error`; its default prints and exits the
 //! process. We install a hook that unwinds back to the Rust call that entered MuJoCo, where it

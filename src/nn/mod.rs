@@ -1,9 +1,14 @@
 //! Neural-network building blocks on candle: MLPs initialised from our own seeded RNG (candle's
-//! CPU RNG cannot be seeded), flat parameter vectors, and a checkpointable Adam.
+//! CPU RNG cannot be seeded), flat parameter vectors, a checkpointable Adam, and the matrix
+//! products' precision (float32, or bf16 on oneDNN).
 
 pub mod adam;
 pub mod checkpoint;
+pub mod dnnl;
 pub mod ops;
+pub mod precision;
+
+pub use precision::Precision;
 
 use candle_core::{DType, Device, Result, Tensor, Var};
 use rand::Rng;
@@ -39,6 +44,8 @@ pub struct Linear {
 pub struct Mlp {
     pub layers: Vec<Linear>,
     pub activation: Activation,
+    /// The precision of its matrix products (float32 unless [`Mlp::with_precision`] says).
+    pub precision: Precision,
 }
 
 impl Mlp {
@@ -70,7 +77,18 @@ impl Mlp {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Mlp { layers, activation })
+        Ok(Mlp {
+            layers,
+            activation,
+            precision: Precision::Fp32,
+        })
+    }
+
+    /// The same network with its products in `precision` (resolved by
+    /// [`Precision::effective`], so bf16 falls back to float32 where oneDNN has no product).
+    pub fn with_precision(mut self, precision: Precision) -> Mlp {
+        self.precision = precision.effective();
+        self
     }
 
     /// Output for a batch `x` (n, in) -> (n, out).
@@ -93,7 +111,7 @@ impl Mlp {
                     layer.bias.as_tensor().clone(),
                 )
             };
-            let pre = h.matmul(&weight)?;
+            let pre = precision::matmul(&h, &weight, self.precision)?;
             let bias = &bias;
             // The fused kernels take (rows, cols); other ranks use candle's broadcast.
             h = if pre.rank() == 2 && i < last && self.activation == Activation::Relu {

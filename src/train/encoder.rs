@@ -32,7 +32,7 @@ fn fresh_encoder(
     let cfg = &settings.encoder;
     let mut rng = derived_rng(settings.run.seed, purpose::ENCODER_INIT, 0);
     let width = transition_width(obs_dim, act_dim);
-    Ok(match settings.method.encoder {
+    let mut nets = match settings.method.encoder {
         EncoderKind::Costa => EncoderNets::Costa {
             encoder: cfg.build(width, &mut rng)?,
             decoder: CostDecoder::new(obs_dim, act_dim, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
@@ -54,7 +54,9 @@ fn fresh_encoder(
             EncoderNets::Pearl(PearlEncoder::new(width, &cfg.hidden, cfg.latent, &mut rng)?)
         }
         EncoderKind::None => EncoderNets::None,
-    })
+    };
+    nets.set_precision(cfg.precision);
+    Ok(nets)
 }
 
 /// A fresh encoder of the run's method, initialised from its seed (benchmarks and tests).
@@ -84,6 +86,33 @@ pub enum EncoderNets {
 }
 
 impl EncoderNets {
+    /// Every network's matrix products in `precision` (bf16 where oneDNN has the product).
+    pub fn set_precision(&mut self, precision: crate::nn::Precision) {
+        let precision = precision.effective();
+        let networks: Vec<&mut crate::nn::Mlp> = match self {
+            EncoderNets::Costa { encoder, decoder } => {
+                let mut nets = vec![&mut encoder.value, &mut decoder.net];
+                nets.extend(encoder.weight.as_mut());
+                nets
+            }
+            EncoderNets::Focal(encoder) => vec![&mut encoder.net],
+            EncoderNets::Corro(encoder) => {
+                let mut nets = vec![&mut encoder.transition.net, &mut encoder.aggregator.value];
+                nets.extend(encoder.aggregator.weight.as_mut());
+                nets
+            }
+            EncoderNets::Pearl(encoder) => vec![
+                &mut encoder.trunk,
+                &mut encoder.mean_head,
+                &mut encoder.variance_head,
+            ],
+            EncoderNets::None => Vec::new(),
+        };
+        for net in networks {
+            net.precision = precision;
+        }
+    }
+
     /// The context encoder.
     pub fn encoder(&self) -> &dyn ContextEncoder {
         match self {

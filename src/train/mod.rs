@@ -140,6 +140,8 @@ pub struct TrainRequest<'a> {
     pub out: &'a Path,
     /// Where per-task model directories go (default `<data>/per-task/`).
     pub per_task_dir: Option<&'a Path>,
+    /// Every stage's matrix products in this precision, over the configs' `precision`.
+    pub precision: Option<crate::nn::Precision>,
 }
 
 /// A request resolved: the settings (with the data's sizes and the per-task key), the checked
@@ -154,6 +156,7 @@ pub struct Resolved {
 pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let (meta, data_dir) = (request.meta, request.data);
     let mut settings = TrainSettings::resolve(meta, request.profile, request.method, request.seed)?;
+    settings.resolve_precision(request.precision);
     let (datasets, checksums) = load_datasets(meta, data_dir)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
     settings.run.per_task_key = run::per_task_key(&settings, &checksums);

@@ -129,6 +129,7 @@ pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::c
         lr: 1e-3,
         batch_size: 8,
         epochs: 1,
+        precision: Default::default(),
     };
     let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
     let mut config: CpqConfig =

@@ -224,6 +224,9 @@ pub struct EncoderConfig {
     pub cpq_encoder_lr: f64,
     /// Weight of PEARL's KL(posterior || N(0, I)) in its CPQ-stage loss.
     pub pearl_kl_weight: f64,
+    /// Precision of the encoder's (and its decoder's) matrix products.
+    #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
+    pub precision: crate::nn::Precision,
 }
 
 impl EncoderConfig {

@@ -1,0 +1,198 @@
+//! Debian's oneDNN 2.6 (`libdnnl`): its bf16 matrix product with float32 accumulation, which
+//! runs on the CPU's matrix units (AMX) or AVX512-BF16 where they exist. With the MuJoCo
+//! wrapper, the crate's only `unsafe` code.
+
+use std::cell::Cell;
+use std::ffi::{c_char, c_int};
+use std::sync::OnceLock;
+
+/// The bindgen-generated part of oneDNN's C API (`oneapi/dnnl/dnnl.h`).
+#[allow(
+    non_upper_case_globals,
+    non_camel_case_types,
+    non_snake_case,
+    dead_code,
+    clippy::all
+)]
+pub mod ffi {
+    include!(concat!(env!("OUT_DIR"), "/dnnl_bindings.rs"));
+}
+
+extern "C" {
+    // Exported by libdnnl (oneDNN's src/common/gemm.cpp) but not declared in its public
+    // header, so bindgen cannot see it: row-major C = alpha op(A) op(B) + beta C.
+    fn dnnl_gemm_bf16bf16f32(
+        transa: c_char,
+        transb: c_char,
+        m: ffi::dnnl_dim_t,
+        n: ffi::dnnl_dim_t,
+        k: ffi::dnnl_dim_t,
+        alpha: f32,
+        a: *const u16,
+        lda: ffi::dnnl_dim_t,
+        b: *const u16,
+        ldb: ffi::dnnl_dim_t,
+        beta: f32,
+        c: *mut f32,
+        ldc: ffi::dnnl_dim_t,
+    ) -> ffi::dnnl_status_t;
+    // libgomp, the OpenMP runtime Debian's oneDNN runs its threads on; the setting belongs to
+    // the calling thread.
+    fn omp_set_num_threads(n: c_int);
+}
+
+/// A oneDNN call that did not succeed: its `dnnl_status_t` (3 is `dnnl_unimplemented`, what a
+/// CPU without a bf16 product, or `ONEDNN_MAX_CPU_ISA=AVX2`, gives).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("oneDNN's bf16 matrix product failed with status {0}")]
+pub struct DnnlStatus(pub u32);
+
+/// Row-major `op(a) op(b)` with bf16 inputs (their bits, as [`to_bf16_bits`] makes them) and
+/// float32 accumulation and output, where `op(a)` is (m, k) and `op(b)` is (k, n): `a` holds
+/// (m, k), or (k, m) when `trans_a`; `b` holds (k, n), or (n, k) when `trans_b`. Returns the
+/// (m, n) product; oneDNN runs it on `threads` OpenMP threads.
+pub fn gemm_bf16(
+    (trans_a, trans_b): (bool, bool),
+    (m, n, k): (usize, usize, usize),
+    a: &[u16],
+    b: &[u16],
+    threads: usize,
+) -> Result<Vec<f32>, DnnlStatus> {
+    assert_eq!(a.len(), m * k, "gemm_bf16: a holds m x k values");
+    assert_eq!(b.len(), k * n, "gemm_bf16: b holds k x n values");
+    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    if m == 0 || n == 0 {
+        return Ok(c);
+    }
+    if k == 0 {
+        c.resize(m * n, 0.0);
+        return Ok(c);
+    }
+    set_threads(threads);
+    let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
+    let lda = if trans_a { m } else { k };
+    let ldb = if trans_b { k } else { n };
+    // SAFETY: `a` and `b` hold exactly the m x k and k x n values the leading dimensions
+    // describe (asserted above) and `c` has room for m x n; oneDNN reads a and b, writes c
+    // and keeps no pointer after returning.
+    let status = unsafe {
+        dnnl_gemm_bf16bf16f32(
+            flag(trans_a),
+            flag(trans_b),
+            m as ffi::dnnl_dim_t,
+            n as ffi::dnnl_dim_t,
+            k as ffi::dnnl_dim_t,
+            1.0,
+            a.as_ptr(),
+            lda as ffi::dnnl_dim_t,
+            b.as_ptr(),
+            ldb as ffi::dnnl_dim_t,
+            0.0,
+            c.as_mut_ptr(),
+            n as ffi::dnnl_dim_t,
+        )
+    };
+    if status != ffi::dnnl_status_t_dnnl_success {
+        return Err(DnnlStatus(status));
+    }
+    // SAFETY: with beta = 0 a successful product has written every one of the m x n values
+    // (C is write-only then, so it was never read uninitialised).
+    unsafe { c.set_len(m * n) };
+    Ok(c)
+}
+
+/// The bf16 bits of one f32, rounded to nearest with ties to even; a NaN stays a (quiet) NaN.
+#[inline(always)]
+pub fn bf16_bits(value: f32) -> u16 {
+    let bits = value.to_bits();
+    let rounded = (bits.wrapping_add(0x7fff + ((bits >> 16) & 1)) >> 16) as u16;
+    let quiet_nan = ((bits >> 16) | 0x40) as u16;
+    // A select, not a branch: the loop below vectorises.
+    if bits & 0x7fff_ffff > 0x7f80_0000 {
+        quiet_nan
+    } else {
+        rounded
+    }
+}
+
+/// The value of bf16 bits.
+pub fn bf16_value(bits: u16) -> f32 {
+    f32::from_bits(u32::from(bits) << 16)
+}
+
+fn round_all(src: &[f32], dst: &mut [u16]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = bf16_bits(s);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw")]
+fn round_all_avx512(src: &[f32], dst: &mut [u16]) {
+    round_all(src, dst)
+}
+
+/// [`bf16_bits`] of every value, with AVX-512 where the CPU has it (the crate is built for
+/// baseline x86-64, whose 4-wide loop would cost as much as the products it feeds).
+pub fn to_bf16_bits(src: &[f32]) -> Vec<u16> {
+    let mut dst = vec![0u16; src.len()];
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+    {
+        // SAFETY: the CPU has the features the function is compiled for (checked above).
+        unsafe { round_all_avx512(src, &mut dst) };
+        return dst;
+    }
+    round_all(src, &mut dst);
+    dst
+}
+
+thread_local! {
+    static OMP_THREADS: Cell<usize> = const { Cell::new(0) };
+}
+
+/// oneDNN's threads for products called from this thread (OpenMP keeps the setting per
+/// calling thread, so the CPQ update's loss threads each choose their own).
+fn set_threads(threads: usize) {
+    OMP_THREADS.with(|current| {
+        if current.get() != threads {
+            // SAFETY: omp_set_num_threads only sets the calling thread's OpenMP ICV.
+            unsafe { omp_set_num_threads(threads.max(1) as c_int) };
+            current.set(threads);
+        }
+    });
+}
+
+/// Whether oneDNN has a bf16 product on this CPU (under the ISA limit `ONEDNN_MAX_CPU_ISA`
+/// sets): `Err` with its status where it has none. Probed once with a 1 x 1 x 1 product.
+pub fn bf16_support() -> Result<(), DnnlStatus> {
+    static SUPPORT: OnceLock<Result<(), DnnlStatus>> = OnceLock::new();
+    *SUPPORT.get_or_init(|| {
+        let one = [bf16_bits(1.0)];
+        let out = gemm_bf16((false, false), (1, 1, 1), &one, &one, 1)?;
+        // A product that "succeeds" with a wrong value is no product either.
+        if out[0] == 1.0 {
+            Ok(())
+        } else {
+            Err(DnnlStatus(u32::MAX))
+        }
+    })
+}
+
+/// The instruction set oneDNN dispatches to, by name (e.g. `avx512_core_amx`).
+pub fn effective_isa() -> &'static str {
+    // SAFETY: a query without arguments; it reads oneDNN's process-wide setting.
+    let isa = unsafe { ffi::dnnl_get_effective_cpu_isa() };
+    match isa {
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_sse41 => "sse41",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx => "avx",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx2 => "avx2",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx2_vnni => "avx2_vnni",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx512_core => "avx512_core",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx512_core_vnni => "avx512_core_vnni",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx512_core_bf16 => "avx512_core_bf16",
+        ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx512_core_amx => "avx512_core_amx",
+        _ => "other",
+    }
+}

@@ -1,0 +1,188 @@
+//! The arithmetic of the networks' matrix products: float32 (candle's gemm) or bf16 inputs
+//! with float32 accumulation and output on oneDNN (mixed precision). Weights, gradients and
+//! Adam's state stay float32 either way; only the products' inputs are rounded to bf16.
+
+use super::dnnl;
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor};
+use std::sync::{Mutex, Once};
+
+/// Precision of a network's matrix products (`precision` in the training configs).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Deserialize,
+    serde::Serialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// float32 throughout.
+    #[default]
+    Fp32,
+    /// bf16 product inputs, float32 accumulation, output, weights and optimiser state.
+    Bf16,
+}
+
+impl Precision {
+    /// The precision a network actually gets: bf16 only where oneDNN has a bf16 product on
+    /// this CPU; otherwise float32, with a one-line notice on stderr (once per process).
+    pub fn effective(self) -> Precision {
+        match (self, dnnl::bf16_support()) {
+            (Precision::Bf16, Err(status)) => {
+                static NOTICE: Once = Once::new();
+                NOTICE.call_once(|| {
+                    eprintln!(
+                        "notice: oneDNN has no bf16 matrix product on this CPU (ISA {}, \
+                         status {}); running in float32",
+                        dnnl::effective_isa(),
+                        status.0
+                    )
+                });
+                Precision::Fp32
+            }
+            (p, _) => p,
+        }
+    }
+
+    /// Whether this is float32, the default: settings records written before bf16 existed
+    /// (and their keys) stay what they were, since float32 is not written out.
+    pub fn is_fp32(&self) -> bool {
+        *self == Precision::Fp32
+    }
+
+    /// Its name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+/// `x w` for `x` (..., in) and `w` (in, out) in `precision` (take it from
+/// [`Precision::effective`]): (..., out), float32, differentiable in both arguments.
+pub fn matmul(x: &Tensor, w: &Tensor, precision: Precision) -> Result<Tensor> {
+    match precision {
+        Precision::Fp32 => x.matmul(w),
+        Precision::Bf16 => {
+            let dims = x.dims();
+            let inputs = *dims.last().expect("matmul of a scalar");
+            let rows: usize = dims[..dims.len() - 1].iter().product();
+            let product = x
+                .reshape((rows, inputs))?
+                .contiguous()?
+                .apply_op2(&w.contiguous()?, Bf16Matmul::default())?;
+            let mut out_dims = dims.to_vec();
+            *out_dims.last_mut().expect("non-empty dims") = w.dim(1)?;
+            product.reshape(out_dims)
+        }
+    }
+}
+
+/// `y = x w` on oneDNN, bf16 inputs and float32 accumulation; one instance per product, which
+/// keeps the rounded inputs of its forward pass for its backward pass.
+#[derive(Default)]
+struct Bf16Matmul {
+    /// The bf16 bits of x (m, k) and w (k, n), from the forward pass.
+    rounded: Mutex<Option<(Vec<u16>, Vec<u16>)>>,
+}
+
+fn error(message: impl Into<String>) -> candle_core::Error {
+    candle_core::Error::Msg(format!("bf16 matmul: {}", message.into()))
+}
+
+/// The contiguous f32 values of a (rows, cols) storage.
+fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<((usize, usize), &'a [f32])> {
+    let CpuStorage::F32(values) = storage else {
+        return Err(error("inputs must be f32"));
+    };
+    let dims = layout.shape().dims2()?;
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| error("inputs must be contiguous"))?;
+    Ok((dims, &values[start..end]))
+}
+
+/// [`dnnl::to_bf16_bits`] of a float32 tensor of two dimensions, and its dimensions.
+fn rounded(t: &Tensor) -> Result<((usize, usize), Vec<u16>)> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        return Err(error("tensors must be on the CPU"));
+    };
+    let (dims, v) = values(cpu, layout)?;
+    Ok((dims, dnnl::to_bf16_bits(v)))
+}
+
+fn product(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: &[u16],
+    b: &[u16],
+) -> Result<Vec<f32>> {
+    dnnl::gemm_bf16(trans, dims, a, b, candle_core::utils::get_num_threads())
+        .map_err(|e| error(e.to_string()))
+}
+
+impl CustomOp2 for Bf16Matmul {
+    fn name(&self) -> &'static str {
+        "bf16-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let ((m, k), x) = values(s1, l1)?;
+        let ((kw, n), w) = values(s2, l2)?;
+        if k != kw {
+            return Err(error(format!("inner dimensions {k} and {kw} differ")));
+        }
+        let (x, w) = (dnnl::to_bf16_bits(x), dnnl::to_bf16_bits(w));
+        let y = product((false, false), (m, n, k), &x, &w)?;
+        *self.rounded.lock().expect("not poisoned") = Some((x, w));
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    /// `dx = dy w^T` and `dw = x^T dy`, bf16 products of the forward pass's rounded inputs;
+    /// each only where its argument takes part in the gradient.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let ((m, k), (_, n)) = (x.dims2()?, w.dims2()?);
+        let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
+            Some(both) => both,
+            // A second backward pass through the same product.
+            None => (rounded(x)?.1, rounded(w)?.1),
+        };
+        let (_, g) = rounded(grad)?;
+        let dx = match x.track_op() {
+            true => Some(Tensor::from_vec(
+                product((false, true), (m, k, n), &g, &wb)?,
+                (m, k),
+                x.device(),
+            )?),
+            false => None,
+        };
+        let dw = match w.track_op() {
+            true => Some(Tensor::from_vec(
+                product((true, false), (k, n, m), &xb, &g)?,
+                (k, n),
+                w.device(),
+            )?),
+            false => None,
+        };
+        Ok((dx, dw))
+    }
+}

@@ -1,0 +1,189 @@
+//! bf16 matrix products on oneDNN: rounding by hand, the product and both gradients against
+//! exact float64 references within the bound bf16 rounding allows, and the float32 fallback
+//! where oneDNN has no bf16 product (forced with `ONEDNN_MAX_CPU_ISA=AVX2`).
+
+mod common;
+
+use candle_core::{Device, Tensor, Var};
+use costa::nn::dnnl::{bf16_bits, bf16_support, bf16_value, to_bf16_bits};
+use costa::nn::precision::matmul;
+use costa::nn::Precision;
+use rand::Rng;
+use rand_chacha::rand_core::SeedableRng;
+
+#[test]
+fn rounding_to_bf16_is_to_nearest_with_ties_to_even() {
+    assert_eq!(bf16_bits(1.0), 0x3f80);
+    assert_eq!(bf16_bits(-2.0), 0xc000);
+    // bf16 keeps 7 mantissa bits: the ulp at 1 is 2^-7.
+    let ulp = 2f32.powi(-7);
+    // Halfway between 1 and 1 + ulp: to the even mantissa, 1.
+    assert_eq!(bf16_value(bf16_bits(1.0 + ulp / 2.0)), 1.0);
+    // Halfway between 1 + ulp (odd) and 1 + 2 ulp (even): up.
+    assert_eq!(bf16_value(bf16_bits(1.0 + 1.5 * ulp)), 1.0 + 2.0 * ulp);
+    // Just above halfway: up; just below: down.
+    assert_eq!(bf16_value(bf16_bits(1.0 + ulp / 2.0 + 1e-6)), 1.0 + ulp);
+    assert_eq!(bf16_value(bf16_bits(1.0 + ulp / 2.0 - 1e-6)), 1.0);
+    assert_eq!(bf16_value(bf16_bits(f32::INFINITY)), f32::INFINITY);
+    assert!(bf16_value(bf16_bits(f32::NAN)).is_nan());
+    // A NaN whose payload sits in the dropped bits must not round into infinity.
+    assert!(bf16_value(bf16_bits(f32::from_bits(0x7f80_0001))).is_nan());
+    // The largest float32 is above bf16's largest finite value's rounding range.
+    assert_eq!(bf16_value(bf16_bits(f32::MAX)), f32::INFINITY);
+    // The vectorised slice form (an odd length, past the 16-wide blocks) agrees with the scalar one.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let values: Vec<f32> = (0..1001).map(|_| rng.random_range(-1e4f32..1e4)).collect();
+    let scalar: Vec<u16> = values.iter().map(|&v| bf16_bits(v)).collect();
+    assert_eq!(to_bf16_bits(&values), scalar);
+}
+
+/// Row-major float64 product of (m, k) and (k, n), and the same of the absolute values.
+fn reference(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut exact = vec![0.0; m * n];
+    let mut magnitude = vec![0.0; m * n];
+    for i in 0..m {
+        for p in 0..k {
+            let x = a[i * k + p] as f64;
+            for j in 0..n {
+                let y = b[p * n + j] as f64;
+                exact[i * n + j] += x * y;
+                magnitude[i * n + j] += (x * y).abs();
+            }
+        }
+    }
+    (exact, magnitude)
+}
+
+fn transpose(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    (0..cols * rows)
+        .map(|i| a[(i % rows) * cols + i / rows])
+        .collect()
+}
+
+/// `got` within bf16's bound of the exact product: each input rounded to bf16 (8 significant
+/// bits: relative error at most u = 2^-8 each, so 2u + u^2 for a product of two), plus float32
+/// accumulation over `k` terms (at most k 2^-24 of the sum of magnitudes, taken twice over).
+fn assert_within_bf16(got: &[f32], exact: &[f64], magnitude: &[f64], k: usize, what: &str) {
+    let u = 2f64.powi(-8);
+    let relative = 2.0 * u + u * u + k as f64 * 2f64.powi(-23);
+    let mut worst = 0.0f64;
+    for ((&g, &e), &s) in got.iter().zip(exact).zip(magnitude) {
+        let err = (g as f64 - e).abs();
+        assert!(
+            err <= relative * s + 1e-30,
+            "{what}: |{g} - {e}| = {err} > {relative} x {s}"
+        );
+        worst = worst.max(err / s.max(1e-30));
+    }
+    assert!(
+        worst > 0.0 || got.len() < 4,
+        "{what}: bf16 equals the exact product: not bf16"
+    );
+}
+
+#[test]
+fn the_bf16_product_and_its_gradients_are_within_bf16_rounding_of_the_exact_ones() {
+    if let Err(status) = bf16_support() {
+        // Then the network runs in float32 (the fallback test below covers it); say so.
+        assert_eq!(Precision::Bf16.effective(), Precision::Fp32, "{status}");
+        return;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    // (batch, inputs, outputs): the odd input widths of the envs, batch 1 and 10240.
+    for (m, k, n) in [
+        (1, 53, 37),
+        (10240, 21, 16),
+        (7, 37, 1),
+        (10240, 53, 64),
+        (1024, 256, 256),
+        (3, 1, 5),
+    ] {
+        let draw = |rng: &mut rand_chacha::ChaCha8Rng, len: usize| -> Vec<f32> {
+            (0..len).map(|_| rng.random_range(-2.0f32..2.0)).collect()
+        };
+        let (x, w, r) = (
+            draw(&mut rng, m * k),
+            draw(&mut rng, k * n),
+            draw(&mut rng, m * n),
+        );
+        let xv =
+            Var::from_tensor(&Tensor::from_vec(x.clone(), (m, k), &Device::Cpu).unwrap()).unwrap();
+        let wv =
+            Var::from_tensor(&Tensor::from_vec(w.clone(), (k, n), &Device::Cpu).unwrap()).unwrap();
+        let y = matmul(xv.as_tensor(), wv.as_tensor(), Precision::Bf16).unwrap();
+        assert_eq!(y.dims(), &[m, n]);
+        let what = format!("{m}x{k} by {k}x{n}");
+        let (exact, magnitude) = reference(&x, &w, m, k, n);
+        let got: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+        assert_within_bf16(&got, &exact, &magnitude, k, &format!("y of {what}"));
+        // sum(y * r): dL/dy = r, so dx = r w^T and dw = x^T r.
+        let rt = Tensor::from_vec(r.clone(), (m, n), &Device::Cpu).unwrap();
+        let grads = (y * rt).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx: Vec<f32> = grads
+            .get(xv.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let dw: Vec<f32> = grads
+            .get(wv.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let (dx_exact, dx_mag) = reference(&r, &transpose(&w, k, n), m, n, k);
+        assert_within_bf16(&dx, &dx_exact, &dx_mag, n, &format!("dx of {what}"));
+        let (dw_exact, dw_mag) = reference(&transpose(&x, m, k), &r, k, m, n);
+        assert_within_bf16(&dw, &dw_exact, &dw_mag, m, &format!("dw of {what}"));
+    }
+}
+
+#[test]
+fn a_leading_batch_dimension_is_kept() {
+    let x = Tensor::ones((2, 3, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let w = Tensor::ones((4, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let y = matmul(&x, &w, Precision::Bf16.effective()).unwrap();
+    assert_eq!(y.dims(), &[2, 3, 5]);
+    let values: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(values.iter().all(|&v| v == 4.0));
+}
+
+#[test]
+fn without_a_bf16_product_a_bf16_run_is_the_float32_run() {
+    let data = common::smoke_cheetah_data();
+    let root = common::temp_dir("bf16-fallback");
+    let (fp32, fallback) = (root.join("fp32"), root.join("bf16-on-avx2"));
+    common::run_ok(
+        std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+            .arg(data)
+            .arg("--out")
+            .arg(&fp32)
+            .args(["--precision", "fp32"]),
+    );
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(&fallback)
+        .args(["--precision", "bf16"])
+        .env("ONEDNN_MAX_CPU_ISA", "AVX2")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let notices: Vec<&str> = stderr
+        .lines()
+        .filter(|l| l.starts_with("notice: oneDNN has no bf16 matrix product"))
+        .collect();
+    assert_eq!(notices.len(), 1, "one notice: {stderr}");
+    assert!(notices[0].ends_with("running in float32"), "{}", notices[0]);
+    common::assert_same_files(&fp32, &fallback, "bf16 on AVX2 against float32");
+    assert_eq!(
+        std::fs::read_to_string(fp32.join("config.toml")).unwrap(),
+        std::fs::read_to_string(fallback.join("config.toml")).unwrap(),
+        "the fallback run records float32"
+    );
+}
