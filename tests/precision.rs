@@ -187,3 +187,58 @@ fn without_a_bf16_product_a_bf16_run_is_the_float32_run() {
         "the fallback run records float32"
     );
 }
+
+#[test]
+fn the_fused_bf16_layer_equals_the_bf16_product_then_bias_and_activation() {
+    use costa::nn::precision::{dense_bf16, Fused};
+    if bf16_support().is_err() {
+        assert_eq!(Precision::Bf16.effective(), Precision::Fp32);
+        return;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
+        for activation in [Fused::Identity, Fused::Relu, Fused::Tanh] {
+            let mut var = |dims: &[usize]| {
+                let len = dims.iter().product();
+                let v: Vec<f32> = (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
+            };
+            let (x, w, b, r) = (var(&[m, k]), var(&[k, n]), var(&[n]), var(&[m, n]));
+            let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
+            let fused = dense_bf16(xt, wt, bt, activation).unwrap();
+            let pre = matmul(xt, wt, Precision::Bf16).unwrap();
+            let plain = match activation {
+                Fused::Identity => costa::nn::ops::bias_add(&pre, bt).unwrap(),
+                Fused::Relu => costa::nn::ops::bias_relu(&pre, bt).unwrap(),
+                Fused::Tanh => {
+                    costa::nn::ops::tanh(&costa::nn::ops::bias_add(&pre, bt).unwrap()).unwrap()
+                }
+            };
+            let what = format!("{activation:?} {m}x{k} by {k}x{n}");
+            let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+            let close = |a: &[f32], b: &[f32], what: &str| {
+                assert_eq!(a.len(), b.len());
+                for (x, y) in a.iter().zip(b) {
+                    assert!(
+                        (x - y).abs() <= 1e-6 * (1.0 + y.abs()),
+                        "{what}: {x} against {y}"
+                    );
+                }
+            };
+            close(&values(&fused), &values(&plain), &format!("y of {what}"));
+            let grads = |y: &Tensor| {
+                let g = (y * r.as_tensor())
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                [xt, wt, bt].map(|t| values(g.get(t).expect("a gradient")))
+            };
+            let (gf, gp) = (grads(&fused), grads(&plain));
+            for ((a, b), name) in gf.iter().zip(&gp).zip(["dx", "dw", "db"]) {
+                close(a, b, &format!("{name} of {what}"));
+            }
+        }
+    }
+}

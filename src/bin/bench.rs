@@ -2,7 +2,9 @@
 //! `bench cpq` measures one context-conditioned CPQ update at the workload of
 //! `../shared/bench/cpq_torch.py` (AntDir sizes: state 29 + latent 16, action 8, batch 1024,
 //! CQL with 10 repeated actions, 10 OOD samples per state); `bench encoder` one training step
-//! of the context encoder at the env's sizes.
+//! of the context encoder at the env's sizes; `bench value-fit` one CPO epoch's value fitting
+//! at Ant sizes (the yardstick's `valuefit`). Each takes `--precision fp32,bf16` to measure
+//! both back to back.
 
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -59,6 +61,20 @@ enum Command {
         steps: usize,
         #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
         sizes: Sizes,
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
+    },
+    /// Seconds per CPO epoch of value fitting at AntDir's sizes: the value and cost-value
+    /// networks (cpo.toml: [obs, 256, 256, 1] tanh, Adam) fitted full-batch on one epoch of
+    /// states (steps_per_epoch), value_iters iterations each; on two threads side by side as
+    /// `collect` runs them, or one after the other on one.
+    ValueFit {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 3)]
+        epochs: usize,
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
     },
 }
 
@@ -75,7 +91,7 @@ fn main() -> ExitCode {
     // Read by candle once, before its first operation. A CPQ update spreads its independent
     // losses over the threads, each loss on one core; the encoder step uses candle's threads.
     let matmul_threads = match cli.command {
-        Command::Cpq { .. } => 1,
+        Command::Cpq { .. } | Command::ValueFit { .. } => 1,
         Command::Encoder { threads, .. } => threads.max(1),
     };
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
@@ -98,7 +114,17 @@ fn main() -> ExitCode {
             threads,
             steps,
             sizes,
-        } => bench_encoder(threads, steps, sizes),
+            precision,
+        } => precision
+            .iter()
+            .try_for_each(|&p| bench_encoder(threads, steps, sizes, p)),
+        Command::ValueFit {
+            threads,
+            epochs,
+            precision,
+        } => precision
+            .iter()
+            .try_for_each(|&p| bench_value_fit(threads, epochs, p)),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -122,7 +148,63 @@ fn msg(e: String) -> candle_core::Error {
     candle_core::Error::Msg(e)
 }
 
-fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Result<()> {
+fn bench_value_fit(threads: usize, epochs: usize, precision: Precision) -> candle_core::Result<()> {
+    use costa::algo::cpo::{CpoConfig, ValueNet};
+    let meta = costa::env::MetaEnv::load("ant-dir").map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (cfg, _): (CpoConfig, _) =
+        costa::config::layered("cpo", &[(&spec.path, spec.overrides("cpo"))])
+            .map_err(|e| msg(e.to_string()))?;
+    let precision = precision.effective();
+    let (obs_dim, n) = (meta.obs_dim(), cfg.steps_per_epoch);
+    let mut rng = derived_rng(0, 0, 0);
+    let mut normal = |len: usize| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..len)
+            .map(|_| rng.sample(rand_distr::StandardNormal))
+            .collect();
+        Tensor::from_vec(v, len, &Device::Cpu)
+    };
+    let states = normal(n * obs_dim)?.reshape((n, obs_dim))?;
+    let (returns, cost_returns) = (normal(n)?.reshape((n, 1))?, normal(n)?.reshape((n, 1))?);
+    let mut rng = derived_rng(0, 0, 1);
+    let mut value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, precision, &mut rng)?;
+    let mut cost_value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, precision, &mut rng)?;
+    let mut epoch = || -> candle_core::Result<()> {
+        let iters = cfg.value_iters;
+        if threads > 1 {
+            let (a, b) = std::thread::scope(|scope| {
+                let h = scope.spawn(|| value.fit(&states, &returns, iters));
+                let b = cost_value.fit(&states, &cost_returns, iters);
+                (h.join().expect("value fit thread"), b)
+            });
+            a?;
+            b?;
+        } else {
+            value.fit(&states, &returns, iters)?;
+            cost_value.fit(&states, &cost_returns, iters)?;
+        }
+        Ok(())
+    };
+    epoch()?;
+    let clock = Instant::now();
+    for _ in 0..epochs {
+        epoch()?;
+    }
+    println!(
+        "value-fit sizes=ant-dir states={n} iters={} threads={threads} precision={} {:.3} s/epoch",
+        cfg.value_iters,
+        precision.name(),
+        clock.elapsed().as_secs_f64() / epochs as f64
+    );
+    Ok(())
+}
+
+fn bench_encoder(
+    threads: usize,
+    steps: usize,
+    sizes: Sizes,
+    precision: Precision,
+) -> candle_core::Result<()> {
     use costa::algo::encoder::{CostDecoder, EncoderConfig};
     use costa::data::context::transition_width;
     use costa::train::encoder::{encoder_step, EncoderData, EncoderNets};
@@ -161,10 +243,11 @@ fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Res
                 .collect()
         })
         .collect();
-    let nets = EncoderNets::Costa {
+    let mut nets = EncoderNets::Costa {
         encoder: cfg.build(transition_width(o, a), &mut rng)?,
         decoder: CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
     };
+    nets.set_precision(precision);
     let mut opt = costa::nn::adam::Adam::with_weight_decay(&nets.vars(), cfg.lr, cfg.weight_decay);
     let data = EncoderData {
         datasets: &datasets,
@@ -181,7 +264,8 @@ fn bench_encoder(threads: usize, steps: usize, sizes: Sizes) -> candle_core::Res
         step(&mut opt, &mut rng)?;
     }
     println!(
-        "encoder sizes={name} tasks={tasks} threads={threads} {:.2} steps/s",
+        "encoder sizes={name} tasks={tasks} threads={threads} precision={} {:.2} steps/s",
+        precision.effective().name(),
         steps as f64 / clock.elapsed().as_secs_f64()
     );
     Ok(())

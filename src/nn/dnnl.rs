@@ -120,31 +120,100 @@ pub fn bf16_value(bits: u16) -> f32 {
     f32::from_bits(u32::from(bits) << 16)
 }
 
-fn round_all(src: &[f32], dst: &mut [u16]) {
-    for (d, &s) in dst.iter_mut().zip(src) {
-        *d = bf16_bits(s);
+/// The activation fused into a bf16 dense layer ([`crate::nn::precision::dense_bf16`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fused {
+    Identity,
+    Relu,
+    Tanh,
+}
+
+/// Whether the AVX-512 forms of the kernels below may run.
+#[cfg(target_arch = "x86_64")]
+fn avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+}
+
+/// Defines `pub fn $name`, running `$body` compiled for AVX-512 where the CPU has it (the
+/// crate is built for baseline x86-64, whose 4-wide loops would cost as much as the products
+/// they feed) and for the baseline elsewhere.
+macro_rules! vectorised {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx512bw")]
+            fn wide($($arg: $ty),*) {
+                body($($arg),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            if avx512() {
+                // SAFETY: the CPU has the features `wide` is compiled for (checked).
+                return unsafe { wide($($arg),*) };
+            }
+            body($($arg),*)
+        }
+    };
+}
+
+vectorised! {
+    /// `dst[i] = bf16_bits(src[i])`.
+    fn round_into(src: &[f32], dst: &mut [u16]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = bf16_bits(s);
+        }
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw")]
-fn round_all_avx512(src: &[f32], dst: &mut [u16]) {
-    round_all(src, dst)
+vectorised! {
+    /// Rows of `y` (cols = `bias.len()`) replaced by `act(row + bias)`.
+    fn bias_activation(activation: Fused, y: &mut [f32], bias: &[f32]) {
+        for row in y.chunks_exact_mut(bias.len()) {
+            let pairs = row.iter_mut().zip(bias);
+            match activation {
+                Fused::Identity => pairs.for_each(|(v, b)| *v += b),
+                Fused::Relu => pairs.for_each(|(v, b)| *v = (*v + b).max(0.0)),
+                Fused::Tanh => pairs.for_each(|(v, b)| *v = crate::nn::ops::tanh_f32(*v + b)),
+            }
+        }
+    }
 }
 
-/// [`bf16_bits`] of every value, with AVX-512 where the CPU has it (the crate is built for
-/// baseline x86-64, whose 4-wide loop would cost as much as the products it feeds).
+vectorised! {
+    /// The pre-activation gradient from the output's gradient `g` and the output `y`, rounded
+    /// to bf16 into `bits`; its column sums (cols = `column_sums.len()`) added in float32.
+    fn pre_activation_grad(
+        activation: Fused,
+        g: &[f32],
+        y: &[f32],
+        bits: &mut [u16],
+        column_sums: &mut [f32],
+    ) {
+        let n = column_sums.len();
+        let mut pre = vec![0.0f32; n];
+        let rows = g.chunks_exact(n).zip(y.chunks_exact(n)).zip(bits.chunks_exact_mut(n));
+        for ((g_row, y_row), b_row) in rows {
+            let values = pre.iter_mut().zip(g_row).zip(y_row);
+            match activation {
+                Fused::Identity => values.for_each(|((p, &g), _)| *p = g),
+                Fused::Relu => values.for_each(|((p, &g), &y)| *p = if y > 0.0 { g } else { 0.0 }),
+                Fused::Tanh => values.for_each(|((p, &g), &y)| *p = g * (1.0 - y * y)),
+            }
+            for ((s, &p), b) in column_sums.iter_mut().zip(&pre).zip(b_row.iter_mut()) {
+                *s += p;
+                *b = bf16_bits(p);
+            }
+        }
+    }
+}
+
+/// [`bf16_bits`] of every value.
 pub fn to_bf16_bits(src: &[f32]) -> Vec<u16> {
     let mut dst = vec![0u16; src.len()];
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
-    {
-        // SAFETY: the CPU has the features the function is compiled for (checked above).
-        unsafe { round_all_avx512(src, &mut dst) };
-        return dst;
-    }
-    round_all(src, &mut dst);
+    round_into(src, &mut dst);
     dst
 }
 

@@ -111,6 +111,17 @@ impl Mlp {
                     layer.bias.as_tensor().clone(),
                 )
             };
+            // bf16: one fused node per layer where the activation allows it.
+            let fused = match (i < last, self.activation) {
+                (false, _) => Some(precision::Fused::Identity),
+                (true, Activation::Relu) => Some(precision::Fused::Relu),
+                (true, Activation::Tanh) => Some(precision::Fused::Tanh),
+                (true, Activation::Swish) => None,
+            };
+            if let (Precision::Bf16, Some(fused), 2) = (self.precision, fused, h.rank()) {
+                h = precision::dense_bf16(&h, &weight, &bias, fused)?;
+                continue;
+            }
             let pre = precision::matmul(&h, &weight, self.precision)?;
             let bias = &bias;
             // The fused kernels take (rows, cols); other ranks use candle's broadcast.

@@ -186,3 +186,122 @@ impl CustomOp2 for Bf16Matmul {
         Ok((dx, dw))
     }
 }
+
+pub use super::dnnl::Fused;
+
+/// `act(x w + b)` for `x` (n, in), `w` (in, out), `b` (out), as one bf16 node of the graph:
+/// the product on oneDNN, the bias and the activation in one pass over its output; the
+/// backward pass forms the pre-activation gradient, the bias gradient and its bf16 rounding
+/// in one pass, then `dx` and `dw` (each only where needed). One node instead of two or three
+/// also saves candle's gradient accumulation (a zero fill and an add) for the others.
+pub fn dense_bf16(x: &Tensor, w: &Tensor, b: &Tensor, activation: Fused) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &w.contiguous()?,
+        &b.contiguous()?,
+        DenseBf16 {
+            activation,
+            rounded: Mutex::new(None),
+        },
+    )
+}
+
+struct DenseBf16 {
+    activation: Fused,
+    /// The bf16 bits of x (n, in) and w (in, out), from the forward pass.
+    rounded: Mutex<Option<(Vec<u16>, Vec<u16>)>>,
+}
+
+/// Runs `f` on a tensor's contiguous f32 values.
+fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(CpuStorage::F32(v)) = &*storage else {
+        return Err(error("tensors must be f32 on the CPU"));
+    };
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| error("inputs must be contiguous"))?;
+    f(&v[start..end])
+}
+
+impl candle_core::CustomOp3 for DenseBf16 {
+    fn name(&self) -> &'static str {
+        "bf16-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let ((m, k), x) = values(s1, l1)?;
+        let ((kw, n), w) = values(s2, l2)?;
+        let CpuStorage::F32(bias) = s3 else {
+            return Err(error("the bias must be f32"));
+        };
+        let (start, end) = l3
+            .contiguous_offsets()
+            .ok_or_else(|| error("the bias must be contiguous"))?;
+        let bias = &bias[start..end];
+        if k != kw || bias.len() != n {
+            return Err(error(format!(
+                "shapes ({m}, {k}) x ({kw}, {n}) + ({}) do not fit",
+                bias.len()
+            )));
+        }
+        let (x, w) = (dnnl::to_bf16_bits(x), dnnl::to_bf16_bits(w));
+        let mut y = product((false, false), (m, n, k), &x, &w)?;
+        dnnl::bias_activation(self.activation, &mut y, bias);
+        *self.rounded.lock().expect("not poisoned") = Some((x, w));
+        Ok((CpuStorage::F32(y), Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let ((m, k), (_, n)) = (x.dims2()?, w.dims2()?);
+        let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
+            Some(both) => both,
+            None => (rounded(x)?.1, rounded(w)?.1),
+        };
+        // The pre-activation gradient, rounded to bf16, and its column sums (db) in float32.
+        let mut bias_grad = vec![0.0f32; n];
+        let mut g_bits = vec![0u16; m * n];
+        with_values(grad, |g| {
+            with_values(res, |y| {
+                dnnl::pre_activation_grad(self.activation, g, y, &mut g_bits, &mut bias_grad);
+                Ok(())
+            })
+        })?;
+        let dx = match x.track_op() {
+            true => Some(Tensor::from_vec(
+                product((false, true), (m, k, n), &g_bits, &wb)?,
+                (m, k),
+                x.device(),
+            )?),
+            false => None,
+        };
+        let dw = match w.track_op() {
+            true => Some(Tensor::from_vec(
+                product((true, false), (k, n, m), &xb, &g_bits)?,
+                (k, n),
+                w.device(),
+            )?),
+            false => None,
+        };
+        let db = match b.track_op() {
+            true => Some(Tensor::from_vec(bias_grad, n, b.device())?),
+            false => None,
+        };
+        Ok((dx, dw, db))
+    }
+}
