@@ -242,3 +242,88 @@ fn the_fused_bf16_layer_equals_the_bf16_product_then_bias_and_activation() {
         }
     }
 }
+
+/// A small CPQ learner ([`common::small_learner`]) with every network in `precision`.
+fn learner_in(precision: Precision) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::Cvae) {
+    let (mut learner, cvae) = common::small_learner(21);
+    let precision = precision.effective();
+    learner.actor.net.precision = precision;
+    for net in learner.critics.iter_mut().chain(learner.targets.iter_mut()) {
+        net.precision = precision;
+    }
+    (learner, cvae)
+}
+
+#[test]
+fn bf16_learns_as_float32_does_on_a_fixed_batch() {
+    use costa::algo::cpq::CpqBatch;
+    const UPDATES: usize = 100;
+    if bf16_support().is_err() {
+        assert_eq!(Precision::Bf16.effective(), Precision::Fp32);
+        return;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+    let n = 128;
+    let mut m = |cols: usize| {
+        let v: Vec<f32> = (0..n * cols)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        Tensor::from_vec(v, (n, cols), &Device::Cpu).unwrap()
+    };
+    let flags = |t: Tensor, p: f64| {
+        t.ge(1.0 - 2.0 * p)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap()
+    };
+    let dones = flags(m(1), 0.05);
+    let batch = CpqBatch {
+        x: m(5),
+        x_next: m(5),
+        obs: m(3),
+        actions: m(2),
+        rewards: m(1),
+        costs: flags(m(1), 0.2),
+        dones: dones.clone(),
+        episode_ends: dones,
+        z: None,
+    };
+    let losses = |precision: Precision| -> Vec<[f64; 3]> {
+        let (mut learner, cvae) = learner_in(precision);
+        let mut noise = costa::rng::derived_rng(4, 0, 0);
+        (0..UPDATES)
+            .map(|_| {
+                let m = learner.update(&batch, &cvae, &mut noise).unwrap();
+                [m.actor_loss, m.reward_critic_loss, m.cost_critic_loss]
+            })
+            .collect()
+    };
+    let (fp32, bf16) = (losses(Precision::Fp32), losses(Precision::Bf16));
+    assert_eq!(
+        bf16,
+        losses(Precision::Bf16),
+        "bf16 training is deterministic"
+    );
+    assert_ne!(fp32, bf16, "the bf16 run rounds");
+    for (j, name) in ["actor", "reward critics", "cost critic"]
+        .iter()
+        .enumerate()
+    {
+        let scale = fp32[0][j].abs();
+        let worst = fp32
+            .iter()
+            .zip(&bf16)
+            .map(|(a, b)| (a[j] - b[j]).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            worst <= 0.05 * scale,
+            "{name}: bf16 departs from fp32 by {worst} (first loss {scale})"
+        );
+    }
+    // Both learn: the cost critic's loss on the batch it fits falls by a fifth or more (the
+    // reward critics' CQL term keeps theirs nearly flat this early).
+    for run in [&fp32, &bf16] {
+        let (first, last) = (run[0][2], run[UPDATES - 1][2]);
+        assert!(last < 0.8 * first, "cost critic: {first} -> {last}");
+    }
+}

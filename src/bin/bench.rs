@@ -64,6 +64,22 @@ enum Command {
         #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
         precision: Vec<Precision>,
     },
+    /// bf16 against float32 on the same learning problem: COSTA's CPQ learner at the env's
+    /// sizes (the profile's networks), from the same initial weights, on one fixed batch with
+    /// the same noise, `updates` times; prints both runs' losses every `every` updates and
+    /// each loss's largest relative difference.
+    Drift {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 200)]
+        updates: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 20)]
+        every: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::CheetahWalk)]
+        sizes: Sizes,
+        #[arg(long, default_value = "paper")]
+        profile: String,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 2)]
+        threads: usize,
+    },
     /// Seconds per CPO epoch of value fitting at AntDir's sizes: the value and cost-value
     /// networks (cpo.toml: [obs, 256, 256, 1] tanh, Adam) fitted full-batch on one epoch of
     /// states (steps_per_epoch), value_iters iterations each; on two threads side by side as
@@ -91,7 +107,7 @@ fn main() -> ExitCode {
     // Read by candle once, before its first operation. A CPQ update spreads its independent
     // losses over the threads, each loss on one core; the encoder step uses candle's threads.
     let matmul_threads = match cli.command {
-        Command::Cpq { .. } | Command::ValueFit { .. } => 1,
+        Command::Cpq { .. } | Command::ValueFit { .. } | Command::Drift { .. } => 1,
         Command::Encoder { threads, .. } => threads.max(1),
     };
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
@@ -118,6 +134,13 @@ fn main() -> ExitCode {
         } => precision
             .iter()
             .try_for_each(|&p| bench_encoder(threads, steps, sizes, p)),
+        Command::Drift {
+            updates,
+            every,
+            sizes,
+            profile,
+            threads,
+        } => bench_drift(updates, every, sizes, &profile, threads),
         Command::ValueFit {
             threads,
             epochs,
@@ -146,6 +169,126 @@ impl Sizes {
 
 fn msg(e: String) -> candle_core::Error {
     candle_core::Error::Msg(e)
+}
+
+fn bench_drift(
+    updates: usize,
+    every: usize,
+    sizes: Sizes,
+    profile: &str,
+    threads: usize,
+) -> candle_core::Result<()> {
+    let name = sizes.env();
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (s_dim, a_dim) = (meta.obs_dim(), meta.act_dim());
+    let settings = costa::run::TrainSettings::resolve(&meta, profile, "costa", 0)
+        .map_err(|e| msg(e.to_string()))?;
+    if Precision::Bf16.effective() != Precision::Bf16 {
+        return Err(msg("no bf16 product on this CPU: nothing to compare".into()));
+    }
+    let (latent, n) = (settings.encoder.latent, settings.cpq.batch_size);
+    let mut rng = derived_rng(0, 0, 2);
+    let mut draw = |len: usize, uniform: bool| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..len)
+            .map(|_| match uniform {
+                true => rng.random_range(-1.0f32..1.0),
+                false => rng.sample(rand_distr::StandardNormal),
+            })
+            .collect();
+        Tensor::from_vec(v, len, &Device::Cpu)
+    };
+    let z = draw(latent, true)?
+        .reshape((1, latent))?
+        .broadcast_as((n, latent))?;
+    let (obs, next) = (
+        draw(n * s_dim, false)?.reshape((n, s_dim))?,
+        draw(n * s_dim, false)?.reshape((n, s_dim))?,
+    );
+    let flags = |p: f64, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..n)
+            .map(|_| f32::from(u8::from(rng.random_bool(p))))
+            .collect();
+        Tensor::from_vec(v, (n, 1), &Device::Cpu)
+    };
+    let mut flag_rng = derived_rng(0, 0, 3);
+    let dones = flags(0.01, &mut flag_rng)?;
+    let batch = CpqBatch {
+        x: Tensor::cat(&[&obs, &z], 1)?,
+        x_next: Tensor::cat(&[&next, &z], 1)?,
+        obs: obs.clone(),
+        actions: draw(n * a_dim, true)?.reshape((n, a_dim))?,
+        rewards: draw(n, false)?.reshape((n, 1))?,
+        costs: flags(0.1, &mut flag_rng)?,
+        dones: dones.clone(),
+        episode_ends: dones,
+        z: None,
+    };
+    let run = |precision: Precision| -> candle_core::Result<Vec<[f64; 3]>> {
+        let mut s = settings.clone();
+        s.resolve_precision(Some(precision));
+        let mut init = derived_rng(0, 0, 0);
+        let cvae = Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?;
+        let mut learner = CpqLearner::new(
+            s_dim + latent,
+            a_dim,
+            s.cpq,
+            spec.budget,
+            spec.max_episode_steps as f64,
+            &mut init,
+        )?;
+        learner.threads = threads;
+        let mut noise = derived_rng(0, 0, 4);
+        (0..updates)
+            .map(|_| {
+                let m = learner.update(&batch, &cvae, &mut noise)?;
+                Ok([m.actor_loss, m.reward_critic_loss, m.cost_critic_loss])
+            })
+            .collect()
+    };
+    let (fp32, bf16) = (run(Precision::Fp32)?, run(Precision::Bf16)?);
+    println!(
+        "drift sizes={name} profile={profile} batch={n}: losses of the same {updates} CPQ updates on one batch, fp32 | bf16"
+    );
+    println!(
+        "update   actor fp32 | bf16          reward critics fp32 | bf16   cost critic fp32 | bf16"
+    );
+    for (i, (a, b)) in fp32.iter().zip(&bf16).enumerate() {
+        if (i + 1) % every == 0 || i == 0 {
+            println!(
+                "{:>6}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}",
+                i + 1,
+                a[0],
+                b[0],
+                a[1],
+                b[1],
+                a[2],
+                b[2]
+            );
+        }
+    }
+    for (j, loss) in ["actor", "reward critics", "cost critic"]
+        .iter()
+        .enumerate()
+    {
+        let worst = |scale: &dyn Fn(f64) -> f64| {
+            fp32.iter()
+                .zip(&bf16)
+                .map(|(a, b)| (a[j] - b[j]).abs() / scale(a[j]))
+                .fold(0.0, f64::max)
+        };
+        let (low, high) = fp32
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), a| {
+                (l.min(a[j]), h.max(a[j]))
+            });
+        println!(
+            "{loss}: largest difference {:.4} (fp32 from {low:.4} to {high:.4}), relative {:.4}",
+            worst(&|_| 1.0),
+            worst(&|a: f64| a.abs().max(1e-12)),
+        );
+    }
+    Ok(())
 }
 
 fn bench_value_fit(threads: usize, epochs: usize, precision: Precision) -> candle_core::Result<()> {
