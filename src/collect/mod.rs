@@ -501,7 +501,10 @@ pub fn collect_task(
             budget: meta.spec.budget,
             obs_dim,
             act_dim,
-            collector: "cpo".into(),
+            collector: match cfg.precision {
+                crate::nn::Precision::Fp32 => "cpo".into(),
+                crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
+            },
             schedule: format!(
                 "{} x {} trajectories (profile {})",
                 settings.schedule_text, settings.trajectories, settings.profile

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# One CPQ update, ours (`bench cpq`) against PyTorch's (`../shared/bench/cpq_torch.py`), in
+# float32 and bf16, alternating, twice each, for 1 and 2 threads at AntDir and CheetahWalk
+# sizes; then CPO's value fitting (`bench value-fit` against cpq_torch.py's `valuefit`).
+# Comparison only: PyTorch is not part of the product.
+# Usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]   (PYTHON: an interpreter with torch)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+python=${1:?usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]}
+updates=${2:-30}
+torch_script=${TORCH_SCRIPT:-../shared/bench/cpq_torch.py}
+cargo build --release --bin bench
+bench=target/release/bench
+for sizes in ant-dir cheetah-walk; do
+  for threads in 1 2; do
+    for round in 1 2; do
+      for dtype in fp32 bf16; do
+        echo "round $round: $("$python" "$torch_script" --workloads cpq --threads "$threads" \
+          --sizes "$sizes" --dtype "$dtype" --updates "$updates" | sed 's/^/torch /')"
+        echo "round $round: $($bench cpq --threads "$threads" --sizes "$sizes" --precision "$dtype" \
+          --updates "$updates" | sed 's/^/ours  /')"
+      done
+    done
+  done
+done
+for threads in 1 2; do
+  for round in 1 2; do
+    for dtype in fp32 bf16; do
+      echo "round $round: $("$python" "$torch_script" --workloads valuefit --threads "$threads" \
+        --dtype "$dtype" | sed 's/^/torch /')"
+      echo "round $round: $($bench value-fit --threads "$threads" --precision "$dtype" \
+        | sed 's/^/ours  /')"
+    done
+  done
+done
