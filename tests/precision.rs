@@ -161,7 +161,9 @@ fn without_a_bf16_product_a_bf16_run_is_the_float32_run() {
             .arg(data)
             .arg("--out")
             .arg(&fp32)
-            .args(["--precision", "fp32"]),
+            .args(["--precision", "fp32"])
+            // oneDNN's float32 product picks its kernels by ISA too: the same limit for both.
+            .env("ONEDNN_MAX_CPU_ISA", "AVX2"),
     );
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
         .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
@@ -189,15 +191,17 @@ fn without_a_bf16_product_a_bf16_run_is_the_float32_run() {
 }
 
 #[test]
-fn the_fused_bf16_layer_equals_the_bf16_product_then_bias_and_activation() {
-    use costa::nn::precision::{dense_bf16, Fused};
-    if bf16_support().is_err() {
-        assert_eq!(Precision::Bf16.effective(), Precision::Fp32);
-        return;
-    }
+fn the_fused_layer_equals_the_product_then_bias_and_activation() {
+    use costa::nn::precision::{dense, Fused};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    // bf16: the same rounded inputs, so equal up to float32 noise; float32: oneDNN's sgemm
+    // against candle's gemm, which sum the products in other orders.
+    let precisions = [(Precision::Fp32, 1e-5), (Precision::Bf16.effective(), 1e-6)];
     for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
-        for activation in [Fused::Identity, Fused::Relu, Fused::Tanh] {
+        for (activation, (precision, tolerance)) in [Fused::Identity, Fused::Relu, Fused::Tanh]
+            .into_iter()
+            .flat_map(|a| precisions.map(|p| (a, p)))
+        {
             let mut var = |dims: &[usize]| {
                 let len = dims.iter().product();
                 let v: Vec<f32> = (0..len).map(|_| rng.random_range(-1.0f32..1.0)).collect();
@@ -205,8 +209,8 @@ fn the_fused_bf16_layer_equals_the_bf16_product_then_bias_and_activation() {
             };
             let (x, w, b, r) = (var(&[m, k]), var(&[k, n]), var(&[n]), var(&[m, n]));
             let (xt, wt, bt) = (x.as_tensor(), w.as_tensor(), b.as_tensor());
-            let fused = dense_bf16(xt, wt, bt, activation).unwrap();
-            let pre = matmul(xt, wt, Precision::Bf16).unwrap();
+            let fused = dense(xt, wt, bt, activation, precision).unwrap();
+            let pre = matmul(xt, wt, precision).unwrap();
             let plain = match activation {
                 Fused::Identity => costa::nn::ops::bias_add(&pre, bt).unwrap(),
                 Fused::Relu => costa::nn::ops::bias_relu(&pre, bt).unwrap(),
@@ -214,13 +218,13 @@ fn the_fused_bf16_layer_equals_the_bf16_product_then_bias_and_activation() {
                     costa::nn::ops::tanh(&costa::nn::ops::bias_add(&pre, bt).unwrap()).unwrap()
                 }
             };
-            let what = format!("{activation:?} {m}x{k} by {k}x{n}");
+            let what = format!("{precision:?} {activation:?} {m}x{k} by {k}x{n}");
             let values = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
             let close = |a: &[f32], b: &[f32], what: &str| {
                 assert_eq!(a.len(), b.len());
                 for (x, y) in a.iter().zip(b) {
                     assert!(
-                        (x - y).abs() <= 1e-6 * (1.0 + y.abs()),
+                        (x - y).abs() <= tolerance * (1.0 + y.abs()),
                         "{what}: {x} against {y}"
                     );
                 }

@@ -101,6 +101,55 @@ pub fn gemm_bf16(
     Ok(c)
 }
 
+/// Row-major float32 `op(a) op(b)` on oneDNN's `dnnl_sgemm`, with [`gemm_bf16`]'s layout.
+pub fn sgemm(
+    (trans_a, trans_b): (bool, bool),
+    (m, n, k): (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+    threads: usize,
+) -> Result<Vec<f32>, DnnlStatus> {
+    assert_eq!(a.len(), m * k, "sgemm: a holds m x k values");
+    assert_eq!(b.len(), k * n, "sgemm: b holds k x n values");
+    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    if m == 0 || n == 0 {
+        return Ok(c);
+    }
+    if k == 0 {
+        c.resize(m * n, 0.0);
+        return Ok(c);
+    }
+    set_threads(threads);
+    let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
+    let lda = if trans_a { m } else { k };
+    let ldb = if trans_b { k } else { n };
+    // SAFETY: as in `gemm_bf16`: the slices hold what the dimensions describe (asserted), c has
+    // room for m x n, and oneDNN keeps no pointer after returning.
+    let status = unsafe {
+        ffi::dnnl_sgemm(
+            flag(trans_a),
+            flag(trans_b),
+            m as ffi::dnnl_dim_t,
+            n as ffi::dnnl_dim_t,
+            k as ffi::dnnl_dim_t,
+            1.0,
+            a.as_ptr(),
+            lda as ffi::dnnl_dim_t,
+            b.as_ptr(),
+            ldb as ffi::dnnl_dim_t,
+            0.0,
+            c.as_mut_ptr(),
+            n as ffi::dnnl_dim_t,
+        )
+    };
+    if status != ffi::dnnl_status_t_dnnl_success {
+        return Err(DnnlStatus(status));
+    }
+    // SAFETY: with beta = 0 a successful product has written all m x n values.
+    unsafe { c.set_len(m * n) };
+    Ok(c)
+}
+
 /// The bf16 bits of one f32, rounded to nearest with ties to even; a NaN stays a (quiet) NaN.
 #[inline(always)]
 pub fn bf16_bits(value: f32) -> u16 {
@@ -205,6 +254,31 @@ vectorised! {
             for ((s, &p), b) in column_sums.iter_mut().zip(&pre).zip(b_row.iter_mut()) {
                 *s += p;
                 *b = bf16_bits(p);
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// [`pre_activation_grad`] in float32: the gradient into `out`, its column sums added.
+    fn pre_activation_grad_f32(
+        activation: Fused,
+        g: &[f32],
+        y: &[f32],
+        out: &mut [f32],
+        column_sums: &mut [f32],
+    ) {
+        let n = column_sums.len();
+        let rows = g.chunks_exact(n).zip(y.chunks_exact(n)).zip(out.chunks_exact_mut(n));
+        for ((g_row, y_row), o_row) in rows {
+            let values = o_row.iter_mut().zip(g_row).zip(y_row);
+            match activation {
+                Fused::Identity => values.for_each(|((o, &g), _)| *o = g),
+                Fused::Relu => values.for_each(|((o, &g), &y)| *o = if y > 0.0 { g } else { 0.0 }),
+                Fused::Tanh => values.for_each(|((o, &g), &y)| *o = g * (1.0 - y * y)),
+            }
+            for (s, &o) in column_sums.iter_mut().zip(o_row.iter()) {
+                *s += o;
             }
         }
     }

@@ -111,15 +111,16 @@ impl Mlp {
                     layer.bias.as_tensor().clone(),
                 )
             };
-            // bf16: one fused node per layer where the activation allows it.
+            // One fused node per layer where the activation allows it.
             let fused = match (i < last, self.activation) {
                 (false, _) => Some(precision::Fused::Identity),
                 (true, Activation::Relu) => Some(precision::Fused::Relu),
                 (true, Activation::Tanh) => Some(precision::Fused::Tanh),
                 (true, Activation::Swish) => None,
             };
-            if let (Precision::Bf16, Some(fused), 2) = (self.precision, fused, h.rank()) {
-                h = precision::dense_bf16(&h, &weight, &bias, fused)?;
+            // (f32 only: the f64 networks of the tests keep candle's exact path.)
+            if let (Some(fused), 2, DType::F32) = (fused, h.rank(), h.dtype()) {
+                h = precision::dense(&h, &weight, &bias, fused, self.precision)?;
                 continue;
             }
             let pre = precision::matmul(&h, &weight, self.precision)?;

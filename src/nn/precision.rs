@@ -189,25 +189,34 @@ impl CustomOp2 for Bf16Matmul {
 
 pub use super::dnnl::Fused;
 
-/// `act(x w + b)` for `x` (n, in), `w` (in, out), `b` (out), as one bf16 node of the graph:
-/// the product on oneDNN, the bias and the activation in one pass over its output; the
-/// backward pass forms the pre-activation gradient, the bias gradient and its bf16 rounding
-/// in one pass, then `dx` and `dw` (each only where needed). One node instead of two or three
-/// also saves candle's gradient accumulation (a zero fill and an add) for the others.
-pub fn dense_bf16(x: &Tensor, w: &Tensor, b: &Tensor, activation: Fused) -> Result<Tensor> {
+/// `act(x w + b)` for `x` (n, in), `w` (in, out), `b` (out), as one node of the graph: the
+/// product on oneDNN (bf16 inputs with float32 accumulation, or float32's `sgemm`), the bias
+/// and the activation in one pass over its output; the backward pass forms the
+/// pre-activation gradient and the bias gradient (and, in bf16, its rounding) in one pass,
+/// then `dx` and `dw`, each only where needed. One node instead of two or three also saves
+/// candle's gradient accumulation (a zero fill and an add) for the others.
+pub fn dense(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    activation: Fused,
+    precision: Precision,
+) -> Result<Tensor> {
     x.contiguous()?.apply_op3(
         &w.contiguous()?,
         &b.contiguous()?,
-        DenseBf16 {
+        Dense {
             activation,
+            precision,
             rounded: Mutex::new(None),
         },
     )
 }
 
-struct DenseBf16 {
+struct Dense {
     activation: Fused,
-    /// The bf16 bits of x (n, in) and w (in, out), from the forward pass.
+    precision: Precision,
+    /// bf16: the bits of x (n, in) and w (in, out), from the forward pass.
     rounded: Mutex<Option<(Vec<u16>, Vec<u16>)>>,
 }
 
@@ -224,9 +233,19 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
     f(&v[start..end])
 }
 
-impl candle_core::CustomOp3 for DenseBf16 {
+fn sgemm(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+) -> Result<Vec<f32>> {
+    dnnl::sgemm(trans, dims, a, b, candle_core::utils::get_num_threads())
+        .map_err(|e| error(e.to_string()))
+}
+
+impl candle_core::CustomOp3 for Dense {
     fn name(&self) -> &'static str {
-        "bf16-dense"
+        "dense"
     }
 
     fn cpu_fwd(
@@ -253,10 +272,16 @@ impl candle_core::CustomOp3 for DenseBf16 {
                 bias.len()
             )));
         }
-        let (x, w) = (dnnl::to_bf16_bits(x), dnnl::to_bf16_bits(w));
-        let mut y = product((false, false), (m, n, k), &x, &w)?;
+        let mut y = match self.precision {
+            Precision::Fp32 => sgemm((false, false), (m, n, k), x, w)?,
+            Precision::Bf16 => {
+                let (x, w) = (dnnl::to_bf16_bits(x), dnnl::to_bf16_bits(w));
+                let y = product((false, false), (m, n, k), &x, &w)?;
+                *self.rounded.lock().expect("not poisoned") = Some((x, w));
+                y
+            }
+        };
         dnnl::bias_activation(self.activation, &mut y, bias);
-        *self.rounded.lock().expect("not poisoned") = Some((x, w));
         Ok((CpuStorage::F32(y), Shape::from((m, n))))
     }
 
@@ -269,35 +294,71 @@ impl candle_core::CustomOp3 for DenseBf16 {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let ((m, k), (_, n)) = (x.dims2()?, w.dims2()?);
-        let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
-            Some(both) => both,
-            None => (rounded(x)?.1, rounded(w)?.1),
-        };
-        // The pre-activation gradient, rounded to bf16, and its column sums (db) in float32.
         let mut bias_grad = vec![0.0f32; n];
-        let mut g_bits = vec![0u16; m * n];
-        with_values(grad, |g| {
-            with_values(res, |y| {
-                dnnl::pre_activation_grad(self.activation, g, y, &mut g_bits, &mut bias_grad);
-                Ok(())
-            })
-        })?;
-        let dx = match x.track_op() {
-            true => Some(Tensor::from_vec(
-                product((false, true), (m, k, n), &g_bits, &wb)?,
-                (m, k),
-                x.device(),
-            )?),
-            false => None,
+        let (dx, dw) = match self.precision {
+            Precision::Fp32 => {
+                let mut g_pre = vec![0.0f32; m * n];
+                with_values(grad, |g| {
+                    with_values(res, |y| {
+                        dnnl::pre_activation_grad_f32(
+                            self.activation,
+                            g,
+                            y,
+                            &mut g_pre,
+                            &mut bias_grad,
+                        );
+                        Ok(())
+                    })
+                })?;
+                let dx = match x.track_op() {
+                    true => Some(with_values(w, |w| {
+                        sgemm((false, true), (m, k, n), &g_pre, w)
+                    })?),
+                    false => None,
+                };
+                let dw = match w.track_op() {
+                    true => Some(with_values(x, |x| {
+                        sgemm((true, false), (k, n, m), x, &g_pre)
+                    })?),
+                    false => None,
+                };
+                (dx, dw)
+            }
+            Precision::Bf16 => {
+                let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
+                    Some(both) => both,
+                    None => (rounded(x)?.1, rounded(w)?.1),
+                };
+                let mut g_bits = vec![0u16; m * n];
+                with_values(grad, |g| {
+                    with_values(res, |y| {
+                        dnnl::pre_activation_grad(
+                            self.activation,
+                            g,
+                            y,
+                            &mut g_bits,
+                            &mut bias_grad,
+                        );
+                        Ok(())
+                    })
+                })?;
+                let dx = match x.track_op() {
+                    true => Some(product((false, true), (m, k, n), &g_bits, &wb)?),
+                    false => None,
+                };
+                let dw = match w.track_op() {
+                    true => Some(product((true, false), (k, n, m), &xb, &g_bits)?),
+                    false => None,
+                };
+                (dx, dw)
+            }
         };
-        let dw = match w.track_op() {
-            true => Some(Tensor::from_vec(
-                product((true, false), (k, n, m), &xb, &g_bits)?,
-                (k, n),
-                w.device(),
-            )?),
-            false => None,
-        };
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, (m, k), x.device()))
+            .transpose()?;
+        let dw = dw
+            .map(|v| Tensor::from_vec(v, (k, n), w.device()))
+            .transpose()?;
         let db = match b.track_op() {
             true => Some(Tensor::from_vec(bias_grad, n, b.device())?),
             false => None,
