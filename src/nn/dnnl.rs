@@ -41,25 +41,43 @@ extern "C" {
     fn omp_set_num_threads(n: c_int);
 }
 
-/// A oneDNN call that did not succeed: its `dnnl_status_t` (3 is `dnnl_unimplemented`, what a
-/// CPU without a bf16 product, or `ONEDNN_MAX_CPU_ISA=AVX2`, gives).
+/// A oneDNN product that did not succeed: its `dnnl_status_t` (3 is `dnnl_unimplemented`, what
+/// the bf16 product gives on a CPU without one, or under `ONEDNN_MAX_CPU_ISA=AVX2`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-#[error("oneDNN's bf16 matrix product failed with status {0}")]
+#[error("oneDNN's matrix product failed with status {0}")]
 pub struct DnnlStatus(pub u32);
 
-/// Row-major `op(a) op(b)` with bf16 inputs (their bits, as [`to_bf16_bits`] makes them) and
-/// float32 accumulation and output, where `op(a)` is (m, k) and `op(b)` is (k, n): `a` holds
-/// (m, k), or (k, m) when `trans_a`; `b` holds (k, n), or (n, k) when `trans_b`. Returns the
-/// (m, n) product; oneDNN runs it on `threads` OpenMP threads.
-pub fn gemm_bf16(
+/// oneDNN's row-major product entry points: `dnnl_sgemm` (f32 inputs) and
+/// `dnnl_gemm_bf16bf16f32` (bf16 inputs as their bits), both with float32 output.
+type Kernel<T> = unsafe extern "C" fn(
+    c_char,
+    c_char,
+    ffi::dnnl_dim_t,
+    ffi::dnnl_dim_t,
+    ffi::dnnl_dim_t,
+    f32,
+    *const T,
+    ffi::dnnl_dim_t,
+    *const T,
+    ffi::dnnl_dim_t,
+    f32,
+    *mut f32,
+    ffi::dnnl_dim_t,
+) -> ffi::dnnl_status_t;
+
+/// Row-major `op(a) op(b)` with float32 output, where `op(a)` is (m, k) and `op(b)` is (k, n):
+/// `a` holds (m, k), or (k, m) when `trans_a`; `b` holds (k, n), or (n, k) when `trans_b`.
+/// Returns the (m, n) product; oneDNN runs it on `threads` OpenMP threads.
+fn gemm<T>(
+    kernel: Kernel<T>,
     (trans_a, trans_b): (bool, bool),
     (m, n, k): (usize, usize, usize),
-    a: &[u16],
-    b: &[u16],
+    a: &[T],
+    b: &[T],
     threads: usize,
 ) -> Result<Vec<f32>, DnnlStatus> {
-    assert_eq!(a.len(), m * k, "gemm_bf16: a holds m x k values");
-    assert_eq!(b.len(), k * n, "gemm_bf16: b holds k x n values");
+    assert_eq!(a.len(), m * k, "gemm: a holds m x k values");
+    assert_eq!(b.len(), k * n, "gemm: b holds k x n values");
     let mut c: Vec<f32> = Vec::with_capacity(m * n);
     if m == 0 || n == 0 {
         return Ok(c);
@@ -70,26 +88,27 @@ pub fn gemm_bf16(
     }
     set_threads(threads);
     let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
+    let dim = |d: usize| d as ffi::dnnl_dim_t;
     let lda = if trans_a { m } else { k };
     let ldb = if trans_b { k } else { n };
     // SAFETY: `a` and `b` hold exactly the m x k and k x n values the leading dimensions
-    // describe (asserted above) and `c` has room for m x n; oneDNN reads a and b, writes c
-    // and keeps no pointer after returning.
+    // describe (asserted above) and `c` has room for m x n; both kernels read a and b, write
+    // c and keep no pointer after returning.
     let status = unsafe {
-        dnnl_gemm_bf16bf16f32(
+        kernel(
             flag(trans_a),
             flag(trans_b),
-            m as ffi::dnnl_dim_t,
-            n as ffi::dnnl_dim_t,
-            k as ffi::dnnl_dim_t,
+            dim(m),
+            dim(n),
+            dim(k),
             1.0,
             a.as_ptr(),
-            lda as ffi::dnnl_dim_t,
+            dim(lda),
             b.as_ptr(),
-            ldb as ffi::dnnl_dim_t,
+            dim(ldb),
             0.0,
             c.as_mut_ptr(),
-            n as ffi::dnnl_dim_t,
+            dim(n),
         )
     };
     if status != ffi::dnnl_status_t_dnnl_success {
@@ -101,53 +120,27 @@ pub fn gemm_bf16(
     Ok(c)
 }
 
-/// Row-major float32 `op(a) op(b)` on oneDNN's `dnnl_sgemm`, with [`gemm_bf16`]'s layout.
+/// [`gemm`]'s product with bf16 inputs (their bits, as [`to_bf16_bits`] makes them) and float32
+/// accumulation: AMX or AVX512-BF16 where the CPU has them.
+pub fn gemm_bf16(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: &[u16],
+    b: &[u16],
+    threads: usize,
+) -> Result<Vec<f32>, DnnlStatus> {
+    gemm(dnnl_gemm_bf16bf16f32, trans, dims, a, b, threads)
+}
+
+/// [`gemm`]'s product in float32 (`dnnl_sgemm`).
 pub fn sgemm(
-    (trans_a, trans_b): (bool, bool),
-    (m, n, k): (usize, usize, usize),
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
     a: &[f32],
     b: &[f32],
     threads: usize,
 ) -> Result<Vec<f32>, DnnlStatus> {
-    assert_eq!(a.len(), m * k, "sgemm: a holds m x k values");
-    assert_eq!(b.len(), k * n, "sgemm: b holds k x n values");
-    let mut c: Vec<f32> = Vec::with_capacity(m * n);
-    if m == 0 || n == 0 {
-        return Ok(c);
-    }
-    if k == 0 {
-        c.resize(m * n, 0.0);
-        return Ok(c);
-    }
-    set_threads(threads);
-    let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
-    let lda = if trans_a { m } else { k };
-    let ldb = if trans_b { k } else { n };
-    // SAFETY: as in `gemm_bf16`: the slices hold what the dimensions describe (asserted), c has
-    // room for m x n, and oneDNN keeps no pointer after returning.
-    let status = unsafe {
-        ffi::dnnl_sgemm(
-            flag(trans_a),
-            flag(trans_b),
-            m as ffi::dnnl_dim_t,
-            n as ffi::dnnl_dim_t,
-            k as ffi::dnnl_dim_t,
-            1.0,
-            a.as_ptr(),
-            lda as ffi::dnnl_dim_t,
-            b.as_ptr(),
-            ldb as ffi::dnnl_dim_t,
-            0.0,
-            c.as_mut_ptr(),
-            n as ffi::dnnl_dim_t,
-        )
-    };
-    if status != ffi::dnnl_status_t_dnnl_success {
-        return Err(DnnlStatus(status));
-    }
-    // SAFETY: with beta = 0 a successful product has written all m x n values.
-    unsafe { c.set_len(m * n) };
-    Ok(c)
+    gemm(ffi::dnnl_sgemm, trans, dims, a, b, threads)
 }
 
 /// The bf16 bits of one f32, rounded to nearest with ties to even; a NaN stays a (quiet) NaN.
