@@ -165,8 +165,11 @@ pub fn bf16_value(bits: u16) -> f32 {
 /// The activation fused into a bf16 dense layer ([`crate::nn::precision::dense_bf16`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fused {
+    /// No activation (an output layer).
     Identity,
+    /// `max(x, 0)`; its subgradient at 0 is 0, as in PyTorch.
     Relu,
+    /// tanh ([`crate::nn::ops::tanh_f32`]'s rational form).
     Tanh,
 }
 
