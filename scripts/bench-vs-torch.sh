@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # One CPQ update, ours (`bench cpq`) against PyTorch's (`../shared/bench/cpq_torch.py`), in
 # float32 and bf16, alternating, twice each, for 1 and 2 threads at AntDir and CheetahWalk
-# sizes; then CPO's value fitting (`bench value-fit` against cpq_torch.py's `valuefit`).
+# sizes; then CPO's value fitting (`bench value-fit` against cpq_torch.py's `valuefit`) and the
+# encoder step (`bench encoder` against bench/encoder_torch.py).
 # Comparison only: PyTorch is not part of the product.
 # Usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]   (PYTHON: an interpreter with torch)
 set -euo pipefail
@@ -30,6 +31,18 @@ for threads in 1 2; do
         --dtype "$dtype" | sed 's/^/torch /')"
       echo "round $round: $($bench value-fit --threads "$threads" --precision "$dtype" \
         | sed 's/^/ours  /')"
+    done
+  done
+done
+for sizes in ant-dir cheetah-walk; do
+  for threads in 1 2; do
+    for round in 1 2; do
+      for dtype in fp32 bf16; do
+        echo "round $round: $("$python" bench/encoder_torch.py --sizes "$sizes" --threads "$threads" \
+          --dtype "$dtype" | sed 's/^/torch /')"
+        echo "round $round: $($bench encoder --sizes "$sizes" --threads "$threads" --precision "$dtype" \
+          | sed 's/^/ours  /')"
+      done
     done
   done
 done
