@@ -25,7 +25,8 @@ pub fn tanh_f32(x: f32) -> f32 {
     p / q
 }
 
-fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> Result<&'a [T]> {
+/// The values of a contiguous layout; an error naming `what` otherwise.
+pub(crate) fn contiguous<'a, T>(data: &'a [T], layout: &Layout, what: &str) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&data[start..end]),
         None => Err(candle_core::Error::Msg(format!(

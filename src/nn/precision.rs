@@ -4,7 +4,7 @@
 //! Adam's state stay float32 either way; only the products' inputs are rounded to bf16.
 
 use super::dnnl;
-use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Storage, Tensor};
+use candle_core::{CpuStorage, Layout, Result, Shape, Storage, Tensor};
 use std::sync::{Mutex, Once};
 
 /// Precision of a network's matrix products (`precision` in the training configs).
@@ -73,23 +73,20 @@ pub fn matmul(x: &Tensor, w: &Tensor, precision: Precision) -> Result<Tensor> {
             let dims = x.dims();
             let inputs = *dims.last().expect("matmul of a scalar");
             let rows: usize = dims[..dims.len() - 1].iter().product();
-            let product = x
-                .reshape((rows, inputs))?
-                .contiguous()?
-                .apply_op2(&w.contiguous()?, Bf16Matmul::default())?;
+            let outputs = w.dim(1)?;
+            let no_bias = Tensor::zeros(outputs, candle_core::DType::F32, x.device())?;
+            let product = dense(
+                &x.reshape((rows, inputs))?,
+                w,
+                &no_bias,
+                Fused::Identity,
+                precision,
+            )?;
             let mut out_dims = dims.to_vec();
-            *out_dims.last_mut().expect("non-empty dims") = w.dim(1)?;
+            *out_dims.last_mut().expect("non-empty dims") = outputs;
             product.reshape(out_dims)
         }
     }
-}
-
-/// `y = x w` on oneDNN, bf16 inputs and float32 accumulation; one instance per product, which
-/// keeps the rounded inputs of its forward pass for its backward pass.
-#[derive(Default)]
-struct Bf16Matmul {
-    /// The bf16 bits of x (m, k) and w (k, n), from the forward pass.
-    rounded: Mutex<Option<(Vec<u16>, Vec<u16>)>>,
 }
 
 fn error(message: impl Into<String>) -> candle_core::Error {
@@ -102,21 +99,7 @@ fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<((usize, usize
         return Err(error("inputs must be f32"));
     };
     let dims = layout.shape().dims2()?;
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| error("inputs must be contiguous"))?;
-    Ok((dims, &values[start..end]))
-}
-
-/// [`dnnl::to_bf16_bits`] of a float32 tensor of two dimensions, and its dimensions.
-fn rounded(t: &Tensor) -> Result<((usize, usize), Vec<u16>)> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(cpu) = &*storage else {
-        return Err(error("tensors must be on the CPU"));
-    };
-    let (dims, v) = values(cpu, layout)?;
-    Ok((dims, dnnl::to_bf16_bits(v)))
+    Ok((dims, super::ops::contiguous(values, layout, "bf16 matmul")?))
 }
 
 fn product(
@@ -127,65 +110,6 @@ fn product(
 ) -> Result<Vec<f32>> {
     dnnl::gemm_bf16(trans, dims, a, b, candle_core::utils::get_num_threads())
         .map_err(|e| error(e.to_string()))
-}
-
-impl CustomOp2 for Bf16Matmul {
-    fn name(&self) -> &'static str {
-        "bf16-matmul"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let ((m, k), x) = values(s1, l1)?;
-        let ((kw, n), w) = values(s2, l2)?;
-        if k != kw {
-            return Err(error(format!("inner dimensions {k} and {kw} differ")));
-        }
-        let (x, w) = (dnnl::to_bf16_bits(x), dnnl::to_bf16_bits(w));
-        let y = product((false, false), (m, n, k), &x, &w)?;
-        *self.rounded.lock().expect("not poisoned") = Some((x, w));
-        Ok((CpuStorage::F32(y), Shape::from((m, n))))
-    }
-
-    /// `dx = dy w^T` and `dw = x^T dy`, bf16 products of the forward pass's rounded inputs;
-    /// each only where its argument takes part in the gradient.
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let ((m, k), (_, n)) = (x.dims2()?, w.dims2()?);
-        let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
-            Some(both) => both,
-            // A second backward pass through the same product.
-            None => (rounded(x)?.1, rounded(w)?.1),
-        };
-        let (_, g) = rounded(grad)?;
-        let dx = match x.track_op() {
-            true => Some(Tensor::from_vec(
-                product((false, true), (m, k, n), &g, &wb)?,
-                (m, k),
-                x.device(),
-            )?),
-            false => None,
-        };
-        let dw = match w.track_op() {
-            true => Some(Tensor::from_vec(
-                product((true, false), (k, n, m), &xb, &g)?,
-                (k, n),
-                w.device(),
-            )?),
-            false => None,
-        };
-        Ok((dx, dw))
-    }
 }
 
 pub use super::dnnl::Fused;
@@ -228,10 +152,7 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> 
     let Storage::Cpu(CpuStorage::F32(v)) = &*storage else {
         return Err(error("tensors must be f32 on the CPU"));
     };
-    let (start, end) = layout
-        .contiguous_offsets()
-        .ok_or_else(|| error("inputs must be contiguous"))?;
-    f(&v[start..end])
+    f(super::ops::contiguous(v, layout, "bf16 matmul")?)
 }
 
 fn sgemm(
@@ -263,10 +184,7 @@ impl candle_core::CustomOp3 for Dense {
         let CpuStorage::F32(bias) = s3 else {
             return Err(error("the bias must be f32"));
         };
-        let (start, end) = l3
-            .contiguous_offsets()
-            .ok_or_else(|| error("the bias must be contiguous"))?;
-        let bias = &bias[start..end];
+        let bias = super::ops::contiguous(bias, l3, "dense bias")?;
         if k != kw || bias.len() != n {
             return Err(error(format!(
                 "shapes ({m}, {k}) x ({kw}, {n}) + ({}) do not fit",
@@ -328,7 +246,10 @@ impl candle_core::CustomOp3 for Dense {
             Precision::Bf16 => {
                 let (xb, wb) = match self.rounded.lock().expect("not poisoned").take() {
                     Some(both) => both,
-                    None => (rounded(x)?.1, rounded(w)?.1),
+                    None => (
+                        with_values(x, |v| Ok(dnnl::to_bf16_bits(v)))?,
+                        with_values(w, |v| Ok(dnnl::to_bf16_bits(v)))?,
+                    ),
                 };
                 let mut g_bits = vec![0u16; m * n];
                 with_values(grad, |g| {
