@@ -227,6 +227,17 @@ vectorised! {
     }
 }
 
+/// One row of the pre-activation gradient: `out = g * act'(y)` from the output `y`.
+#[inline(always)]
+fn pre_activation_row(activation: Fused, g: &[f32], y: &[f32], out: &mut [f32]) {
+    let values = out.iter_mut().zip(g).zip(y);
+    match activation {
+        Fused::Identity => values.for_each(|((o, &g), _)| *o = g),
+        Fused::Relu => values.for_each(|((o, &g), &y)| *o = if y > 0.0 { g } else { 0.0 }),
+        Fused::Tanh => values.for_each(|((o, &g), &y)| *o = g * (1.0 - y * y)),
+    }
+}
+
 vectorised! {
     /// The pre-activation gradient from the output's gradient `g` and the output `y`, rounded
     /// to bf16 into `bits`; its column sums (cols = `column_sums.len()`) added in float32.
@@ -241,12 +252,7 @@ vectorised! {
         let mut pre = vec![0.0f32; n];
         let rows = g.chunks_exact(n).zip(y.chunks_exact(n)).zip(bits.chunks_exact_mut(n));
         for ((g_row, y_row), b_row) in rows {
-            let values = pre.iter_mut().zip(g_row).zip(y_row);
-            match activation {
-                Fused::Identity => values.for_each(|((p, &g), _)| *p = g),
-                Fused::Relu => values.for_each(|((p, &g), &y)| *p = if y > 0.0 { g } else { 0.0 }),
-                Fused::Tanh => values.for_each(|((p, &g), &y)| *p = g * (1.0 - y * y)),
-            }
+            pre_activation_row(activation, g_row, y_row, &mut pre);
             for ((s, &p), b) in column_sums.iter_mut().zip(&pre).zip(b_row.iter_mut()) {
                 *s += p;
                 *b = bf16_bits(p);
@@ -267,12 +273,7 @@ vectorised! {
         let n = column_sums.len();
         let rows = g.chunks_exact(n).zip(y.chunks_exact(n)).zip(out.chunks_exact_mut(n));
         for ((g_row, y_row), o_row) in rows {
-            let values = o_row.iter_mut().zip(g_row).zip(y_row);
-            match activation {
-                Fused::Identity => values.for_each(|((o, &g), _)| *o = g),
-                Fused::Relu => values.for_each(|((o, &g), &y)| *o = if y > 0.0 { g } else { 0.0 }),
-                Fused::Tanh => values.for_each(|((o, &g), &y)| *o = g * (1.0 - y * y)),
-            }
+            pre_activation_row(activation, g_row, y_row, o_row);
             for (s, &o) in column_sums.iter_mut().zip(o_row.iter()) {
                 *s += o;
             }
