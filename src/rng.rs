@@ -55,6 +55,8 @@ pub mod purpose {
     pub const ADAPT_ORACLE: u64 = 501;
     /// A probabilistic encoder's draws of z during Thompson sampling (PEARL), per task.
     pub const ADAPT_POSTERIOR: u64 = 502;
+    /// The t-SNE study's initial 2-D embedding (index 0).
+    pub const TSNE_INIT: u64 = 600;
 }
 
 /// The first env-reset stream of each purpose under a seed (`Env::reseed(seed, first + k)`).
@@ -79,5 +81,10 @@ pub mod episodes {
     /// The evaluation episodes after adaptation.
     pub fn adapted_eval(seed: u64) -> u64 {
         seed.wrapping_add(77)
+    }
+    /// The t-SNE study's behaviour episodes in training task `task` (each task its own
+    /// resets and action noise).
+    pub fn tsne_behaviour(seed: u64, task: usize) -> u64 {
+        (seed ^ 0x75_6E_65).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ task as u64
     }
 }

@@ -379,6 +379,53 @@ impl Learner {
     }
 }
 
+/// The CPO policy of a collection's learner state (`task<i>.learner.safetensors`), to act with
+/// (the t-SNE study's behaviour policy): its hidden sizes are read from the saved weights
+/// (`policy.<2i>` is layer i's (in, out) weight, the last `policy.<k>` the log-std), and a
+/// file that is not a learner state for `obs_dim` -> `act_dim` is an error naming the tensor.
+pub fn load_policy(
+    path: &Path,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<GaussianPolicy, crate::nn::checkpoint::CheckpointError> {
+    use crate::nn::checkpoint::{self, CheckpointError};
+    let tensors = checkpoint::load(path)?;
+    let bad = |message: String| CheckpointError {
+        path: path.to_path_buf(),
+        message,
+    };
+    let saved = (0..)
+        .take_while(|i| tensors.contains_key(&format!("policy.{i}")))
+        .count();
+    if saved < 3 || saved % 2 == 0 {
+        return Err(bad(format!(
+            "not a CPO learner state: {saved} `policy.<i>` tensors (an MLP's weights and biases, then the log-std)"
+        )));
+    }
+    let hidden = (0..saved / 2 - 1)
+        .map(|layer| {
+            let name = format!("policy.{}", 2 * layer);
+            match tensors[&name].dims() {
+                [_, out] => Ok(*out),
+                dims => Err(bad(format!(
+                    "tensor `{name}` has shape {dims:?}, not (in, out)"
+                ))),
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let policy = GaussianPolicy::new(
+        obs_dim,
+        act_dim,
+        &hidden,
+        0.0,
+        &mut rng::unused(),
+        DType::F32,
+    )
+    .map_err(|e| bad(e.to_string()))?;
+    checkpoint::restore(path, &tensors, &checkpoint::named("policy", &policy.vars()))?;
+    Ok(policy)
+}
+
 /// Statistics of one epoch, one row of the progress CSV.
 #[derive(Debug, Clone, Default)]
 pub struct EpochStats {

@@ -189,6 +189,21 @@ pub trait BatchPolicy: Sync {
     ) -> Result<(), Self::Error>;
 }
 
+/// A [`BatchPolicy`] acting on one observation at a time, for the per-episode runners
+/// ([`run_episodes`]); a policy that fails to act on an observation of its own width panics.
+pub struct OneAtATime<'a, P>(pub &'a P);
+
+impl<P: BatchPolicy> Policy for OneAtATime<'_, P>
+where
+    P::Error: std::fmt::Debug,
+{
+    fn act(&self, obs: &[f64], rng: &mut ChaCha8Rng, action: &mut [f64]) {
+        self.0
+            .act_batch(obs, &mut [rng], action)
+            .expect("the policy's input width is fixed by construction");
+    }
+}
+
 /// One step of one env in a [`VecEnv::rollout`]: the observation acted on, the action as the
 /// policy produced it (before clipping), and the outcome.
 #[derive(Debug, Clone, PartialEq)]

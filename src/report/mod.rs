@@ -9,6 +9,7 @@
 //! epoch.
 
 pub mod plot;
+pub mod studies;
 
 use crate::adapt::{AdaptFile, Mode};
 use crate::eval::{mean, normalised_reward, EvalFile, TaskEval};
@@ -777,5 +778,8 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
             written.plots.push(path);
         }
     }
+    let (tables, plots) = studies::write(runs, report, out)?;
+    written.tables.extend(tables);
+    written.plots.extend(plots);
     Ok(written)
 }

@@ -1,0 +1,93 @@
+//! `study`: the paper's studies that need work of their own (SPEC section 9). `study tsne`:
+//! Figure 4, the t-SNE of every run's embeddings of one behaviour policy's trajectories.
+//! (Figures 3a, 6a and 6b come with `report`, from the adaptation results.)
+
+use clap::{Parser, Subcommand};
+use costa::run::RunError;
+use costa::study::{self, tsne::TsneConfig};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "study", about = "The paper's studies (SPEC section 9)")]
+struct Cli {
+    #[command(subcommand)]
+    study: Study,
+}
+
+#[derive(Subcommand)]
+enum Study {
+    /// Figure 4: one behaviour policy's trajectories in every training task, embedded by each
+    /// run's encoder and projected by t-SNE (settings: assets/studies/tsne.toml). Writes
+    /// tsne.png, tsne.csv and separation.csv (k-NN task accuracy, between/within ratio).
+    Tsne {
+        /// Trained run directories (one env; any methods with a context encoder).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// The behaviour policy: a collection's CPO learner state (`task<i>.learner.safetensors`
+        /// beside its dataset), the same for every method.
+        #[arg(long)]
+        behaviour: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "report/tsne")]
+        out: PathBuf,
+        /// Seed of the behaviour episodes and of t-SNE's start.
+        #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
+        seed: u64,
+        /// Threads for the behaviour episodes (default: the cores this process may use).
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        threads: Option<usize>,
+    },
+}
+
+fn main() -> ExitCode {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), RunError> {
+    match cli.study {
+        Study::Tsne {
+            runs,
+            behaviour,
+            out,
+            seed,
+            threads,
+        } => {
+            let threads = threads.unwrap_or_else(costa::config::available_cores);
+            let config = TsneConfig::load()?;
+            let study = study::tsne_study(&runs, &behaviour, config, seed, threads)?;
+            let written = study.write(&out)?;
+            println!(
+                "{}: {} behaviour trajectories per task ({} in all) from {}",
+                study.env,
+                study.config.trajectories,
+                study.contexts.task.len(),
+                study.behaviour.display()
+            );
+            println!(
+                "method            {}-NN accuracy  t-SNE {}-NN accuracy  between/within ratio",
+                study.config.neighbours, study.config.neighbours
+            );
+            for p in &study.panels {
+                println!(
+                    "{:<16}  {:>14.3}  {:>20.3}  {:>20.3}",
+                    p.label, p.knn_accuracy, p.projected_knn_accuracy, p.ratio
+                );
+            }
+            for path in written {
+                println!("wrote {}", path.display());
+            }
+            Ok(())
+        }
+    }
+}
