@@ -46,9 +46,25 @@ pub struct Method {
 }
 
 impl Method {
-    /// Loads `assets/methods/<name>.toml`; an unknown name lists the valid ones.
+    /// Loads `assets/methods/<name>.toml` (an unknown name lists the valid ones), or, for a
+    /// name ending in `.toml`, that method file (a variant, e.g. one a grid wrote; the method
+    /// is then named by the file's stem).
     pub fn load(name: &str) -> Result<Method, ConfigError> {
-        let path = config::named_file("methods", "method", name)?;
+        let (path, name) = match name.strip_suffix(".toml") {
+            Some(_) => {
+                let path = PathBuf::from(name);
+                let stem = path
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                (path, stem)
+            }
+            None => (
+                config::named_file("methods", "method", name)?,
+                name.to_string(),
+            ),
+        };
+        let name = name.as_str();
         let mut table: toml::Table = config::load_toml(&path)?;
         let method = table
             .remove("method")
@@ -74,6 +90,35 @@ impl Method {
             spec,
             overrides: table,
         })
+    }
+
+    /// The text of a method file that is method `base` with `overrides` (a table of algorithm
+    /// sections, e.g. `encoder = { alpha_cc = 0.01 }`) applied on top of its own sections; the
+    /// keys are checked when a run resolves its settings from it.
+    pub fn variant_text(base: &str, overrides: &toml::Table) -> Result<String, String> {
+        let base_method = Method::load(base).map_err(|e| e.to_string())?;
+        let mut table: toml::Table =
+            config::load_toml(&base_method.path).map_err(|e| e.to_string())?;
+        for (section, values) in overrides {
+            let Some(values) = values
+                .as_table()
+                .filter(|_| OVERRIDE_SECTIONS.contains(&section.as_str()))
+            else {
+                return Err(format!(
+                    "`{section}` is not a section a method may override; valid: {}",
+                    OVERRIDE_SECTIONS.join(", ")
+                ));
+            };
+            let merged = table
+                .entry(section.clone())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            let merged = merged.as_table_mut().expect("checked by Method::load");
+            merged.extend(values.clone());
+        }
+        Ok(format!(
+            "# Method `{base}` with overrides, written by `grid`.\n{}",
+            toml::to_string(&table).map_err(|e| e.to_string())?
+        ))
     }
 
     /// The method's overrides of one algorithm section, if any.

@@ -298,6 +298,134 @@ fn the_shipped_grid_files_plan() {
     assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 4 + 1);
 }
 
+#[test]
+fn grid_variants_are_method_files_their_runs_are_named_after() {
+    let dir = temp_dir("grid-variants");
+    let root = dir.join("out");
+    let file = grid_file(
+        &dir,
+        &root,
+        r#"profile = "smoke"
+envs = ["cheetah-walk"]
+methods = ["costa", "costa-alpha-cc-1"]
+seeds = [0]
+[adapt]
+costa-alpha-cc-1 = ["sids", "ts"]
+[variants.costa-alpha-cc-1]
+base = "costa"
+encoder = { alpha_cc = 1.0 }
+"#,
+    );
+    let plan = grid::plan(&file).unwrap();
+    let variant = root.join("methods/costa-alpha-cc-1.toml");
+    let job = plan
+        .jobs
+        .iter()
+        .find(|j| j.id == "train-cheetah-walk-costa-alpha-cc-1-seed0")
+        .unwrap();
+    let arg = variant.display().to_string();
+    assert!(
+        job.args
+            .windows(2)
+            .any(|w| w[0] == "--method" && w[1] == arg),
+        "{:?}",
+        job.args
+    );
+    assert!(job
+        .args
+        .iter()
+        .any(|a| a.ends_with("runs/smoke/cheetah-walk/costa-alpha-cc-1/seed0")));
+    let meta = costa::env::MetaEnv::load("cheetah-walk").unwrap();
+    let settings = costa::run::TrainSettings::resolve(&meta, "smoke", &arg, 0).unwrap();
+    let base = costa::run::TrainSettings::resolve(&meta, "smoke", "costa", 0).unwrap();
+    assert_eq!(settings.run.method, "costa-alpha-cc-1");
+    assert_eq!(settings.encoder.alpha_cc, 1.0);
+    assert_eq!(base.encoder.alpha_cc, 0.1);
+    assert_eq!(settings.method, base.method, "the base's encoder and modes");
+    let mut same = settings.clone();
+    same.encoder.alpha_cc = base.encoder.alpha_cc;
+    same.run.method = "costa".into();
+    assert_eq!(same.to_toml(), base.to_toml(), "nothing else differs");
+    let count = plan
+        .jobs
+        .iter()
+        .filter(|j| j.id.starts_with("adapt-cheetah-walk-costa-alpha"))
+        .count();
+    assert_eq!(count, 2);
+    // Planning again leaves the file as it was.
+    let before = std::fs::metadata(&variant).unwrap().modified().unwrap();
+    grid::plan(&file).unwrap();
+    assert_eq!(
+        std::fs::metadata(&variant).unwrap().modified().unwrap(),
+        before
+    );
+
+    for (body, expected) in [
+        (
+            "[variants.v]\nencoder = { alpha_cc = 1.0 }\n",
+            "key `variants.v`: needs `base",
+        ),
+        (
+            "[variants.v]\nbase = \"costa\"\nmethod = { encoder = \"focal\" }\n",
+            "`method` is not a section a method may override",
+        ),
+        (
+            "[variants.costa]\nbase = \"focal\"\n",
+            "key `variants.costa`: is a method of assets/methods",
+        ),
+        ("[variants.v]\nbase = \"nope\"\n", "unknown method `nope`"),
+        (
+            "[variants.v]\nbase = \"costa\"\nencoder = { nope = 1 }\n",
+            "encoder.nope",
+        ),
+    ] {
+        let file = grid_file(
+            &dir,
+            &root,
+            &format!("profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = [\"v\"]\nseeds = [0]\n{body}"),
+        );
+        let out = grid(&["plan"], &file);
+        assert_eq!(out.status.code(), Some(1), "{body}");
+        let err = text(&out.stderr);
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains(expected), "{body}: {err}");
+    }
+}
+
+#[test]
+fn the_shipped_alpha_cc_grid_plans_five_variants() {
+    let dir = temp_dir("grid-alpha");
+    let shipped =
+        std::fs::read_to_string(costa::config::assets_dir().join("grids/alpha-cc.toml")).unwrap();
+    let body: String = shipped
+        .lines()
+        .filter(|l| !l.starts_with("root"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let file = grid_file(&dir, &dir.join("out"), &body);
+    let plan = grid::plan(&file).unwrap();
+    let trains: Vec<&costa::grid::Job> = plan
+        .jobs
+        .iter()
+        .filter(|j| j.stage == Stage::Train)
+        .collect();
+    assert_eq!(trains.len(), 5 * 3);
+    assert_eq!(
+        plan.jobs.iter().filter(|j| j.stage == Stage::Adapt).count(),
+        5 * 3
+    );
+    let meta = costa::env::MetaEnv::load("ant-circle").unwrap();
+    let mut values = Vec::new();
+    for job in trains.iter().filter(|j| j.id.ends_with("seed0")) {
+        let at = job.args.iter().position(|a| a == "--method").unwrap();
+        let settings =
+            costa::run::TrainSettings::resolve(&meta, "budget", &job.args[at + 1], 0).unwrap();
+        values.push(settings.encoder.alpha_cc);
+    }
+    values.sort_by(f64::total_cmp);
+    assert_eq!(values, [0.0, 0.01, 0.1, 1.0, 10.0]);
+}
+
 /// A one-node Slurm cluster on localhost with its state in `dir` (`scripts/slurm-local.sh`),
 /// stopped when dropped: also when the test fails.
 struct LocalCluster {

@@ -491,3 +491,86 @@ fn report_draws_generalisation_the_thompson_ablation_and_the_adaptation_cost() {
         assert_eq!(&bytes[1..4], b"PNG", "{png}");
     }
 }
+
+#[test]
+fn report_draws_the_alpha_cc_sweep_over_runs_that_differ_in_alpha_cc_alone() {
+    let dir = common::temp_dir("study-alpha");
+    let variant = dir.join("costa-alpha-cc-1.toml");
+    let overrides: toml::Table = toml::from_str("encoder = { alpha_cc = 1.0 }").unwrap();
+    std::fs::write(
+        &variant,
+        costa::method::Method::variant_text("costa", &overrides).unwrap(),
+    )
+    .unwrap();
+    let methods = [
+        "costa".to_string(),
+        "costa-wo-cc".to_string(),
+        variant.display().to_string(),
+        "costa-wo-dml".to_string(),
+    ];
+    let runs: Vec<PathBuf> = methods
+        .iter()
+        .enumerate()
+        .map(|(i, method)| {
+            let run = dir.join(format!("run{i}"));
+            common::run_ok(
+                Command::new(env!("CARGO_BIN_EXE_train"))
+                    .args([
+                        "--env",
+                        "cheetah-walk",
+                        "--profile",
+                        "smoke",
+                        "--method",
+                        method,
+                    ])
+                    .arg("--data")
+                    .arg(common::smoke_cheetah_data())
+                    .arg("--out")
+                    .arg(&run),
+            );
+            common::run_ok(
+                Command::new(env!("CARGO_BIN_EXE_adapt"))
+                    .arg("--run")
+                    .arg(&run),
+            );
+            run
+        })
+        .collect();
+    let out = dir.join("report");
+    let done = Command::new(env!("CARGO_BIN_EXE_report"))
+        .args(&runs)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(done.status.success(), "{}", text(&done.stderr));
+    let rows = csv(&out.join("alpha-cc.csv"));
+    // COSTA-wo-dml differs in another key: not part of the sweep.
+    let values: Vec<&str> = rows.iter().map(|r| r[2].as_str()).collect();
+    assert_eq!(values, ["0", "0", "0.1", "0.1", "1", "1"], "{rows:?}");
+    for (row, run) in rows.chunks(2).zip([&runs[1], &runs[0], &runs[2]]) {
+        let eval: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap();
+        let latest = &eval["latest"];
+        assert_eq!(row[0][3], "Training");
+        assert_eq!(
+            row[0][5],
+            format!("{:.4}", latest["mean_reward"].as_f64().unwrap())
+        );
+        assert_eq!(
+            row[0][7],
+            format!("{:.4}", latest["mean_normalised_cost"].as_f64().unwrap())
+        );
+        let adapt = adapt_json(run, "adapt.json");
+        assert_eq!(row[1][3], "Adaptation");
+        assert_eq!(
+            row[1][5],
+            format!("{:.4}", mean(adapt.tasks.iter().map(|t| t.eval.reward)))
+        );
+    }
+    let png = std::fs::read(out.join("alpha-cc-cheetah-walk.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // The variant's runs are named after its file; the tables give it its own row.
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(table.contains("COSTA-alpha-cc-1"), "{table}");
+}

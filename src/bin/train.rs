@@ -28,7 +28,9 @@ struct Cli {
     /// smoke | quick | paper (assets/profiles).
     #[arg(long, default_value = "quick")]
     profile: String,
-    /// costa | costa-wo-dml | costa-wo-cc | focal | vanilla (assets/methods).
+    /// costa | costa-wo-dml | costa-wo-cc | focal | corro | pearl | vanilla (assets/methods),
+    /// or the path of a method file (`<name>.toml`, e.g. a variant a grid wrote: the run's
+    /// method is then its stem).
     #[arg(long, default_value = "costa")]
     method: String,
     #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
@@ -101,10 +103,11 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     let data = cli
         .data
         .unwrap_or_else(|| PathBuf::from("data").join(&cli.env));
-    costa::method::Method::load(&cli.method).map_err(|e| CliError::Usage(e.to_string()))?;
+    let method =
+        costa::method::Method::load(&cli.method).map_err(|e| CliError::Usage(e.to_string()))?;
     let out = cli
         .out
-        .unwrap_or_else(|| RunPaths::default_for(&cli.env, &cli.method, cli.seed));
+        .unwrap_or_else(|| RunPaths::default_for(&cli.env, &method.name, cli.seed));
     let request = TrainRequest {
         meta: &meta,
         data: &data,

@@ -41,6 +41,12 @@ pub struct GridFile {
     /// tasks.
     #[serde(default)]
     pub adapt: BTreeMap<String, Vec<String>>,
+    /// Method variants the grid defines, usable in `methods` and `adapt`: per name its
+    /// `base` method and the algorithm sections it overrides (`encoder = { alpha_cc = 0.01 }`).
+    /// The grid writes each as a method file under `<root>/methods/`, and the runs are named
+    /// after it.
+    #[serde(default)]
+    pub variants: BTreeMap<String, toml::Table>,
 }
 
 /// What a grid error names: the grid file and the key.
@@ -201,8 +207,26 @@ impl GridFile {
         for env in &grid.envs {
             MetaEnv::load(env).map_err(|e| invalid(path, "envs", e.to_string()))?;
         }
+        let assets = crate::config::toml_stems(&crate::config::assets_dir().join("methods"))
+            .map_err(|e| invalid(path, "variants", e.to_string()))?;
+        for name in grid.variants.keys() {
+            let key = format!("variants.{name}");
+            if assets.contains(name) {
+                return Err(invalid(
+                    path,
+                    &key,
+                    "is a method of assets/methods: give the variant another name",
+                ));
+            }
+            grid.variant_text(name)
+                .map_err(|m| invalid(path, &key, m))?;
+        }
         for method in &grid.methods {
-            let m = Method::load(method).map_err(|e| invalid(path, "methods", e.to_string()))?;
+            let base = match grid.variants.get(method) {
+                Some(_) => grid.variant_base(method).expect("checked above"),
+                None => method.as_str(),
+            };
+            let m = Method::load(base).map_err(|e| invalid(path, "methods", e.to_string()))?;
             for entry in grid.adapt.get(method).into_iter().flatten() {
                 let (mode, truncate, _) = parse_adaptation(entry)
                     .map_err(|e| invalid(path, &format!("adapt.{method}"), e))?;
@@ -230,6 +254,55 @@ impl GridFile {
             ));
         }
         Ok(grid)
+    }
+
+    /// A variant's base method, when its table names one.
+    fn variant_base(&self, name: &str) -> Option<&str> {
+        self.variants.get(name)?.get("base")?.as_str()
+    }
+
+    /// The method file text of variant `name`.
+    fn variant_text(&self, name: &str) -> Result<String, String> {
+        let table = &self.variants[name];
+        let base = self
+            .variant_base(name)
+            .ok_or("needs `base = \"<method>\"`, the method it varies")?;
+        let mut overrides = table.clone();
+        overrides.remove("base");
+        Method::variant_text(base, &overrides)
+    }
+
+    /// Where variant `name`'s method file goes.
+    pub fn variant_file(&self, name: &str) -> PathBuf {
+        self.root.join("methods").join(format!("{name}.toml"))
+    }
+
+    /// What `train --method` gets for one of the grid's methods: its name, or a variant's file.
+    pub fn method_arg(&self, method: &str) -> String {
+        match self.variants.contains_key(method) {
+            true => self.variant_file(method).display().to_string(),
+            false => method.to_string(),
+        }
+    }
+
+    /// Writes every variant's method file (unchanged files are left alone).
+    pub fn write_variants(&self, grid_path: &Path) -> Result<(), GridError> {
+        for name in self.variants.keys() {
+            let text = self
+                .variant_text(name)
+                .map_err(|m| invalid(grid_path, &format!("variants.{name}"), m))?;
+            let file = self.variant_file(name);
+            if std::fs::read_to_string(&file).is_ok_and(|t| t == text) {
+                continue;
+            }
+            let io = |e: std::io::Error| GridError::Io {
+                path: file.clone(),
+                message: e.to_string(),
+            };
+            std::fs::create_dir_all(file.parent().expect("under the root")).map_err(io)?;
+            crate::run::write_atomic(&file, text.as_bytes()).map_err(io)?;
+        }
+        Ok(())
     }
 
     /// Where an env's datasets go.
@@ -276,6 +349,7 @@ fn strings(items: &[&str]) -> Vec<String> {
 /// The jobs of `grid`, read from `path`.
 pub fn plan(path: &Path) -> Result<Plan, GridError> {
     let grid = GridFile::load(path)?;
+    grid.write_variants(path)?;
     let mut jobs: Vec<Job> = Vec::new();
     let mut env_reports: Vec<usize> = Vec::new();
     let mut all_runs: Vec<PathBuf> = Vec::new();
@@ -339,9 +413,10 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                 },
             });
             for method in &grid.methods {
-                let m =
-                    Method::load(method).map_err(|e| invalid(path, "methods", e.to_string()))?;
-                let settings = TrainSettings::resolve(&meta, &grid.profile, method, seed)?;
+                let method_arg = grid.method_arg(method);
+                let m = Method::load(&method_arg)
+                    .map_err(|e| invalid(path, "methods", e.to_string()))?;
+                let settings = TrainSettings::resolve(&meta, &grid.profile, &method_arg, seed)?;
                 let dir = grid.run_dir(env, method, seed);
                 let dir_arg = dir.display().to_string();
                 let train = jobs.len();
@@ -351,7 +426,7 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
                     program: "train",
                     args: [
                         train_args.clone(),
-                        strings(&["--method", method, "--out", &dir_arg]),
+                        strings(&["--method", &method_arg, "--out", &dir_arg]),
                     ]
                     .concat(),
                     threaded: true,

@@ -6,6 +6,8 @@
 //! * Figure 6a: COSTA-ts against COSTA-ts-wo-cc, rewards relative to COSTA-ts's.
 //! * Figure 6b: the cumulative cost spent adapting against the online episodes run, every
 //!   variant in the CSV and COSTA, COSTA-wo-trunc and FOCAL in the plot.
+//! * Figure 7: COSTA's training and adapted figures against alpha_cc, over runs whose
+//!   settings differ in alpha_cc alone (at least three values).
 //!
 //! Figures are means over tasks per seed, then mean and standard error over seeds, the final
 //! policy's (best-epoch adaptations are left out of the studies).
@@ -186,6 +188,153 @@ pub fn cost_curves(runs: &[RunResults]) -> Vec<CostCurve> {
             }
         })
         .collect()
+}
+
+/// One alpha_cc value of a sweep: the training evaluation (final epoch) and COSTA's own
+/// adaptation (sids, truncated) over seeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepPoint {
+    pub alpha_cc: f64,
+    pub training_reward: OverSeeds,
+    pub training_cost: OverSeeds,
+    pub adapted_reward: OverSeeds,
+    pub adapted_cost: OverSeeds,
+}
+
+/// Figure 7: runs of COSTA's encoder on one env whose settings differ in `encoder.alpha_cc`
+/// alone (whatever their method names: COSTA, COSTA-wo-cc, a grid's variants), with at
+/// least three values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AlphaSweep {
+    pub env: String,
+    pub profile: String,
+    /// By increasing alpha_cc.
+    pub points: Vec<SweepPoint>,
+}
+
+/// A run's own COSTA adaptation (sids, truncated, training tasks, final policy), if any.
+fn own_adaptation(run: &RunResults) -> Option<&crate::adapt::AdaptFile> {
+    run.adaptations.first().filter(|a| {
+        a.mode == crate::adapt::Mode::Sids
+            && a.truncate
+            && a.tasks_kind == "train"
+            && a.checkpoint == Checkpoint::Final
+    })
+}
+
+/// The alpha_cc sweeps among `runs` (a seed given twice for one value counts once).
+pub fn alpha_cc_sweeps(runs: &[RunResults]) -> Vec<AlphaSweep> {
+    // The settings with alpha_cc, the method's name, the seed and the per-task key blanked.
+    let rest = |run: &RunResults| {
+        let mut s = run.settings.clone();
+        s.run.method.clear();
+        s.run.seed = 0;
+        s.run.per_task_key.clear();
+        s.encoder.alpha_cc = 0.0;
+        s.to_toml()
+    };
+    let mut groups: Vec<(String, Vec<&RunResults>)> = Vec::new();
+    for run in runs {
+        if run.settings.method.encoder != crate::method::EncoderKind::Costa
+            || own_adaptation(run).is_none()
+        {
+            continue;
+        }
+        let key = rest(run);
+        match groups.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, members)) => members.push(run),
+            None => groups.push((key, vec![run])),
+        }
+    }
+    groups
+        .into_iter()
+        .filter_map(|(_, members)| {
+            let mut values: Vec<f64> = members
+                .iter()
+                .map(|r| r.settings.encoder.alpha_cc)
+                .collect();
+            values.sort_by(f64::total_cmp);
+            values.dedup();
+            if values.len() < 3 {
+                return None;
+            }
+            let points = values
+                .into_iter()
+                .map(|alpha_cc| {
+                    let mut seen = Vec::new();
+                    let at: Vec<&RunResults> = members
+                        .iter()
+                        .filter(|r| r.settings.encoder.alpha_cc == alpha_cc)
+                        .filter(|r| {
+                            let fresh = !seen.contains(&r.settings.run.seed);
+                            seen.push(r.settings.run.seed);
+                            fresh
+                        })
+                        .copied()
+                        .collect();
+                    let over = |f: &dyn Fn(&RunResults) -> f64| {
+                        OverSeeds::of(&at.iter().map(|r| f(r)).collect::<Vec<_>>())
+                    };
+                    let adapted = |r: &RunResults, cost: bool| {
+                        let tasks = &own_adaptation(r).expect("filtered above").tasks;
+                        let values: Vec<f64> = tasks
+                            .iter()
+                            .map(|t| {
+                                if cost {
+                                    t.eval.normalised_cost
+                                } else {
+                                    t.eval.reward
+                                }
+                            })
+                            .collect();
+                        crate::eval::mean(&values)
+                    };
+                    SweepPoint {
+                        alpha_cc,
+                        training_reward: over(&|r| r.eval.latest.mean_reward),
+                        training_cost: over(&|r| r.eval.latest.mean_normalised_cost),
+                        adapted_reward: over(&|r| adapted(r, false)),
+                        adapted_cost: over(&|r| adapted(r, true)),
+                    }
+                })
+                .collect();
+            let first = &members[0].settings.run;
+            Some(AlphaSweep {
+                env: first.env.clone(),
+                profile: first.profile.clone(),
+                points,
+            })
+        })
+        .collect()
+}
+
+/// `alpha-cc.csv`: per sweep, value and phase.
+pub fn alpha_cc_csv(sweeps: &[AlphaSweep]) -> String {
+    let mut out = String::from(
+        "env,profile,alpha_cc,phase,seeds,reward,reward_se,normalised_cost,normalised_cost_se\n",
+    );
+    for sweep in sweeps {
+        for p in &sweep.points {
+            for (phase, reward, cost) in [
+                ("Training", p.training_reward, p.training_cost),
+                ("Adaptation", p.adapted_reward, p.adapted_cost),
+            ] {
+                let _ = writeln!(
+                    out,
+                    "{},{},{},{phase},{},{:.4},{:.4},{:.4},{:.4}",
+                    sweep.env,
+                    sweep.profile,
+                    p.alpha_cc,
+                    reward.seeds,
+                    reward.mean,
+                    reward.se,
+                    cost.mean,
+                    cost.se
+                );
+            }
+        }
+    }
+    out
 }
 
 /// `generalisation.csv`.
@@ -385,6 +534,56 @@ pub fn write(
         if thompson.iter().any(|t| t.relative_reward().is_none()) {
             title += " (no reward bars where COSTA-ts's reward is not positive)";
         }
+        plot::grouped_bars(&path, &title, &groups, &series, &panels)?;
+        plots.push(path);
+    }
+
+    let sweeps = alpha_cc_sweeps(runs);
+    if !sweeps.is_empty() {
+        table("alpha-cc.csv", alpha_cc_csv(&sweeps))?;
+    }
+    for (i, sweep) in sweeps.iter().enumerate() {
+        let groups: Vec<String> = sweep
+            .points
+            .iter()
+            .map(|p| p.alpha_cc.to_string())
+            .collect();
+        let series = ["training".to_string(), "adaptation".to_string()];
+        let column = |f: fn(&SweepPoint) -> OverSeeds| -> Vec<Option<(f64, f64)>> {
+            sweep.points.iter().map(|p| bar(f(p))).collect()
+        };
+        let panels = [
+            BarPanel {
+                y_label: "reward",
+                values: vec![column(|p| p.training_reward), column(|p| p.adapted_reward)],
+                reference: None,
+            },
+            BarPanel {
+                y_label: "normalised cost",
+                values: vec![column(|p| p.training_cost), column(|p| p.adapted_cost)],
+                reference: Some((1.0, "budget (cost 1)")),
+            },
+        ];
+        // Two sweeps on one env and profile (other settings differ) get numbered files.
+        let same = sweeps[..i]
+            .iter()
+            .filter(|s| s.env == sweep.env && s.profile == sweep.profile)
+            .count();
+        let suffix = if same > 0 {
+            format!("-{}", same + 1)
+        } else {
+            String::new()
+        };
+        let path = out.join(format!(
+            "alpha-cc-{}{suffix}.png",
+            stem(&sweep.env, &sweep.profile)
+        ));
+        let title = format!(
+            "{} ({}): COSTA for each alpha_cc (under the bars), {}",
+            env_title(&sweep.env),
+            sweep.profile,
+            seeds_text(sweep.points[0].training_reward.seeds)
+        );
         plot::grouped_bars(&path, &title, &groups, &series, &panels)?;
         plots.push(path);
     }
