@@ -201,6 +201,10 @@ pub struct EvalFile {
     /// cost critic's penalty) whose CVAE KL is >= d, over the last epoch's updates.
     #[serde(default)]
     pub policy_ood_shares: Vec<f64>,
+    /// The evaluation before the first CPQ update (epoch 0): the initial networks', or in a
+    /// transfer the source run's (none in runs trained before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial: Option<EpochEval>,
 }
 
 /// The DSRL normalised reward (R - R_min) / (R_max - R_min) of a mean return R, with
@@ -239,7 +243,8 @@ pub fn evaluate<E: ContextEncoder + ?Sized>(
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         let policies: Vec<&dyn Policy> = policies.iter().map(|p| p as &dyn Policy).collect();
-        let episodes = run_episodes_each(ctx.meta, task, episode_seed, ctx.threads, &policies)?;
+        let env_task = ctx.tasks[task];
+        let episodes = run_episodes_each(ctx.meta, env_task, episode_seed, ctx.threads, &policies)?;
         per_task.push((
             episodes.iter().map(|e| e.total_return()).collect(),
             episodes.iter().map(|e| e.total_cost()).collect(),

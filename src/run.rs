@@ -72,6 +72,25 @@ pub struct RunRecord {
     pub dataset_sizes: Vec<usize>,
     /// The key of the per-task models it uses ([`per_task_key`]).
     pub per_task_key: String,
+    /// The env tasks it trains on, one dataset each (empty: the env's training tasks; e.g.
+    /// `[3]` for a transfer to AntDir's unseen task).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<usize>,
+    /// The run whose encoder and CPQ networks it started from (a transfer), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
+}
+
+impl RunRecord {
+    /// The env task of each dataset, in order: `tasks`, or the env's `num_train_tasks`
+    /// training tasks.
+    pub fn env_tasks(&self, num_train_tasks: usize) -> Vec<usize> {
+        if self.tasks.is_empty() {
+            (0..num_train_tasks).collect()
+        } else {
+            self.tasks.clone()
+        }
+    }
 }
 
 impl TrainSettings {
@@ -135,6 +154,8 @@ impl TrainSettings {
                 seed,
                 dataset_sizes: Vec::new(),
                 per_task_key: String::new(),
+                tasks: Vec::new(),
+                init_from: None,
             },
             method: method.spec.clone(),
             cost_model: value(
@@ -503,6 +524,8 @@ pub struct RunContext<'a> {
     pub per_task: PerTaskPaths,
     pub settings: TrainSettings,
     pub datasets: Vec<crate::data::Transitions>,
+    /// The env task of each dataset.
+    pub tasks: Vec<usize>,
     pub threads: usize,
 }
 

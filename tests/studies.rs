@@ -324,16 +324,35 @@ fn study_tsne_on_smoke_runs_writes_the_figure_the_points_and_the_separation() {
     assert!(err.contains(&missing.display().to_string()), "{err}");
 }
 
-/// Smoke CheetahVel data (3 training tasks, 3 unseen) and runs adapted in every mode the
+/// Smoke CheetahVel datasets of the 3 training tasks and of unseen task 3, once per process.
+fn smoke_vel_data() -> &'static Path {
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let data = common::temp_dir("vel-data");
+        for task in ["all", "3"] {
+            common::run_ok(
+                Command::new(env!("CARGO_BIN_EXE_collect"))
+                    .args([
+                        "--env",
+                        "cheetah-vel",
+                        "--profile",
+                        "smoke",
+                        "--task",
+                        task,
+                        "--out",
+                    ])
+                    .arg(&data),
+            );
+        }
+        data
+    })
+}
+
+/// Smoke CheetahVel runs adapted in every mode the
 /// studies read: COSTA (sids, no-trunc, ts, unseen), COSTA-wo-cc (ts), FOCAL (ts, unseen).
 fn adapted_cheetah_vel() -> Vec<PathBuf> {
     let dir = common::temp_dir("study-vel");
-    let data = dir.join("data");
-    common::run_ok(
-        Command::new(env!("CARGO_BIN_EXE_collect"))
-            .args(["--env", "cheetah-vel", "--profile", "smoke", "--out"])
-            .arg(&data),
-    );
+    let data = smoke_vel_data();
     let plan: [(&str, &[&[&str]]); 3] = [
         (
             "costa",
@@ -361,7 +380,7 @@ fn adapted_cheetah_vel() -> Vec<PathBuf> {
                         method,
                     ])
                     .arg("--data")
-                    .arg(&data)
+                    .arg(data)
                     .arg("--out")
                     .arg(&run),
             );
@@ -573,4 +592,137 @@ fn report_draws_the_alpha_cc_sweep_over_runs_that_differ_in_alpha_cc_alone() {
     // The variant's runs are named after its file; the tables give it its own row.
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(table.contains("COSTA-alpha-cc-1"), "{table}");
+}
+
+fn train_vel(args: &[&str], out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-vel"])
+        .args(args)
+        .arg("--data")
+        .arg(smoke_vel_data())
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_transfer_starts_from_the_source_runs_policy_and_encoder_and_is_drawn_beside_scratch() {
+    let dir = common::temp_dir("transfer");
+    let (source, transfer, scratch) = (
+        dir.join("source"),
+        dir.join("transfer"),
+        dir.join("scratch"),
+    );
+    for (args, out) in [
+        (vec!["--profile", "smoke"], &source),
+        (
+            vec!["--init-from", source.to_str().unwrap(), "--tasks", "3"],
+            &transfer,
+        ),
+        (
+            vec!["--profile", "smoke", "--method", "vanilla", "--tasks", "3"],
+            &scratch,
+        ),
+    ] {
+        let done = train_vel(&args, out);
+        assert!(done.status.success(), "{args:?}: {}", text(&done.stderr));
+    }
+    let settings = costa::run::TrainSettings::read(&costa::run::RunPaths {
+        root: transfer.clone(),
+    })
+    .unwrap();
+    assert_eq!(settings.run.tasks, [3]);
+    assert_eq!(settings.run.init_from.as_deref(), Some(source.as_path()));
+    assert_eq!(
+        (settings.run.method.as_str(), settings.run.profile.as_str()),
+        ("costa", "smoke")
+    );
+    assert_eq!(
+        std::fs::read(source.join("encoder.safetensors")).unwrap(),
+        std::fs::read(transfer.join("encoder.safetensors")).unwrap(),
+        "the source's encoder, kept as it is"
+    );
+    // Its first evaluation (before any update) is the source run's policy and encoder
+    // evaluated on task 3 with the same contexts and reset states.
+    let read_eval = |run: &Path| -> costa::eval::EvalFile {
+        serde_json::from_str(&std::fs::read_to_string(run.join("eval.json")).unwrap()).unwrap()
+    };
+    let meta = MetaEnv::load("cheetah-vel").unwrap();
+    let (datasets, _) = costa::train::load_datasets(&meta, smoke_vel_data(), &[3]).unwrap();
+    let ctx = costa::run::RunContext {
+        meta: &meta,
+        paths: costa::run::RunPaths {
+            root: transfer.clone(),
+        },
+        per_task: costa::run::PerTaskPaths::under(&dir, 0, "unused"),
+        settings: settings.clone(),
+        datasets,
+        tasks: vec![3],
+        threads: 1,
+    };
+    let trained = costa::adapt::TrainedRun::load(&source, costa::run::Checkpoint::Final).unwrap();
+    let expected =
+        costa::eval::evaluate(&ctx, &trained.actor, trained.encoder.as_ref(), 0).unwrap();
+    let initial = read_eval(&transfer).initial.expect("an initial evaluation");
+    assert_eq!(initial, expected);
+    assert_eq!(initial.tasks.len(), 1);
+    let scratch_initial = read_eval(&scratch).initial.unwrap();
+    assert_ne!(scratch_initial.tasks[0].returns, initial.tasks[0].returns);
+
+    let out = dir.join("figure");
+    let done = Command::new(env!("CARGO_BIN_EXE_study"))
+        .args(["transfer"])
+        .args([&transfer, &scratch])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(done.status.success(), "{}", text(&done.stderr));
+    let rows = csv(&out.join("transfer.csv"));
+    let epochs = settings.cpq.epochs;
+    assert_eq!(
+        rows.len(),
+        2 * (epochs + 1),
+        "epochs 0..={epochs} of both: {rows:?}"
+    );
+    assert_eq!(rows[0][0], "COSTA (transferred)");
+    assert_eq!(rows[0][3], format!("{:.4}", initial.mean_reward));
+    assert_eq!(rows[epochs + 1][0], "Vanilla (from scratch)");
+    assert_eq!(
+        &std::fs::read(out.join("transfer.png")).unwrap()[1..4],
+        b"PNG"
+    );
+
+    // One env and task set per figure; a source on another env; a task the env lacks.
+    let bad = Command::new(env!("CARGO_BIN_EXE_study"))
+        .args(["transfer"])
+        .args([&transfer, &source])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(
+        text(&bad.stderr).contains("one env and task set per study"),
+        "{}",
+        text(&bad.stderr)
+    );
+    let walk = common::temp_dir("transfer-walk").join("run");
+    common::smoke_cheetah_run(&walk);
+    let done = train_vel(
+        &["--init-from", walk.to_str().unwrap(), "--tasks", "3"],
+        &dir.join("bad1"),
+    );
+    assert_eq!(done.status.code(), Some(1));
+    let err = text(&done.stderr);
+    assert!(
+        err.contains("same env, method and profile") && err.contains("cheetah-walk"),
+        "{err}"
+    );
+    let done = train_vel(&["--profile", "smoke", "--tasks", "9"], &dir.join("bad2"));
+    assert_ne!(done.status.code(), Some(0));
+    let err = text(&done.stderr);
+    assert!(
+        err.contains('9') && err.trim().lines().count() == 1,
+        "{err}"
+    );
 }

@@ -607,6 +607,16 @@ impl CpqLearner {
         Ok(out)
     }
 
+    /// Sets the networks (actor, critics, targets, temperature) from a state saved by
+    /// [`CpqLearner::state`], leaving the optimisers fresh: the start of a transfer.
+    pub fn restore_networks(
+        &mut self,
+        path: &std::path::Path,
+        tensors: &std::collections::HashMap<String, Tensor>,
+    ) -> std::result::Result<(), crate::nn::checkpoint::CheckpointError> {
+        crate::nn::checkpoint::restore(path, tensors, &self.named_vars())
+    }
+
     /// Restores a state saved from [`CpqLearner::state`]; errors name `path` and the tensor.
     pub fn restore(
         &mut self,

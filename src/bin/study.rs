@@ -1,5 +1,6 @@
 //! `study`: the paper's studies that need work of their own (SPEC section 9). `study tsne`:
-//! Figure 4, the t-SNE of every run's embeddings of one behaviour policy's trajectories.
+//! Figure 4, the t-SNE of every run's embeddings of one behaviour policy's trajectories;
+//! `study transfer`: Figure 3b-c, transferred runs against runs from scratch.
 //! (Figures 3a, 6a and 6b come with `report`, from the adaptation results.)
 
 use clap::{Parser, Subcommand};
@@ -40,6 +41,18 @@ enum Study {
         /// Threads for the behaviour episodes (default: the cores this process may use).
         #[arg(long, value_parser = costa::config::parse_positive)]
         threads: Option<usize>,
+    },
+    /// Figure 3b-c: runs continued on an unseen task (`train --init-from RUN --tasks 3`) and
+    /// runs trained from scratch on the same data (`train --method vanilla --tasks 3`), one
+    /// env and task set: reward and cost over CPQ epochs, seeds as bands. Writes transfer.png
+    /// and transfer.csv.
+    Transfer {
+        /// Run directories (transferred and from scratch, any seeds).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// Output directory.
+        #[arg(long, default_value = "report/transfer")]
+        out: PathBuf,
     },
 }
 
@@ -83,6 +96,26 @@ fn run(cli: Cli) -> Result<(), RunError> {
                     "{:<16}  {:>14.3}  {:>20.3}  {:>20.3}",
                     p.label, p.knn_accuracy, p.projected_knn_accuracy, p.ratio
                 );
+            }
+            for path in written {
+                println!("wrote {}", path.display());
+            }
+            Ok(())
+        }
+        Study::Transfer { runs, out } => {
+            let (env, tasks, curves) = study::transfer::transfer_curves(&runs)?;
+            let written = study::transfer::write_transfer(&env, &tasks, &curves, &out)?;
+            println!(
+                "{env} tasks {tasks:?}: reward / normalised cost at epoch 0 and at the last epoch"
+            );
+            for c in &curves {
+                let (first, last) = (c.epochs.first(), c.epochs.last());
+                if let (Some(f), Some(l)) = (first, last) {
+                    println!(
+                        "{:<28} epoch {}: {:.1} / {:.3}   epoch {}: {:.1} / {:.3}   ({} seeds)",
+                        c.label, f.0, f.1.mean, f.2.mean, l.0, l.1.mean, l.2.mean, l.1.seeds
+                    );
+                }
             }
             for path in written {
                 println!("wrote {}", path.display());

@@ -25,14 +25,23 @@ struct Cli {
     /// Directory of the datasets task<i>.hdf5 (default data/<env>/).
     #[arg(long)]
     data: Option<PathBuf>,
-    /// smoke | quick | paper (assets/profiles).
-    #[arg(long, default_value = "quick")]
-    profile: String,
+    /// smoke | quick | demo | budget | paper (assets/profiles); default quick, or with
+    /// --init-from the source run's.
+    #[arg(long)]
+    profile: Option<String>,
     /// costa | costa-wo-dml | costa-wo-cc | focal | corro | pearl | vanilla (assets/methods),
     /// or the path of a method file (`<name>.toml`, e.g. a variant a grid wrote: the run's
-    /// method is then its stem).
-    #[arg(long, default_value = "costa")]
-    method: String,
+    /// method is then its stem); default costa, or with --init-from the source run's.
+    #[arg(long)]
+    method: Option<String>,
+    /// The env tasks to train on, comma-separated (default: the env's training tasks), e.g.
+    /// `3` for AntDir's unseen task (its dataset `task3.hdf5` in --data).
+    #[arg(long, value_delimiter = ',')]
+    tasks: Vec<usize>,
+    /// Transfer: start from this trained run's encoder (kept as it is) and CPQ networks (fresh
+    /// optimisers) and continue CPQ on --tasks' data (the paper's Figure 3b-c).
+    #[arg(long)]
+    init_from: Option<PathBuf>,
     #[arg(long, value_parser = costa::config::parse_seed, default_value_t = 0)]
     seed: u64,
     /// Run directory (default runs/<env>/<method>/seed<S>/).
@@ -103,27 +112,41 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     let data = cli
         .data
         .unwrap_or_else(|| PathBuf::from("data").join(&cli.env));
+    let source = match &cli.init_from {
+        Some(dir) => Some(TrainSettings::read(&RunPaths { root: dir.clone() })?.run),
+        None => None,
+    };
+    let method_name = cli
+        .method
+        .or_else(|| source.as_ref().map(|s| s.method.clone()))
+        .unwrap_or_else(|| "costa".into());
+    let profile = cli
+        .profile
+        .or_else(|| source.as_ref().map(|s| s.profile.clone()))
+        .unwrap_or_else(|| "quick".into());
     let method =
-        costa::method::Method::load(&cli.method).map_err(|e| CliError::Usage(e.to_string()))?;
+        costa::method::Method::load(&method_name).map_err(|e| CliError::Usage(e.to_string()))?;
     let out = cli
         .out
         .unwrap_or_else(|| RunPaths::default_for(&cli.env, &method.name, cli.seed));
     let request = TrainRequest {
         meta: &meta,
         data: &data,
-        profile: &cli.profile,
-        method: &cli.method,
+        profile: &profile,
+        method: &method_name,
         seed: cli.seed,
         out: &out,
         per_task_dir: cli.per_task_dir.as_deref(),
         precision: cli.precision,
+        tasks: &cli.tasks,
+        init_from: cli.init_from.as_deref(),
     };
     if cli.per_task_only {
         let (paths, figures) = train::train_per_task(&request, threads)?;
         println!(
             "train {} profile {} seed {}: per-task models in {}",
             cli.env,
-            cli.profile,
+            profile,
             cli.seed,
             paths.root.display()
         );
@@ -190,6 +213,19 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     }
     let cpq = &report.cpq;
     let eval = &cpq.eval;
+    let env_tasks = s.run.env_tasks(meta.spec.num_train_tasks());
+    if let Some(initial) = &eval.initial {
+        println!(
+            "  eval before the first update{}: mean reward {:.1}, mean normalised cost {:.3}",
+            if s.run.init_from.is_some() {
+                " (the source run's policy)"
+            } else {
+                ""
+            },
+            initial.mean_reward,
+            initial.mean_normalised_cost
+        );
+    }
     for (label, e) in [
         ("final", &eval.latest),
         ("best (selected on evaluation episodes)", &eval.best),
@@ -206,7 +242,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
                 .map_or("–".to_string(), |r| format!("{r:.2}"));
             println!(
                 "    task {}: reward {:.1} (normalised {normalised}), cost {:.2}, normalised cost {:.3}, safe episodes {:.2}",
-                t.task,
+                env_tasks.get(t.task).copied().unwrap_or(t.task),
                 t.reward,
                 t.cost,
                 t.normalised_cost,

@@ -605,6 +605,8 @@ impl Plan {
             out: data,
             per_task_dir: None,
             precision: None,
+            tasks: &[],
+            init_from: None,
         };
         crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
     }

@@ -577,87 +577,125 @@ pub fn grouped_bars(
     })
 }
 
-/// Lines over online episodes (1, 2, ...) with a standard-error band where there is more
-/// than one seed: per series its label and (mean, standard error) per episode.
-pub fn episode_lines(
+/// A labelled line: its points (x, mean, standard error).
+pub type LabelledLine = (String, Vec<(f64, f64, f64)>);
+
+/// One panel of [`line_panels`]: its y label, an optional reference line (value, legend
+/// label), and its series.
+pub struct LinePanel<'a> {
+    pub y_label: &'a str,
+    pub reference: Option<(f64, &'a str)>,
+    pub series: Vec<LabelledLine>,
+}
+
+/// Mean lines with a standard-error band where it is not zero, panels side by side; one
+/// colour per series (the same in every panel), the legend in a strip under the panels.
+pub fn line_panels(
     path: &Path,
     title: &str,
-    y_label: &str,
-    series: &[(String, Vec<(f64, f64)>)],
+    x_label: &str,
+    panels: &[LinePanel<'_>],
 ) -> Result<(), RunError> {
-    let episodes = series
+    const WIDTH: u32 = 640;
+    const HEIGHT: u32 = 480;
+    const LEGEND_ROW: u32 = 26;
+    let names: Vec<&str> = panels
+        .first()
+        .map(|p| p.series.iter().map(|(n, _)| n.as_str()).collect())
+        .unwrap_or_default();
+    let mut references: Vec<&str> = panels
         .iter()
-        .map(|(_, v)| v.len())
-        .max()
-        .unwrap_or(1)
-        .max(1) as f64;
-    let (lo, hi) = padded(
-        series
-            .iter()
-            .flat_map(|(_, v)| v.iter().flat_map(|&(m, se)| [m - se, m + se]))
-            .chain([0.0]),
-        [0.0, 1.0],
-    );
-    draw_png(path, (800, 560), |root| {
-        let mut chart = ChartBuilder::on(root)
-            .caption(title, (FONT, 18))
-            .margin(15)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(0.0..episodes + 0.5, lo..hi)
-            .map_err(|e| e.to_string())?;
-        chart
-            .configure_mesh()
-            .x_desc("online episodes")
-            .y_desc(y_label)
-            .label_style((FONT, 14))
-            .light_line_style(BLACK.mix(0.04))
-            .draw()
-            .map_err(|e| e.to_string())?;
-        for (s, (label, values)) in series.iter().enumerate() {
-            let colour = series_colour(s);
-            let at = |k: usize| (k + 1) as f64;
-            if values.iter().any(|&(_, se)| se > 0.0) {
-                let upper = values
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &(m, se))| (at(k), m + se));
-                let lower = values
-                    .iter()
-                    .enumerate()
-                    .rev()
-                    .map(|(k, &(m, se))| (at(k), m - se));
+        .filter_map(|p| p.reference.map(|r| r.1))
+        .collect();
+    references.dedup();
+    let legend = LEGEND_ROW * (names.len() + references.len()) as u32 + 20;
+    let size = (WIDTH * panels.len().max(1) as u32, 50 + HEIGHT + legend);
+    draw_png(path, size, |root| {
+        let root = root.titled(title, (FONT, 20)).map_err(|e| e.to_string())?;
+        let (top, strip) = root.split_vertically(HEIGHT);
+        let areas = top.split_evenly((1, panels.len().max(1)));
+        for (panel, area) in panels.iter().zip(&areas) {
+            let points = || panel.series.iter().flat_map(|(_, v)| v.iter());
+            let (x0, x1) = padded(points().map(|p| p.0), [0.0, 1.0]);
+            let (lo, hi) = padded(
+                points()
+                    .flat_map(|&(_, m, se)| [m - se, m + se])
+                    .chain(panel.reference.map(|r| r.0)),
+                [0.0, 1.0],
+            );
+            let mut chart = ChartBuilder::on(area)
+                .margin(15)
+                .x_label_area_size(40)
+                .y_label_area_size(70)
+                .build_cartesian_2d(x0..x1, lo..hi)
+                .map_err(|e| e.to_string())?;
+            chart
+                .configure_mesh()
+                .x_desc(x_label)
+                .y_desc(panel.y_label)
+                .label_style((FONT, 14))
+                .light_line_style(BLACK.mix(0.04))
+                .draw()
+                .map_err(|e| e.to_string())?;
+            if let Some((y, _)) = panel.reference {
                 chart
-                    .draw_series([Polygon::new(
-                        upper.chain(lower).collect::<Vec<_>>(),
-                        colour.mix(0.2),
-                    )])
+                    .draw_series(LineSeries::new(
+                        [(x0, y), (x1, y)],
+                        RED.mix(0.6).stroke_width(1),
+                    ))
                     .map_err(|e| e.to_string())?;
             }
-            chart
-                .draw_series(LineSeries::new(
-                    values.iter().enumerate().map(|(k, &(m, _))| (at(k), m)),
-                    colour.stroke_width(2),
+            for (s, (_, values)) in panel.series.iter().enumerate() {
+                let colour = series_colour(s);
+                if values.iter().any(|&(_, _, se)| se > 0.0) {
+                    let upper = values.iter().map(|&(x, m, se)| (x, m + se));
+                    let lower = values.iter().rev().map(|&(x, m, se)| (x, m - se));
+                    chart
+                        .draw_series([Polygon::new(
+                            upper.chain(lower).collect::<Vec<_>>(),
+                            colour.mix(0.2),
+                        )])
+                        .map_err(|e| e.to_string())?;
+                }
+                chart
+                    .draw_series(LineSeries::new(
+                        values.iter().map(|&(x, m, _)| (x, m)),
+                        colour.stroke_width(2),
+                    ))
+                    .map_err(|e| e.to_string())?;
+                chart
+                    .draw_series(
+                        values
+                            .iter()
+                            .map(|&(x, m, _)| Circle::new((x, m), 3, colour.filled())),
+                    )
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        for (s, name) in names.iter().enumerate() {
+            let y = 10 + LEGEND_ROW as i32 * s as i32;
+            strip
+                .draw(&PathElement::new(
+                    [(20, y + 8), (40, y + 8)],
+                    series_colour(s).stroke_width(3),
                 ))
-                .map_err(|e| e.to_string())?
-                .label(label.as_str())
-                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], colour));
-            chart
-                .draw_series(
-                    values
-                        .iter()
-                        .enumerate()
-                        .map(|(k, &(m, _))| Circle::new((at(k), m), 3, colour.filled())),
-                )
+                .map_err(|e| e.to_string())?;
+            strip
+                .draw(&Text::new(*name, (45, y), (FONT, 16)))
                 .map_err(|e| e.to_string())?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| e.to_string())
+        for (i, &label) in references.iter().enumerate() {
+            let y = 10 + LEGEND_ROW as i32 * (names.len() + i) as i32;
+            strip
+                .draw(&PathElement::new(
+                    [(20, y + 8), (40, y + 8)],
+                    RED.mix(0.6).stroke_width(2),
+                ))
+                .map_err(|e| e.to_string())?;
+            strip
+                .draw(&Text::new(label, (45, y), (FONT, 16)))
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
     })
 }

@@ -600,13 +600,18 @@ pub fn write(
     envs.sort();
     envs.dedup();
     for (env, profile) in envs {
-        let series: Vec<(String, Vec<(f64, f64)>)> = FIGURE_6B
+        let series: Vec<plot::LabelledLine> = FIGURE_6B
             .iter()
             .filter_map(|&variant| {
                 let c = curves
                     .iter()
                     .find(|c| c.env == env && c.profile == profile && c.variant == variant)?;
-                let points = c.cumulative.iter().map(|p| (p.mean, p.se)).collect();
+                let points = c
+                    .cumulative
+                    .iter()
+                    .enumerate()
+                    .map(|(k, p)| ((k + 1) as f64, p.mean, p.se))
+                    .collect();
                 let seeds = c.cumulative.first().map_or(0, |p| p.seeds);
                 Some((format!("{variant} ({})", seeds_text(seeds)), points))
             })
@@ -616,7 +621,12 @@ pub fn write(
             "{} ({profile}): cost spent adapting, mean over tasks",
             env_title(env)
         );
-        plot::episode_lines(&path, &title, "cumulative cost", &series)?;
+        let panel = plot::LinePanel {
+            y_label: "cumulative cost",
+            reference: None,
+            series,
+        };
+        plot::line_panels(&path, &title, "online episodes", &[panel])?;
         plots.push(path);
     }
     Ok((tables, plots))

@@ -2,6 +2,7 @@
 //! the t-SNE of task embeddings (Figure 4). The studies drawn from adaptation results alone
 //! (Figures 3a, 6a, 6b) are part of `report` (`report::studies`).
 
+pub mod transfer;
 pub mod tsne;
 
 use crate::adapt::TrainedRun;

@@ -12,7 +12,7 @@ use crate::eval::{embed, evaluate, EpochEval, EvalFile};
 use crate::nn::checkpoint;
 use crate::progress::StageBar;
 use crate::rng::{derived_rng, purpose};
-use crate::run::{run_error, write_json, RunContext, RunError};
+use crate::run::{run_error, write_json, RunContext, RunError, RunPaths};
 use candle_core::{Device, Tensor};
 use rand::Rng;
 use std::time::Instant;
@@ -252,6 +252,8 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     let mut start = 0usize;
     let mut latest: Option<EpochEval> = None;
     let mut best: Option<EpochEval> = None;
+    // The policy before any update (epoch 0): the source's in a transfer, else the initial one.
+    let mut initial: Option<EpochEval> = None;
     // Per task: the share of the policy's action samples flagged OOD in the latest epoch.
     let mut policy_ood_shares = vec![0.0; tasks];
     if ckpt.is_file() {
@@ -281,6 +283,28 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
             budget,
         ));
         policy_ood_shares = checkpoint::read_values(&ckpt, &tensors, "ood.latest", tasks)?;
+        // Checkpoints written before the initial evaluation existed have none.
+        initial = checkpoint::read_values(&ckpt, &tensors, "eval.initial", flat_len)
+            .ok()
+            .map(|flat| EpochEval::from_flat(0, &flat, tasks, episodes, budget));
+    } else if let Some(source) = &settings.run.init_from {
+        // A transfer starts from the source run's networks (fresh optimisers).
+        let source_ckpt = RunPaths {
+            root: source.clone(),
+        }
+        .cpq_checkpoint();
+        let tensors = checkpoint::load(&source_ckpt)?;
+        learner.restore_networks(&source_ckpt, &tensors)?;
+        if let Some(t) = &through_critics {
+            checkpoint::restore(
+                &source_ckpt,
+                &tensors,
+                &checkpoint::named(CONTEXT_PREFIX, &t.vars),
+            )?;
+        }
+    }
+    if start == 0 {
+        initial = Some(evaluate(ctx, &learner.actor, encoder, 0)?);
     }
     let mut header = String::from(
         "epoch,updates,update_seconds,actor_loss,reward_critic_loss,cost_critic_loss,alpha,ood_share",
@@ -368,6 +392,9 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         extra.push(checkpoint::values("eval.latest", &eval.flat()));
         extra.push(checkpoint::values("eval.best", &best_eval.flat()));
         extra.push(checkpoint::values("ood.latest", &policy_ood_shares));
+        if let Some(initial) = &initial {
+            extra.push(checkpoint::values("eval.initial", &initial.flat()));
+        }
         checkpoint::save(&ckpt, &extra.into_iter().collect())?;
         let k = n as f64;
         let mut row = format!(
@@ -410,6 +437,7 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         best: best.ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
         dataset_returns: datasets.iter().map(|d| d.return_range()).collect(),
         policy_ood_shares,
+        initial,
     };
     write_json(&paths.eval(), &eval)?;
     Ok(CpqOutcome {

@@ -30,12 +30,17 @@ use crate::run::{
 use std::path::Path;
 use std::time::Instant;
 
-/// Reads `<dir>/task<i>.hdf5` for every training task and checks it: it fits the env, holds
-/// the task its name says, comes from a finished collection, and no two tasks hold the same
-/// data. Returns the datasets and their checksums.
-pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<(Vec<Transitions>, Vec<u64>), RunError> {
-    (0..meta.spec.num_train_tasks())
-        .map(|task| {
+/// Reads `<dir>/task<i>.hdf5` for every env task of `tasks` and checks it: it fits the env,
+/// holds the task its name says, comes from a finished collection, and no two tasks hold the
+/// same data. Returns the datasets and their checksums.
+pub fn load_datasets(
+    meta: &MetaEnv,
+    dir: &Path,
+    tasks: &[usize],
+) -> Result<(Vec<Transitions>, Vec<u64>), RunError> {
+    tasks
+        .iter()
+        .map(|&task| {
             let path = dir.join(format!("task{task}.hdf5"));
             if !path.is_file() {
                 return Err(run_error(
@@ -92,8 +97,8 @@ pub fn load_datasets(meta: &MetaEnv, dir: &Path) -> Result<(Vec<Transitions>, Ve
             for (j, sum) in sums.iter().enumerate() {
                 if let Some(i) = sums[..j].iter().position(|s| s == sum) {
                     return Err(run_error(
-                        &dir.join(format!("task{j}.hdf5")),
-                        format!("holds the same data as task{i}.hdf5"),
+                        &dir.join(format!("task{}.hdf5", tasks[j])),
+                        format!("holds the same data as task{}.hdf5", tasks[i]),
                     ));
                 }
             }
@@ -142,6 +147,11 @@ pub struct TrainRequest<'a> {
     pub per_task_dir: Option<&'a Path>,
     /// Every stage's matrix products in this precision, over the configs' `precision`.
     pub precision: Option<crate::nn::Precision>,
+    /// The env tasks to train on (empty: the env's training tasks).
+    pub tasks: &'a [usize],
+    /// A transfer: the trained run whose encoder and CPQ networks this run starts from (same
+    /// env, method and profile).
+    pub init_from: Option<&'a Path>,
 }
 
 /// A request resolved: the settings (with the data's sizes and the per-task key), the checked
@@ -157,7 +167,16 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let (meta, data_dir) = (request.meta, request.data);
     let mut settings = TrainSettings::resolve(meta, request.profile, request.method, request.seed)?;
     settings.resolve_precision(request.precision);
-    let (datasets, checksums) = load_datasets(meta, data_dir)?;
+    for &task in request.tasks {
+        meta.spec.check_task(task)?;
+    }
+    settings.run.tasks = request.tasks.to_vec();
+    if let Some(source) = request.init_from {
+        check_transfer_source(&settings, source)?;
+        settings.run.init_from = Some(source.to_path_buf());
+    }
+    let env_tasks = settings.run.env_tasks(meta.spec.num_train_tasks());
+    let (datasets, checksums) = load_datasets(meta, data_dir, &env_tasks)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
     settings.run.per_task_key = run::per_task_key(&settings, &checksums);
     let per_task_parent = request
@@ -169,6 +188,43 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
         datasets,
         per_task,
     })
+}
+
+/// A transfer's source must be a finished run of the same env, method, profile and settings
+/// (its networks must fit this run's).
+fn check_transfer_source(settings: &TrainSettings, source: &Path) -> Result<(), RunError> {
+    let paths = RunPaths {
+        root: source.to_path_buf(),
+    };
+    let theirs = TrainSettings::read(&paths)?;
+    paths.check_not_failed()?;
+    let (mine, other) = (&settings.run, &theirs.run);
+    if (&mine.env, &mine.method, &mine.profile) != (&other.env, &other.method, &other.profile) {
+        return Err(run_error(
+            &paths.config(),
+            format!(
+                "a transfer continues a run of the same env, method and profile: the source is {} {} ({}), this run {} {} ({})",
+                other.env, other.method, other.profile, mine.env, mine.method, mine.profile
+            ),
+        ));
+    }
+    if (&theirs.encoder, &theirs.cpq) != (&settings.encoder, &settings.cpq) {
+        return Err(run_error(
+            &paths.config(),
+            "was trained with other encoder or CPQ settings than this build resolves for it",
+        ));
+    }
+    let mut needed = vec![paths.cpq_checkpoint()];
+    if settings.method.encoder != EncoderKind::None {
+        needed.push(paths.encoder());
+    }
+    match needed.iter().find(|file| !file.is_file()) {
+        Some(file) => Err(run_error(
+            file,
+            "missing: the source run has not finished training",
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Stage 1 alone (`train --per-task-only`): the request's per-task models, trained or found;
@@ -196,12 +252,14 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     };
     let _lock = OutputLock::acquire(out, "train", "train")?;
     paths.claim(&settings)?;
+    let tasks = settings.run.env_tasks(meta.spec.num_train_tasks());
     let ctx = RunContext {
         meta,
         paths,
         per_task,
         settings,
         datasets,
+        tasks,
         threads,
     };
     let paths = &ctx.paths;
@@ -220,6 +278,18 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     let (models, per_task) =
         per_task::per_task_models(&ctx.per_task, &ctx.settings, &ctx.datasets, ctx.threads)?;
     finish(&mut stages);
+    if let Some(source) = &ctx.settings.run.init_from {
+        // A transfer keeps the source's encoder as it is.
+        let from = RunPaths {
+            root: source.clone(),
+        }
+        .encoder();
+        if from.is_file() && !paths.encoder().is_file() {
+            let bytes = std::fs::read(&from).map_err(|e| run_error(&from, e))?;
+            run::write_atomic(&paths.encoder(), &bytes)
+                .map_err(|e| run_error(&paths.encoder(), e))?;
+        }
+    }
     let finish = timed("encoder", encoder::encoder_done(&ctx));
     let encoder = encoder::train_encoder(&ctx, &models)?;
     finish(&mut stages);
