@@ -4,7 +4,10 @@
 # same data (the per-task models are trained once per seed and shared), every adaptation mode
 # of each, and the report over all of them (Table 1: COSTA, FOCAL, FOCAL_oracle, IDAQ, CORRO,
 # PEARL, Vanilla; Table 2:
-# COSTA, COSTA-ts, COSTA-wo-iid, COSTA-wo-dml, COSTA-wo-cc, COSTA-wo-trunc, COSTA-ts-wo-cc).
+# COSTA, COSTA-ts, COSTA-wo-iid, COSTA-wo-dml, COSTA-wo-cc, COSTA-wo-trunc, COSTA-ts-wo-cc) and
+# the studies drawn from adaptations: on envs with unseen tasks, COSTA, COSTA-wo-iid, FOCAL,
+# CORRO and PEARL adapted on them too (Figure 3a: the paper's is CheetahVel's; on AntDir it is
+# an extra, zero-shot), Figures 6a and 6b.
 # Usage: scripts/compare.sh ENV PROFILE SEEDS, e.g. scripts/compare.sh cheetah-walk demo 1.
 # Every stage resumes or is skipped when done, so an interrupted comparison continues.
 set -euo pipefail
@@ -36,7 +39,10 @@ for ((seed = 0; seed < seeds; seed++)); do
         $bin/adapt --run "$run" --mode ts
         $bin/adapt --run "$run" --mode avg
         $bin/adapt --run "$run" --mode sids --no-trunc
-        if [ "$unseen" = 1 ]; then $bin/adapt --run "$run" --tasks unseen; fi ;;
+        if [ "$unseen" = 1 ]; then
+          $bin/adapt --run "$run" --tasks unseen
+          $bin/adapt --run "$run" --mode avg --tasks unseen
+        fi ;;
       costa-wo-dml)
         $bin/adapt --run "$run" --mode sids ;;
       costa-wo-cc)
@@ -45,9 +51,11 @@ for ((seed = 0; seed < seeds; seed++)); do
       focal)
         $bin/adapt --run "$run" --mode ts
         $bin/adapt --run "$run" --mode oracle --data "$data"
-        $bin/adapt --run "$run" --mode idaq ;;
+        $bin/adapt --run "$run" --mode idaq
+        if [ "$unseen" = 1 ]; then $bin/adapt --run "$run" --mode ts --tasks unseen; fi ;;
       corro | pearl)
-        $bin/adapt --run "$run" --mode ts ;;
+        $bin/adapt --run "$run" --mode ts
+        if [ "$unseen" = 1 ]; then $bin/adapt --run "$run" --mode ts --tasks unseen; fi ;;
       vanilla) ;;
     esac
     runs+=("$run")
