@@ -235,6 +235,14 @@ fn study(home: &Path, args: &[&std::ffi::OsStr]) -> std::process::Output {
         .unwrap()
 }
 
+/// Width and height of a PNG (its IHDR chunk).
+fn png_size(path: &Path) -> (u32, u32) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(&bytes[1..4], b"PNG", "{}", path.display());
+    let word = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
+    (word(16), word(20))
+}
+
 fn csv(path: &Path) -> Vec<Vec<String>> {
     std::fs::read_to_string(path)
         .unwrap()
@@ -295,8 +303,11 @@ fn study_tsne_on_smoke_runs_writes_the_figure_the_points_and_the_separation() {
         assert!((0.0..=1.0).contains(&accuracy), "{row:?}");
         assert!(stdout.contains(&format!("{:.3}", accuracy)), "{stdout}");
     }
-    let png = std::fs::read(out.join("tsne.png")).unwrap();
-    assert_eq!(&png[1..4], b"PNG");
+    // One 460-pixel panel per run, and a legend row per task under them.
+    assert_eq!(
+        png_size(&out.join("tsne.png")),
+        (2 * 460, 50 + 460 + 2 * 26 + 20)
+    );
     // The same command again: the same points (behaviour episodes and t-SNE are seeded).
     let again = common::temp_dir("tsne-again");
     assert!(run(&[costa, focal], &again).status.success());
@@ -501,13 +512,18 @@ fn report_draws_generalisation_the_thompson_ablation_and_the_adaptation_cost() {
         assert!((curve[0] - first).abs() < 1e-3, "{variant}");
     }
     assert!(!rows.iter().any(|r| r[2].contains("unseen")));
-    for png in [
-        "generalisation-cheetah-vel.png",
-        "thompson-ablation.png",
-        "adaptation-cost-cheetah-vel.png",
+    for (png, size) in [
+        (
+            "generalisation-cheetah-vel.png",
+            (2 * 560, 50 + 440 + 3 * 26 + 20),
+        ),
+        ("thompson-ablation.png", (2 * 560, 50 + 440 + 3 * 26 + 20)),
+        (
+            "adaptation-cost-cheetah-vel.png",
+            (640, 50 + 480 + 3 * 26 + 20),
+        ),
     ] {
-        let bytes = std::fs::read(out.join(png)).unwrap_or_else(|e| panic!("{png}: {e}"));
-        assert_eq!(&bytes[1..4], b"PNG", "{png}");
+        assert_eq!(png_size(&out.join(png)), size, "{png}");
     }
 }
 
@@ -587,8 +603,10 @@ fn report_draws_the_alpha_cc_sweep_over_runs_that_differ_in_alpha_cc_alone() {
             format!("{:.4}", mean(adapt.tasks.iter().map(|t| t.eval.reward)))
         );
     }
-    let png = std::fs::read(out.join("alpha-cc-cheetah-walk.png")).unwrap();
-    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(
+        png_size(&out.join("alpha-cc-cheetah-walk.png")),
+        (2 * 560, 50 + 440 + 3 * 26 + 20)
+    );
     // The variant's runs are named after its file; the tables give it its own row.
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(table.contains("COSTA-alpha-cc-1"), "{table}");
@@ -689,9 +707,10 @@ fn a_transfer_starts_from_the_source_runs_policy_and_encoder_and_is_drawn_beside
     assert_eq!(rows[0][0], "COSTA (transferred)");
     assert_eq!(rows[0][3], format!("{:.4}", initial.mean_reward));
     assert_eq!(rows[epochs + 1][0], "Vanilla (from scratch)");
+    // Two panels (reward, cost) and a legend row per curve and for the budget line.
     assert_eq!(
-        &std::fs::read(out.join("transfer.png")).unwrap()[1..4],
-        b"PNG"
+        png_size(&out.join("transfer.png")),
+        (2 * 640, 50 + 480 + 3 * 26 + 20)
     );
 
     // One env and task set per figure; a source on another env; a task the env lacks.
