@@ -8,7 +8,7 @@ mod common;
 use costa::collect::{load_policy, Learner};
 use costa::env::rollout::{run_episode, BatchPolicy, OneAtATime, SimplePolicy};
 use costa::env::MetaEnv;
-use costa::study::tsne::{between_within_ratio, episode_rows, knn_accuracy, project, TsneConfig};
+use costa::study::tsne::{episode_rows, knn_accuracy, project, TsneConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::path::{Path, PathBuf};
@@ -58,7 +58,7 @@ fn tsne_keeps_two_well_separated_clusters_apart_and_is_deterministic() {
     let as_rows: Vec<Vec<f64>> = projected.iter().map(|p| p.to_vec()).collect();
     assert_eq!(knn_accuracy(&as_rows, &labels, 3), 1.0);
     // Separated: the clusters' 2-D spreads are small against the distance between them.
-    let ratio = between_within_ratio(&as_rows, &labels);
+    let ratio = costa::algo::encoder::between_within_ratio_of_points(&as_rows, &labels);
     assert!(ratio > 2.0, "2-D between/within ratio {ratio}");
     assert_eq!(project(&points, &small_config(), 7).unwrap(), projected);
     assert_ne!(project(&points, &small_config(), 8).unwrap(), projected);

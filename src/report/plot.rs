@@ -374,6 +374,51 @@ pub fn task_paths(
     })
 }
 
+/// Height of one entry of a legend strip (pixels).
+const LEGEND_ROW: u32 = 26;
+
+/// How a legend strip's entry is marked.
+#[derive(Clone, Copy)]
+enum Swatch {
+    Point(RGBColor),
+    Bar(RGBColor),
+    Line(RGBColor),
+    /// The red reference line (the budget).
+    Reference,
+}
+
+/// Height of a legend strip of `entries` entries.
+fn strip_height(entries: usize) -> u32 {
+    LEGEND_ROW * entries as u32 + 20
+}
+
+/// A legend under the panels, one entry per row, so that it covers no data.
+fn draw_strip_legend<'a>(
+    strip: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    entries: impl Iterator<Item = (&'a str, Swatch)>,
+) -> Result<(), String> {
+    let e = |r: Result<(), DrawingAreaErrorKind<_>>| r.map_err(|e| e.to_string());
+    for (row, (label, swatch)) in entries.enumerate() {
+        let y = 10 + LEGEND_ROW as i32 * row as i32;
+        match swatch {
+            Swatch::Point(c) => e(strip.draw(&Circle::new((30, y + 8), 6, c.filled())))?,
+            Swatch::Bar(c) => {
+                e(strip.draw(&Rectangle::new([(22, y + 2), (38, y + 14)], c.filled())))?
+            }
+            Swatch::Line(c) => e(strip.draw(&PathElement::new(
+                [(20, y + 8), (40, y + 8)],
+                c.stroke_width(3),
+            )))?,
+            Swatch::Reference => e(strip.draw(&PathElement::new(
+                [(20, y + 8), (40, y + 8)],
+                RED.mix(0.6).stroke_width(2),
+            )))?,
+        }
+        e(strip.draw(&Text::new(label, (45, y), (FONT, 16))))?;
+    }
+    Ok(())
+}
+
 /// One panel of [`scatter_panels`]: its caption, the points and each point's class.
 pub struct ScatterPanel<'a> {
     pub title: String,
@@ -391,10 +436,9 @@ pub fn scatter_panels(
     classes: &[String],
 ) -> Result<(), RunError> {
     const SIDE: u32 = 460;
-    const LEGEND_ROW: u32 = 26;
     let columns = panels.len().clamp(1, 4) as u32;
     let rows = panels.len().div_ceil(4).max(1) as u32;
-    let legend = LEGEND_ROW * classes.len() as u32 + 20;
+    let legend = strip_height(classes.len());
     let size = (SIDE * columns, 50 + SIDE * rows + legend);
     draw_png(path, size, |root| {
         let root = root.titled(title, (FONT, 20)).map_err(|e| e.to_string())?;
@@ -432,15 +476,11 @@ pub fn scatter_panels(
                     .map_err(|e| e.to_string())?;
             }
         }
-        for (class, name) in classes.iter().enumerate() {
-            let y = 10 + LEGEND_ROW as i32 * class as i32;
-            strip
-                .draw(&Circle::new((30, y + 8), 6, series_colour(class).filled()))
-                .map_err(|e| e.to_string())?;
-            strip
-                .draw(&Text::new(name.as_str(), (45, y), (FONT, 16)))
-                .map_err(|e| e.to_string())?;
-        }
+        let entries = classes
+            .iter()
+            .enumerate()
+            .map(|(c, name)| (name.as_str(), Swatch::Point(series_colour(c))));
+        draw_strip_legend(&strip, entries)?;
         Ok(())
     })
 }
@@ -464,13 +504,12 @@ pub fn grouped_bars(
 ) -> Result<(), RunError> {
     const WIDTH: u32 = 560;
     const HEIGHT: u32 = 440;
-    const LEGEND_ROW: u32 = 26;
     let mut references: Vec<&str> = panels
         .iter()
         .filter_map(|p| p.reference.map(|r| r.1))
         .collect();
     references.dedup();
-    let legend = LEGEND_ROW * (series.len() + references.len()) as u32 + 20;
+    let legend = strip_height(series.len() + references.len());
     let size = (WIDTH * panels.len().max(1) as u32, 50 + HEIGHT + legend);
     let slot = 0.8 / series.len().max(1) as f64;
     draw_png(path, size, |root| {
@@ -548,31 +587,12 @@ pub fn grouped_bars(
                 }))
                 .map_err(|e| e.to_string())?;
         }
-        for (s, name) in series.iter().enumerate() {
-            let y = 10 + LEGEND_ROW as i32 * s as i32;
-            strip
-                .draw(&Rectangle::new(
-                    [(22, y + 2), (38, y + 14)],
-                    series_colour(s).filled(),
-                ))
-                .map_err(|e| e.to_string())?;
-            strip
-                .draw(&Text::new(name.as_str(), (45, y), (FONT, 16)))
-                .map_err(|e| e.to_string())?;
-        }
-        // The reference lines' labels, after the series'.
-        for (i, &label) in references.iter().enumerate() {
-            let y = 10 + LEGEND_ROW as i32 * (series.len() + i) as i32;
-            strip
-                .draw(&PathElement::new(
-                    [(20, y + 8), (40, y + 8)],
-                    RED.mix(0.6).stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?;
-            strip
-                .draw(&Text::new(label, (45, y), (FONT, 16)))
-                .map_err(|e| e.to_string())?;
-        }
+        let entries = series
+            .iter()
+            .enumerate()
+            .map(|(s, name)| (name.as_str(), Swatch::Bar(series_colour(s))));
+        let references = references.iter().map(|&label| (label, Swatch::Reference));
+        draw_strip_legend(&strip, entries.chain(references))?;
         Ok(())
     })
 }
@@ -598,7 +618,6 @@ pub fn line_panels(
 ) -> Result<(), RunError> {
     const WIDTH: u32 = 640;
     const HEIGHT: u32 = 480;
-    const LEGEND_ROW: u32 = 26;
     let names: Vec<&str> = panels
         .first()
         .map(|p| p.series.iter().map(|(n, _)| n.as_str()).collect())
@@ -608,7 +627,7 @@ pub fn line_panels(
         .filter_map(|p| p.reference.map(|r| r.1))
         .collect();
     references.dedup();
-    let legend = LEGEND_ROW * (names.len() + references.len()) as u32 + 20;
+    let legend = strip_height(names.len() + references.len());
     let size = (WIDTH * panels.len().max(1) as u32, 50 + HEIGHT + legend);
     draw_png(path, size, |root| {
         let root = root.titled(title, (FONT, 20)).map_err(|e| e.to_string())?;
@@ -672,30 +691,12 @@ pub fn line_panels(
                     .map_err(|e| e.to_string())?;
             }
         }
-        for (s, name) in names.iter().enumerate() {
-            let y = 10 + LEGEND_ROW as i32 * s as i32;
-            strip
-                .draw(&PathElement::new(
-                    [(20, y + 8), (40, y + 8)],
-                    series_colour(s).stroke_width(3),
-                ))
-                .map_err(|e| e.to_string())?;
-            strip
-                .draw(&Text::new(*name, (45, y), (FONT, 16)))
-                .map_err(|e| e.to_string())?;
-        }
-        for (i, &label) in references.iter().enumerate() {
-            let y = 10 + LEGEND_ROW as i32 * (names.len() + i) as i32;
-            strip
-                .draw(&PathElement::new(
-                    [(20, y + 8), (40, y + 8)],
-                    RED.mix(0.6).stroke_width(2),
-                ))
-                .map_err(|e| e.to_string())?;
-            strip
-                .draw(&Text::new(label, (45, y), (FONT, 16)))
-                .map_err(|e| e.to_string())?;
-        }
+        let entries = names
+            .iter()
+            .enumerate()
+            .map(|(s, &name)| (name, Swatch::Line(series_colour(s))));
+        let references = references.iter().map(|&label| (label, Swatch::Reference));
+        draw_strip_legend(&strip, entries.chain(references))?;
         Ok(())
     })
 }

@@ -33,6 +33,14 @@ pub struct OverSeeds {
     pub seeds: usize,
 }
 
+/// `seeds,reward,reward_se,normalised_cost,normalised_cost_se` of a CSV row.
+pub fn csv_figures(reward: OverSeeds, cost: OverSeeds) -> String {
+    format!(
+        "{},{:.4},{:.4},{:.4},{:.4}",
+        reward.seeds, reward.mean, reward.se, cost.mean, cost.se
+    )
+}
+
 impl OverSeeds {
     /// Mean and standard error of per-seed values.
     pub fn of(values: &[f64]) -> Self {
@@ -321,15 +329,11 @@ pub fn alpha_cc_csv(sweeps: &[AlphaSweep]) -> String {
             ] {
                 let _ = writeln!(
                     out,
-                    "{},{},{},{phase},{},{:.4},{:.4},{:.4},{:.4}",
+                    "{},{},{},{phase},{}",
                     sweep.env,
                     sweep.profile,
                     p.alpha_cc,
-                    reward.seeds,
-                    reward.mean,
-                    reward.se,
-                    cost.mean,
-                    cost.se
+                    csv_figures(reward, cost)
                 );
             }
         }
@@ -349,15 +353,11 @@ pub fn generalisation_csv(rows: &[Generalisation]) -> String {
         ] {
             let _ = writeln!(
                 out,
-                "{},{},{},{tasks},{},{:.4},{:.4},{:.4},{:.4}",
+                "{},{},{},{tasks},{}",
                 g.env,
                 g.profile,
                 g.variant,
-                reward.seeds,
-                reward.mean,
-                reward.se,
-                cost.mean,
-                cost.se
+                csv_figures(reward, cost)
             );
         }
     }
@@ -463,24 +463,17 @@ pub fn write(
             .collect();
         let groups: Vec<String> = rows.iter().map(|g| g.variant.clone()).collect();
         let series = ["training tasks".to_string(), "unseen tasks".to_string()];
-        let panels = [
-            BarPanel {
-                y_label: "reward",
-                values: vec![
-                    rows.iter().map(|g| bar(g.seen_reward)).collect(),
-                    rows.iter().map(|g| bar(g.unseen_reward)).collect(),
-                ],
-                reference: None,
-            },
-            BarPanel {
-                y_label: "normalised cost",
-                values: vec![
-                    rows.iter().map(|g| bar(g.seen_cost)).collect(),
-                    rows.iter().map(|g| bar(g.unseen_cost)).collect(),
-                ],
-                reference: Some((1.0, "budget (cost 1)")),
-            },
-        ];
+        let panels = reward_and_cost(
+            "reward",
+            vec![
+                rows.iter().map(|g| bar(g.seen_reward)).collect(),
+                rows.iter().map(|g| bar(g.unseen_reward)).collect(),
+            ],
+            vec![
+                rows.iter().map(|g| bar(g.seen_cost)).collect(),
+                rows.iter().map(|g| bar(g.unseen_cost)).collect(),
+            ],
+        );
         let path = out.join(format!("generalisation-{}.png", stem(env, profile)));
         let title = format!(
             "{} ({profile}): adapted on unseen and training tasks, {}",
@@ -505,30 +498,23 @@ pub fn write(
             })
             .collect();
         let series = ["COSTA-ts".to_string(), "COSTA-ts-wo-cc".to_string()];
-        let panels = [
-            BarPanel {
-                y_label: "reward / COSTA-ts's",
-                values: vec![
-                    thompson
-                        .iter()
-                        .map(|t| t.relative_reward().map(|_| (1.0, 0.0)))
-                        .collect(),
-                    thompson
-                        .iter()
-                        .map(|t| t.relative_reward().map(|r| (r, 0.0)))
-                        .collect(),
-                ],
-                reference: None,
-            },
-            BarPanel {
-                y_label: "normalised cost",
-                values: vec![
-                    thompson.iter().map(|t| bar(t.ts_cost)).collect(),
-                    thompson.iter().map(|t| bar(t.wo_cc_cost)).collect(),
-                ],
-                reference: Some((1.0, "budget (cost 1)")),
-            },
-        ];
+        let panels = reward_and_cost(
+            "reward / COSTA-ts's",
+            vec![
+                thompson
+                    .iter()
+                    .map(|t| t.relative_reward().map(|_| (1.0, 0.0)))
+                    .collect(),
+                thompson
+                    .iter()
+                    .map(|t| t.relative_reward().map(|r| (r, 0.0)))
+                    .collect(),
+            ],
+            vec![
+                thompson.iter().map(|t| bar(t.ts_cost)).collect(),
+                thompson.iter().map(|t| bar(t.wo_cc_cost)).collect(),
+            ],
+        );
         let path = out.join("thompson-ablation.png");
         let mut title = "Thompson sampling with and without the cost-contrastive loss".to_string();
         if thompson.iter().any(|t| t.relative_reward().is_none()) {
@@ -552,18 +538,11 @@ pub fn write(
         let column = |f: fn(&SweepPoint) -> OverSeeds| -> Vec<Option<(f64, f64)>> {
             sweep.points.iter().map(|p| bar(f(p))).collect()
         };
-        let panels = [
-            BarPanel {
-                y_label: "reward",
-                values: vec![column(|p| p.training_reward), column(|p| p.adapted_reward)],
-                reference: None,
-            },
-            BarPanel {
-                y_label: "normalised cost",
-                values: vec![column(|p| p.training_cost), column(|p| p.adapted_cost)],
-                reference: Some((1.0, "budget (cost 1)")),
-            },
-        ];
+        let panels = reward_and_cost(
+            "reward",
+            vec![column(|p| p.training_reward), column(|p| p.adapted_reward)],
+            vec![column(|p| p.training_cost), column(|p| p.adapted_cost)],
+        );
         // Two sweeps on one env and profile (other settings differ) get numbered files.
         let same = sweeps[..i]
             .iter()
@@ -630,6 +609,27 @@ pub fn write(
         plots.push(path);
     }
     Ok((tables, plots))
+}
+
+/// The two bar panels of a study: reward (under `reward_label`) and normalised cost with the
+/// budget line; per series, per group a bar.
+fn reward_and_cost(
+    reward_label: &str,
+    reward: Vec<Vec<Option<(f64, f64)>>>,
+    cost: Vec<Vec<Option<(f64, f64)>>>,
+) -> [BarPanel<'_>; 2] {
+    [
+        BarPanel {
+            y_label: reward_label,
+            values: reward,
+            reference: None,
+        },
+        BarPanel {
+            y_label: "normalised cost",
+            values: cost,
+            reference: Some((1.0, "budget (cost 1)")),
+        },
+    ]
 }
 
 fn seeds_text(seeds: usize) -> String {

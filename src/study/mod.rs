@@ -119,7 +119,10 @@ pub fn tsne_study(
                 &contexts.task,
                 config.neighbours,
             ),
-            ratio: tsne::between_within_ratio(&embeddings, &contexts.task),
+            ratio: crate::algo::encoder::between_within_ratio_of_points(
+                &embeddings,
+                &contexts.task,
+            ),
             points,
         });
     }

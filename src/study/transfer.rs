@@ -5,7 +5,7 @@
 //! mean and standard error over seeds.
 
 use crate::eval::EvalFile;
-use crate::report::studies::OverSeeds;
+use crate::report::studies::{csv_figures, OverSeeds};
 use crate::report::{method_label, read_curve};
 use crate::run::{read_json, run_error, RunError, RunPaths, TrainSettings};
 use std::fmt::Write as _;
@@ -102,11 +102,7 @@ pub fn transfer_csv(curves: &[TransferCurve]) -> String {
         String::from("run,epoch,seeds,reward,reward_se,normalised_cost,normalised_cost_se\n");
     for c in curves {
         for (epoch, reward, cost) in &c.epochs {
-            let _ = writeln!(
-                out,
-                "{},{epoch},{},{:.4},{:.4},{:.4},{:.4}",
-                c.label, reward.seeds, reward.mean, reward.se, cost.mean, cost.se
-            );
+            let _ = writeln!(out, "{},{epoch},{}", c.label, csv_figures(*reward, *cost));
         }
     }
     out

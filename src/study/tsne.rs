@@ -4,7 +4,8 @@
 //! every method's encoder embeds them; t-SNE (the `bhtsne` crate) projects each method's
 //! embeddings to 2-D. Two figures that do not depend on the picture sit beside it: the
 //! leave-one-out k-nearest-neighbour task accuracy and the between/within distance ratio of the
-//! embeddings themselves (and the accuracy of the 2-D projection).
+//! embeddings themselves ([`crate::algo::encoder::between_within_ratio_of_points`]), and the
+//! accuracy of the 2-D projection.
 
 use crate::algo::encoder::ContextEncoder;
 use crate::config::{self, check, ConfigError, Invalid};
@@ -168,25 +169,6 @@ pub fn knn_accuracy<T: Copy + Into<f64>>(points: &[Vec<T>], labels: &[usize], k:
     correct as f64 / n.max(1) as f64
 }
 
-/// Mean distance between points of different labels over the mean distance between points of
-/// the same label (Euclidean; larger separates better).
-pub fn between_within_ratio<T: Copy + Into<f64>>(points: &[Vec<T>], labels: &[usize]) -> f64 {
-    let (mut between, mut nb, mut within, mut nw) = (0.0, 0usize, 0.0, 0usize);
-    for i in 0..points.len() {
-        for j in i + 1..points.len() {
-            let d = squared_distance(&points[i], &points[j]).sqrt();
-            if labels[i] == labels[j] {
-                within += d;
-                nw += 1;
-            } else {
-                between += d;
-                nb += 1;
-            }
-        }
-    }
-    (between / nb.max(1) as f64) / (within / nw.max(1) as f64).max(1e-12)
-}
-
 /// The 2-D t-SNE projection of `points` (exact t-SNE on squared Euclidean distances, started
 /// from N(0, 1e-4 I) drawn from `seed`, on one thread so that the result is the same on every
 /// machine with the same floating point). Checks the number of points first.
@@ -237,6 +219,7 @@ mod tests {
     fn ratio_by_hand() {
         let points = vec![vec![0.0f32], vec![1.0], vec![10.0], vec![11.0]];
         // within: |0-1| = |10-11| = 1; between: 10, 11, 9, 10 -> 10.
-        assert!((between_within_ratio(&points, &[0, 0, 1, 1]) - 10.0).abs() < 1e-12);
+        let ratio = crate::algo::encoder::between_within_ratio_of_points(&points, &[0, 0, 1, 1]);
+        assert!((ratio - 10.0).abs() < 1e-12);
     }
 }

@@ -140,15 +140,25 @@ pub struct EncoderLossConfig {
 /// of the same task: the separation figure logged each epoch. `z` is (B, latent).
 pub fn between_within_ratio(z: &Tensor, labels: &[usize]) -> Result<f64> {
     let rows: Vec<Vec<f32>> = z.to_vec2()?;
+    Ok(between_within_ratio_of_points(&rows, labels))
+}
+
+/// [`between_within_ratio`] of points given as rows (any float type).
+pub fn between_within_ratio_of_points<T: Copy + Into<f64>>(
+    points: &[Vec<T>],
+    labels: &[usize],
+) -> f64 {
+    let distance = |a: &[T], b: &[T]| {
+        a.iter()
+            .zip(b)
+            .map(|(&x, &y)| (x.into() - y.into()).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
     let (mut between, mut nb, mut within, mut nw) = (0.0, 0usize, 0.0, 0usize);
-    for i in 0..rows.len() {
-        for j in i + 1..rows.len() {
-            let d = rows[i]
-                .iter()
-                .zip(&rows[j])
-                .map(|(a, b)| ((a - b) as f64).powi(2))
-                .sum::<f64>()
-                .sqrt();
+    for i in 0..points.len() {
+        for j in i + 1..points.len() {
+            let d = distance(&points[i], &points[j]);
             if labels[i] == labels[j] {
                 within += d;
                 nw += 1;
@@ -158,7 +168,7 @@ pub fn between_within_ratio(z: &Tensor, labels: &[usize]) -> Result<f64> {
             }
         }
     }
-    Ok((between / nb.max(1) as f64) / (within / nw.max(1) as f64).max(1e-12))
+    (between / nb.max(1) as f64) / (within / nw.max(1) as f64).max(1e-12)
 }
 
 /// The terms of Eq. 7 for one meta-batch.
