@@ -688,6 +688,20 @@ fn a_transfer_starts_from_the_source_runs_policy_and_encoder_and_is_drawn_beside
     let scratch_initial = read_eval(&scratch).initial.unwrap();
     assert_ne!(scratch_initial.tasks[0].returns, initial.tasks[0].returns);
 
+    // Adapting a transfer run means its own task: the bank holds task 3's embeddings.
+    common::run_ok(
+        Command::new(env!("CARGO_BIN_EXE_adapt"))
+            .arg("--run")
+            .arg(&transfer),
+    );
+    let adapted = adapt_json(&transfer, "adapt.json");
+    assert_eq!(adapted.tasks.len(), 1);
+    assert_eq!(adapted.tasks[0].task, 3);
+    assert!(adapted.tasks[0]
+        .rollouts
+        .iter()
+        .all(|r| r.source_task == Some(3)));
+
     let out = dir.join("figure");
     let done = Command::new(env!("CARGO_BIN_EXE_study"))
         .args(["transfer"])

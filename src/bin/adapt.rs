@@ -13,7 +13,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Tasks {
-    /// The training tasks (the identity stays unknown to the policy).
+    /// The tasks the run was trained on (the identity stays unknown to the policy).
     Train,
     /// The env's held-out tasks (CheetahVel 3-5, AntDir 3).
     Unseen,
@@ -62,7 +62,8 @@ fn run(cli: Cli) -> Result<(), RunError> {
     let run = TrainedRun::load(&cli.run, cli.checkpoint)?;
     let spec = &run.meta.spec;
     let (kind, tasks): (&str, Vec<usize>) = match cli.tasks {
-        Tasks::Train => ("train", (0..spec.num_train_tasks()).collect()),
+        // The tasks the run was trained on (a transfer's, e.g. [3], or the env's training tasks).
+        Tasks::Train => ("train", run.settings.run.env_tasks(spec.num_train_tasks())),
         Tasks::Unseen => ("unseen", spec.unseen_tasks().collect()),
     };
     if tasks.is_empty() {

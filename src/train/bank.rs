@@ -15,20 +15,21 @@ use candle_core::{Device, Tensor};
 pub struct Bank {
     /// (T m, latent) row-major, task-major.
     pub embeddings: Vec<Vec<f32>>,
-    /// The training task each embedding came from.
+    /// The env task each embedding came from (a training task, or a transfer's task).
     pub tasks: Vec<usize>,
 }
 
-/// Computes the bank from the run's seed.
+/// Computes the bank from the run's seed; `env_tasks` names each dataset's env task.
 pub fn make_bank<E: ContextEncoder + ?Sized>(
     settings: &TrainSettings,
     datasets: &[Transitions],
+    env_tasks: &[usize],
     encoder: &E,
 ) -> Result<Bank, RunError> {
     let width = transition_width(datasets[0].obs_dim, datasets[0].act_dim);
     let mut rng = derived_rng(settings.run.seed, purpose::BANK, 0);
     let (mut embeddings, mut tasks) = (Vec::new(), Vec::new());
-    for (task, data) in datasets.iter().enumerate() {
+    for (&task, data) in env_tasks.iter().zip(datasets) {
         for _ in 0..settings.adapt.bank_per_task {
             let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
             embeddings.push(embed(encoder, &context, width)?);
@@ -44,7 +45,7 @@ pub fn save_bank<E: ContextEncoder + ?Sized>(
     encoder: &E,
 ) -> Result<(), RunError> {
     let paths = &ctx.paths;
-    let bank = make_bank(&ctx.settings, &ctx.datasets, encoder)?;
+    let bank = make_bank(&ctx.settings, &ctx.datasets, &ctx.tasks, encoder)?;
     let (rows, latent) = (bank.embeddings.len(), encoder.latent());
     let flat: Vec<f32> = bank.embeddings.concat();
     let tensors = [
@@ -77,13 +78,19 @@ pub fn load_bank(paths: &RunPaths) -> Result<Bank, RunError> {
 }
 
 /// Whether `bank` is what the run's settings make: m embeddings of `latent` values for each
-/// of `tasks` training tasks, finite, task-major.
-pub fn bank_fits(bank: &Bank, settings: &TrainSettings, tasks: usize, latent: usize) -> bool {
+/// of the run's env tasks, finite, task-major.
+pub fn bank_fits(
+    bank: &Bank,
+    settings: &TrainSettings,
+    env_tasks: &[usize],
+    latent: usize,
+) -> bool {
     let m = settings.adapt.bank_per_task;
-    bank.embeddings.len() == tasks * m
+    bank.embeddings.len() == env_tasks.len() * m
         && bank.tasks
-            == (0..tasks)
-                .flat_map(|t| std::iter::repeat_n(t, m))
+            == env_tasks
+                .iter()
+                .flat_map(|&t| std::iter::repeat_n(t, m))
                 .collect::<Vec<_>>()
         && bank
             .embeddings

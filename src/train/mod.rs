@@ -311,9 +311,9 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
     // skipped, its CPQ-trained part is read back).
     cpq::restore_context(&paths.policy_latest(), encoder.as_ref())?;
     let has_encoder = ctx.settings.method.encoder != EncoderKind::None;
-    let tasks = ctx.datasets.len();
     let bank_ok = || {
-        load_bank(paths).is_ok_and(|b| bank::bank_fits(&b, &ctx.settings, tasks, encoder.latent()))
+        load_bank(paths)
+            .is_ok_and(|b| bank::bank_fits(&b, &ctx.settings, &ctx.tasks, encoder.latent()))
     };
     if has_encoder && !bank_ok() {
         bank::save_bank(&ctx, encoder.as_ref())?;
