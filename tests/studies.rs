@@ -360,7 +360,8 @@ fn smoke_vel_data() -> &'static Path {
 }
 
 /// Smoke CheetahVel runs adapted in every mode the
-/// studies read: COSTA (sids, no-trunc, ts, unseen), COSTA-wo-cc (ts), FOCAL (ts, unseen).
+/// studies read: COSTA (sids, no-trunc, ts, unseen sids and avg), COSTA-wo-cc (sids, ts),
+/// FOCAL (ts, unseen).
 fn adapted_cheetah_vel() -> Vec<PathBuf> {
     let dir = common::temp_dir("study-vel");
     let data = smoke_vel_data();
@@ -372,6 +373,7 @@ fn adapted_cheetah_vel() -> Vec<PathBuf> {
                 &["--no-trunc"],
                 &["--mode", "ts"],
                 &["--tasks", "unseen"],
+                &["--mode", "avg", "--tasks", "unseen"],
             ],
         ),
         ("costa-wo-cc", &[&[], &["--mode", "ts"]]),
@@ -458,7 +460,18 @@ fn report_draws_generalisation_the_thompson_ablation_and_the_adaptation_cost() {
             assert_eq!(row[7], format!("{cost:.4}"), "{variant} {tasks}");
         }
     }
-    assert_eq!(rows.len(), 4, "COSTA and FOCAL, train and unseen: {rows:?}");
+    // COSTA-wo-iid was adapted on the unseen tasks only: one row, its bars alone.
+    let avg = adapt_json(costa, "adapt-unseen-avg.json");
+    let row = find("COSTA-wo-iid", "unseen");
+    assert_eq!(
+        row[5],
+        format!("{:.4}", mean(avg.tasks.iter().map(|t| t.eval.reward)))
+    );
+    assert_eq!(
+        rows.len(),
+        5,
+        "COSTA and FOCAL, train and unseen; COSTA-wo-iid unseen: {rows:?}"
+    );
 
     // Figure 6a: COSTA-ts and COSTA-ts-wo-cc, relative reward = the ratio of the means.
     let rows = csv(&out.join("thompson-ablation.csv"));

@@ -59,8 +59,9 @@ pub struct Generalisation {
     pub env: String,
     pub profile: String,
     pub variant: String,
-    pub seen_reward: OverSeeds,
-    pub seen_cost: OverSeeds,
+    /// None where the variant was not adapted on the training tasks.
+    pub seen_reward: Option<OverSeeds>,
+    pub seen_cost: Option<OverSeeds>,
     pub unseen_reward: OverSeeds,
     pub unseen_cost: OverSeeds,
 }
@@ -71,23 +72,24 @@ fn cell<'a>(report: &'a Report, like: &Cell, row: &str, phase: &str) -> Option<&
     })
 }
 
-/// Every variant adapted on unseen tasks, beside its own adaptation on the training tasks.
+/// Every variant adapted on unseen tasks, beside its own adaptation on the training tasks
+/// where there is one.
 pub fn generalisation(report: &Report) -> Vec<Generalisation> {
     report
         .cells
         .iter()
         .filter(|c| c.phase == UNSEEN)
-        .filter_map(|unseen| {
-            let seen = cell(report, unseen, &unseen.row, SEEN)?;
-            Some(Generalisation {
+        .map(|unseen| {
+            let seen = cell(report, unseen, &unseen.row, SEEN);
+            Generalisation {
                 env: unseen.env.clone(),
                 profile: unseen.profile.clone(),
                 variant: unseen.row.clone(),
-                seen_reward: OverSeeds::of(&seen.rewards),
-                seen_cost: OverSeeds::of(&seen.normalised_costs),
+                seen_reward: seen.map(|c| OverSeeds::of(&c.rewards)),
+                seen_cost: seen.map(|c| OverSeeds::of(&c.normalised_costs)),
                 unseen_reward: OverSeeds::of(&unseen.rewards),
                 unseen_cost: OverSeeds::of(&unseen.normalised_costs),
-            })
+            }
         })
         .collect()
 }
@@ -347,10 +349,9 @@ pub fn generalisation_csv(rows: &[Generalisation]) -> String {
         "env,profile,variant,tasks,seeds,reward,reward_se,normalised_cost,normalised_cost_se\n",
     );
     for g in rows {
-        for (tasks, reward, cost) in [
-            ("train", g.seen_reward, g.seen_cost),
-            ("unseen", g.unseen_reward, g.unseen_cost),
-        ] {
+        let seen = g.seen_reward.zip(g.seen_cost).map(|(r, c)| ("train", r, c));
+        let unseen = ("unseen", g.unseen_reward, g.unseen_cost);
+        for (tasks, reward, cost) in seen.into_iter().chain([unseen]) {
             let _ = writeln!(
                 out,
                 "{},{},{},{tasks},{}",
@@ -466,11 +467,11 @@ pub fn write(
         let panels = reward_and_cost(
             "reward",
             vec![
-                rows.iter().map(|g| bar(g.seen_reward)).collect(),
+                rows.iter().map(|g| g.seen_reward.and_then(bar)).collect(),
                 rows.iter().map(|g| bar(g.unseen_reward)).collect(),
             ],
             vec![
-                rows.iter().map(|g| bar(g.seen_cost)).collect(),
+                rows.iter().map(|g| g.seen_cost.and_then(bar)).collect(),
                 rows.iter().map(|g| bar(g.unseen_cost)).collect(),
             ],
         );
@@ -478,7 +479,7 @@ pub fn write(
         let title = format!(
             "{} ({profile}): adapted on unseen and training tasks, {}",
             env_title(env),
-            seeds_text(rows[0].seen_reward.seeds)
+            seeds_text(rows[0].unseen_reward.seeds)
         );
         plot::grouped_bars(&path, &title, &groups, &series, &panels)?;
         plots.push(path);
