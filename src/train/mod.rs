@@ -214,7 +214,7 @@ fn check_transfer_source(settings: &TrainSettings, source: &Path) -> Result<(), 
             "was trained with other encoder or CPQ settings than this build resolves for it",
         ));
     }
-    let mut needed = vec![paths.cpq_checkpoint()];
+    let mut needed = vec![paths.eval(), paths.cpq_checkpoint()];
     if settings.method.encoder != EncoderKind::None {
         needed.push(paths.encoder());
     }
