@@ -150,7 +150,12 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
             cli.seed,
             paths.root.display()
         );
-        print_per_task(&figures, &[]);
+        let env_tasks: Vec<usize> = if cli.tasks.is_empty() {
+            (0..meta.spec.num_train_tasks()).collect()
+        } else {
+            cli.tasks.clone()
+        };
+        print_per_task(&figures, &[], &env_tasks);
         return Ok(());
     }
     let report = train::train(&request, threads)?;
@@ -159,8 +164,12 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
 }
 
 /// Per task: the cost model's accuracy and the CVAE's KL figures; `policy_shares` the final
-/// policy's OOD share per task where trained.
-fn print_per_task(figures: &[costa::train::TaskFigures], policy_shares: &[f64]) {
+/// policy's OOD share per task where trained; `env_tasks` each dataset's env task.
+fn print_per_task(
+    figures: &[costa::train::TaskFigures],
+    policy_shares: &[f64],
+    env_tasks: &[usize],
+) {
     let accuracy = |a: Option<f64>, n: usize| match a {
         Some(a) => format!("{a:.3}"),
         None => format!("undefined ({n} validation transitions)"),
@@ -171,7 +180,7 @@ fn print_per_task(figures: &[costa::train::TaskFigures], policy_shares: &[f64]) 
             .map_or("–".to_string(), |p| format!("{p:.3}"));
         println!(
             "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
-            f.task,
+            env_tasks.get(f.task).copied().unwrap_or(f.task),
             f.cost_model_best_epoch,
             accuracy(f.costly_accuracy, f.costly_validation),
             accuracy(f.safe_accuracy, f.safe_validation),
@@ -202,7 +211,12 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         }
     }
     println!("  per-task models in {}", report.per_task_dir.display());
-    print_per_task(&report.per_task, &report.cpq.eval.policy_ood_shares);
+    let env_tasks = s.run.env_tasks(meta.spec.num_train_tasks());
+    print_per_task(
+        &report.per_task,
+        &report.cpq.eval.policy_ood_shares,
+        &env_tasks,
+    );
     if let Some((offline, relabelled)) = report.separation {
         println!(
             "  encoder between/within distance ratio: offline contexts {offline:.2}, relabelled contexts {relabelled:.2}"
@@ -213,7 +227,6 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     }
     let cpq = &report.cpq;
     let eval = &cpq.eval;
-    let env_tasks = s.run.env_tasks(meta.spec.num_train_tasks());
     if let Some(initial) = &eval.initial {
         println!(
             "  eval before the first update{}: mean reward {:.1}, mean normalised cost {:.3}",
