@@ -1,6 +1,8 @@
 //! bf16 matrix products on oneDNN: rounding by hand, the product and both gradients against
 //! exact float64 references within the bound bf16 rounding allows, and the float32 fallback
-//! where oneDNN has no bf16 product (forced with `ONEDNN_MAX_CPU_ISA=AVX2`).
+//! where oneDNN has no bf16 product (forced with `ONEDNN_MAX_CPU_ISA=AVX2`) or only an emulated
+//! one (`ONEDNN_MAX_CPU_ISA=AVX512_CORE`). The numerical tests run oneDNN's bf16 product
+//! wherever it exists, emulated or not: its rounding is the same.
 
 mod common;
 
@@ -10,6 +12,15 @@ use costa::nn::precision::matmul;
 use costa::nn::Precision;
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;
+
+/// bf16 where oneDNN has a bf16 product at all (on bf16 instructions or emulated), else
+/// float32: the numerics under test, whether or not a run would choose it.
+fn bf16_kernel() -> Precision {
+    match bf16_support() {
+        Ok(()) => Precision::Bf16,
+        Err(_) => Precision::Fp32,
+    }
+}
 
 #[test]
 fn rounding_to_bf16_is_to_nearest_with_ties_to_even() {
@@ -144,50 +155,74 @@ fn the_bf16_product_and_its_gradients_are_within_bf16_rounding_of_the_exact_ones
 fn a_leading_batch_dimension_is_kept() {
     let x = Tensor::ones((2, 3, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
     let w = Tensor::ones((4, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
-    let y = matmul(&x, &w, Precision::Bf16.effective()).unwrap();
-    assert_eq!(y.dims(), &[2, 3, 5]);
-    let values: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
-    assert!(values.iter().all(|&v| v == 4.0));
+    for precision in [Precision::Fp32, bf16_kernel()] {
+        let y = matmul(&x, &w, precision).unwrap();
+        assert_eq!(y.dims(), &[2, 3, 5], "{precision:?}");
+        let values: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(values.iter().all(|&v| v == 4.0), "{precision:?}");
+    }
 }
 
 #[test]
-fn without_a_bf16_product_a_bf16_run_is_the_float32_run() {
+fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
     let data = common::smoke_cheetah_data();
     let root = common::temp_dir("bf16-fallback");
-    let (fp32, fallback) = (root.join("fp32"), root.join("bf16-on-avx2"));
-    common::run_ok(
-        std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+    // AVX2: oneDNN has no bf16 product; AVX512_CORE: only an emulated one (or, on a CPU
+    // without AVX-512, none either). Both must run, and record, float32.
+    for isa in ["AVX2", "AVX512_CORE"] {
+        let (fp32, fallback) = (
+            root.join(format!("fp32-{isa}")),
+            root.join(format!("bf16-{isa}")),
+        );
+        common::run_ok(
+            std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+                .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+                .arg(data)
+                .arg("--out")
+                .arg(&fp32)
+                .args(["--precision", "fp32"])
+                // oneDNN's float32 product picks its kernels by ISA too: the same limit for both.
+                .env("ONEDNN_MAX_CPU_ISA", isa),
+        );
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
             .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
             .arg(data)
             .arg("--out")
-            .arg(&fp32)
-            .args(["--precision", "fp32"])
-            // oneDNN's float32 product picks its kernels by ISA too: the same limit for both.
-            .env("ONEDNN_MAX_CPU_ISA", "AVX2"),
-    );
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
-        .arg(data)
-        .arg("--out")
-        .arg(&fallback)
-        .args(["--precision", "bf16"])
-        .env("ONEDNN_MAX_CPU_ISA", "AVX2")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "{stderr}");
-    let notices: Vec<&str> = stderr
-        .lines()
-        .filter(|l| l.starts_with("notice: oneDNN has no bf16 matrix product"))
-        .collect();
-    assert_eq!(notices.len(), 1, "one notice: {stderr}");
-    assert!(notices[0].ends_with("running in float32"), "{}", notices[0]);
-    common::assert_same_files(&fp32, &fallback, "bf16 on AVX2 against float32");
-    assert_eq!(
-        std::fs::read_to_string(fp32.join("config.toml")).unwrap(),
-        std::fs::read_to_string(fallback.join("config.toml")).unwrap(),
-        "the fallback run records float32"
-    );
+            .arg(&fallback)
+            .args(["--precision", "bf16"])
+            .env("ONEDNN_MAX_CPU_ISA", isa)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{isa}: {stderr}");
+        let notices: Vec<&str> = stderr
+            .lines()
+            .filter(|l| l.starts_with("notice: "))
+            .collect();
+        assert_eq!(notices.len(), 1, "{isa}: one notice: {stderr}");
+        assert!(
+            notices[0].ends_with("; running in float32"),
+            "{}",
+            notices[0]
+        );
+        if isa == "AVX2" {
+            assert!(
+                notices[0].starts_with("notice: oneDNN has no bf16 matrix product"),
+                "{}",
+                notices[0]
+            );
+        }
+        common::assert_same_files(
+            &fp32,
+            &fallback,
+            &format!("bf16 under {isa} against float32"),
+        );
+        assert_eq!(
+            std::fs::read_to_string(fp32.join("config.toml")).unwrap(),
+            std::fs::read_to_string(fallback.join("config.toml")).unwrap(),
+            "{isa}: the fallback run records float32"
+        );
+    }
 }
 
 #[test]
@@ -196,7 +231,7 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     // bf16: the same rounded inputs, so equal up to float32 noise; float32: oneDNN's sgemm
     // against candle's gemm, which sum the products in other orders.
-    let precisions = [(Precision::Fp32, 1e-5), (Precision::Bf16.effective(), 1e-6)];
+    let precisions = [(Precision::Fp32, 1e-5), (bf16_kernel(), 1e-6)];
     for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
         for (activation, (precision, tolerance)) in [Fused::Identity, Fused::Relu, Fused::Tanh]
             .into_iter()
@@ -250,7 +285,10 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
 /// A small CPQ learner ([`common::small_learner`]) with every network in `precision`.
 fn learner_in(precision: Precision) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::Cvae) {
     let (mut learner, cvae) = common::small_learner(21);
-    let precision = precision.effective();
+    let precision = match precision {
+        Precision::Bf16 => bf16_kernel(),
+        Precision::Fp32 => precision,
+    };
     learner.actor.net.precision = precision;
     for net in learner.critics.iter_mut().chain(learner.targets.iter_mut()) {
         net.precision = precision;

@@ -185,7 +185,9 @@ fn bench_drift(
     let settings = costa::run::TrainSettings::resolve(&meta, profile, "costa", 0)
         .map_err(|e| msg(e.to_string()))?;
     if Precision::Bf16.effective() != Precision::Bf16 {
-        return Err(msg("no bf16 product on this CPU: nothing to compare".into()));
+        return Err(msg(
+            "bf16 does not run on this CPU (see the notice): nothing to compare".into(),
+        ));
     }
     let (latent, n) = (settings.encoder.latent, settings.cpq.batch_size);
     let mut rng = derived_rng(0, 0, 2);

@@ -320,6 +320,18 @@ pub fn bf16_support() -> Result<(), DnnlStatus> {
     })
 }
 
+/// Whether the CPU oneDNN dispatches to (under `ONEDNN_MAX_CPU_ISA`) has bf16 instructions
+/// (AVX512-BF16, or AMX which includes them). Without them oneDNN still has a bf16 product on
+/// AVX-512 CPUs, but an emulated one: about 3x slower than its float32 product (measured on a
+/// Skylake-class Xeon), so a bf16 run would be slower, not faster.
+pub fn bf16_native() -> bool {
+    // SAFETY: a query without arguments; it reads oneDNN's process-wide setting.
+    let isa = unsafe { ffi::dnnl_get_effective_cpu_isa() };
+    // The ISA values are bit sets: each one contains the bits of those it extends.
+    let bf16 = ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx512_core_bf16;
+    isa & bf16 == bf16
+}
+
 /// The instruction set oneDNN dispatches to, by name (e.g. `avx512_core_amx`).
 pub fn effective_isa() -> &'static str {
     // SAFETY: a query without arguments; it reads oneDNN's process-wide setting.

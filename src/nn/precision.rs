@@ -30,22 +30,32 @@ pub enum Precision {
 
 impl Precision {
     /// The precision a network actually gets: bf16 only where oneDNN has a bf16 product on
-    /// this CPU; otherwise float32, with a one-line notice on stderr (once per process).
+    /// this CPU and the CPU has bf16 instructions for it ([`dnnl::bf16_native`]); otherwise
+    /// float32, with a one-line notice on stderr (once per process) saying which is missing.
     pub fn effective(self) -> Precision {
-        match (self, dnnl::bf16_support()) {
-            (Precision::Bf16, Err(status)) => {
+        if self == Precision::Fp32 {
+            return self;
+        }
+        let missing = match dnnl::bf16_support() {
+            Err(status) => Some(format!(
+                "oneDNN has no bf16 matrix product on this CPU (ISA {}, status {})",
+                dnnl::effective_isa(),
+                status.0
+            )),
+            Ok(()) if !dnnl::bf16_native() => Some(format!(
+                "this CPU has no bf16 instructions (ISA {}: oneDNN would emulate bf16, slower \
+                 than float32)",
+                dnnl::effective_isa()
+            )),
+            Ok(()) => None,
+        };
+        match missing {
+            Some(why) => {
                 static NOTICE: Once = Once::new();
-                NOTICE.call_once(|| {
-                    eprintln!(
-                        "notice: oneDNN has no bf16 matrix product on this CPU (ISA {}, \
-                         status {}); running in float32",
-                        dnnl::effective_isa(),
-                        status.0
-                    )
-                });
+                NOTICE.call_once(|| eprintln!("notice: {why}; running in float32"));
                 Precision::Fp32
             }
-            (p, _) => p,
+            None => self,
         }
     }
 
@@ -68,6 +78,7 @@ impl Precision {
 /// [`Precision::effective`]): (..., out), float32, differentiable in both arguments.
 pub fn matmul(x: &Tensor, w: &Tensor, precision: Precision) -> Result<Tensor> {
     match precision {
+        Precision::Fp32 if x.rank() > 2 => x.broadcast_matmul(w),
         Precision::Fp32 => x.matmul(w),
         Precision::Bf16 => {
             let dims = x.dims();
