@@ -316,6 +316,146 @@ fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
     x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
 }
 
+/// Row shards of a CPQ update: its batch's states in this many equal ranges, computed
+/// independently (on up to [`CpqLearner::threads`] threads) and their gradients summed in
+/// shard order, so an update's result does not depend on the thread count and two threads
+/// get equal work whichever loss is the heaviest.
+const SHARDS: usize = 2;
+
+/// One row range of a batch: its states and, for the OOD and CQL samples, each repeated k
+/// times.
+struct Shard {
+    start: usize,
+    len: usize,
+    x: Tensor,
+    x_next: Tensor,
+    obs: Tensor,
+    actions: Tensor,
+    rewards: Tensor,
+    costs: Tensor,
+    dones: Tensor,
+    episode_ends: Tensor,
+    /// `x` with every row repeated k times (len k, obs + latent).
+    xr: Tensor,
+}
+
+impl Shard {
+    /// Shard `i` of [`SHARDS`] of the batch `b` of `n` states with `k` samples per state.
+    fn of(b: &CpqBatch, i: usize, n: usize, k: usize) -> Result<Shard> {
+        let start = i * n / SHARDS;
+        let len = (i + 1) * n / SHARDS - start;
+        let cut = |t: &Tensor| t.narrow(0, start, len);
+        let x = cut(&b.x)?;
+        Ok(Shard {
+            start,
+            len,
+            xr: repeat_rows(&x, k)?,
+            x,
+            x_next: cut(&b.x_next)?,
+            obs: cut(&b.obs)?,
+            actions: cut(&b.actions)?,
+            rewards: cut(&b.rewards)?,
+            costs: cut(&b.costs)?,
+            dones: cut(&b.dones)?,
+            episode_ends: cut(&b.episode_ends)?,
+        })
+    }
+
+    /// Its share of the batch's `n` states: a mean over the shard times this is its part of
+    /// the mean over the batch.
+    fn share(&self, n: usize) -> f64 {
+        self.len as f64 / n as f64
+    }
+}
+
+/// What a shard's first phase gives: the current-state samples with their OOD mask, or the
+/// next-state side (both targets' values and CQL's next-state actions).
+enum Sides {
+    Current((Tensor, Tensor)),
+    Next((Tensor, Tensor, Option<Tensor>)),
+}
+
+/// A shard's targets and samples for its four losses.
+struct Targets {
+    xa_data: Tensor,
+    y: Tensor,
+    yc: Tensor,
+    a_cur: Tensor,
+    mask: Tensor,
+    cql_actions: Option<[Tensor; 3]>,
+}
+
+/// One shard's loss (already scaled by its share) with its gradients, and for the actor's the
+/// policy's log-probabilities and cost values (len, 1) for the temperature and the metrics.
+struct Loss {
+    value: Tensor,
+    grads: GradStore,
+    samples: Option<(Tensor, Tensor)>,
+}
+
+/// A unit of an update's work for [`run_tasks`].
+type Task<'a, T> = Box<dyn FnOnce() -> Result<T> + Send + 'a>;
+
+/// Runs `tasks` on up to `threads` threads (the caller's among them), each task on one thread,
+/// taken in list order as threads become free; their results in list order.
+fn run_tasks<T: Send>(threads: usize, tasks: Vec<Task<'_, T>>) -> Result<Vec<T>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Mutex;
+    let count = tasks.len();
+    let slots: Vec<Mutex<Option<Task<'_, T>>>> =
+        tasks.into_iter().map(|t| Mutex::new(Some(t))).collect();
+    let results: Vec<Mutex<Option<Result<T>>>> = (0..count).map(|_| Mutex::new(None)).collect();
+    let next = AtomicUsize::new(0);
+    let work = || loop {
+        let i = next.fetch_add(1, Ordering::Relaxed);
+        if i >= count {
+            break;
+        }
+        let task = slots[i]
+            .lock()
+            .expect("not poisoned")
+            .take()
+            .expect("taken once");
+        *results[i].lock().expect("not poisoned") = Some(task());
+    };
+    std::thread::scope(|scope| {
+        let helpers: Vec<_> = (1..threads.min(count)).map(|_| scope.spawn(work)).collect();
+        work();
+        for h in helpers {
+            h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+        }
+    });
+    results
+        .into_iter()
+        .map(|r| {
+            r.into_inner()
+                .expect("not poisoned")
+                .expect("every task ran")
+        })
+        .collect()
+}
+
+/// The gradients of `vars` summed over the shards' `losses`, in shard order.
+fn summed_grads(vars: &[Var], losses: &[Loss]) -> Result<GradStore> {
+    let (first, rest) = losses.split_first().expect("at least one shard");
+    let mut total = GradStore::default();
+    for v in vars {
+        let mut sum = first.grads.get(v).cloned();
+        for part in rest {
+            if let Some(g) = part.grads.get(v) {
+                sum = Some(match sum {
+                    Some(s) => (s + g)?,
+                    None => g.clone(),
+                });
+            }
+        }
+        if let Some(sum) = sum {
+            total.insert(v, sum);
+        }
+    }
+    Ok(total)
+}
+
 impl CpqLearner {
     /// Fresh networks for inputs `[s, z]` of `input` values and `act_dim` actions.
     pub fn new(
@@ -407,18 +547,29 @@ impl CpqLearner {
         } else {
             None
         };
+        // The batch's states in SHARDS row ranges, each state's k samples with it: every loss
+        // below is a sum over states (means scaled by the shard's share), so the shards'
+        // gradients add up to the whole batch's.
+        let shards = (0..SHARDS)
+            .map(|i| Shard::of(b, i, n, k))
+            .filter(|s| !matches!(s, Ok(s) if s.len == 0))
+            .collect::<Result<Vec<_>>>()?;
+        let rows = |t: &Tensor, s: &Shard, per_state: usize| {
+            t.narrow(0, s.start * per_state, s.len * per_state)
+        };
 
         // Policy samples that carry no gradient: next actions for both targets, and
         // current-state samples that serve as CQL's current-policy actions and as the cost
-        // critic's OOD candidates (one distribution, drawn once).
-        let xr = repeat_rows(&b.x, k)?;
-        // Current-state samples with their OOD mask, and the next-state side (targets and
-        // CQL's next-state actions): independent, so on two threads when there are two.
-        let current_side = || -> Result<(Tensor, Tensor)> {
-            let a_cur = self.actor.sample(&xr, &noise_cur)?.0.detach();
+        // critic's OOD candidates (one distribution, drawn once), with their OOD mask.
+        let current_side = |s: &Shard| -> Result<(Tensor, Tensor)> {
+            let a_cur = self
+                .actor
+                .sample(&s.xr, &rows(&noise_cur, s, k)?)?
+                .0
+                .detach();
             let kl = cvae
                 .posterior(&Tensor::cat(
-                    &[&repeat_rows(&b.obs, k)?, &a_cur],
+                    &[&repeat_rows(&s.obs, k)?, &a_cur],
                     D::Minus1,
                 )?)
                 .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
@@ -426,121 +577,174 @@ impl CpqLearner {
                 .unsqueeze(D::Minus1)?;
             Ok((a_cur, ood_mask(&kl, cfg.kl_threshold)?))
         };
-        let next_side = || -> Result<(Tensor, Tensor, Option<Tensor>)> {
-            let a_next = self.actor.sample(&b.x_next, &noise_next)?.0.detach();
-            let xa_next = critic_input(&b.x_next, &a_next)?;
+        let next_side = |s: &Shard| -> Result<(Tensor, Tensor, Option<Tensor>)> {
+            let a_next = self
+                .actor
+                .sample(&s.x_next, &rows(&noise_next, s, 1)?)?
+                .0
+                .detach();
+            let xa_next = critic_input(&s.x_next, &a_next)?;
             let q_next = self.targets[0]
                 .forward(&xa_next)?
                 .minimum(&self.targets[1].forward(&xa_next)?)?;
             let qc_next = self.targets[2].forward(&xa_next)?;
             let a_nxt = match &cql_noise {
                 Some((_, noise)) => {
-                    let x_next_rep = repeat_rows(&b.x_next, k)?;
-                    Some(self.actor.sample(&x_next_rep, noise)?.0.detach())
+                    let x_next_rep = repeat_rows(&s.x_next, k)?;
+                    Some(
+                        self.actor
+                            .sample(&x_next_rep, &rows(noise, s, k)?)?
+                            .0
+                            .detach(),
+                    )
                 }
                 None => None,
             };
             Ok((q_next, qc_next, a_nxt))
         };
-        let (current, next) = if self.threads > 1 {
-            std::thread::scope(|scope| {
-                let next = scope.spawn(next_side);
-                let current = current_side();
-                (
-                    current,
-                    next.join().unwrap_or_else(|p| std::panic::resume_unwind(p)),
-                )
-            })
-        } else {
-            (current_side(), next_side())
-        };
-        let ((a_cur, mask), (q_next, qc_next, a_nxt)) = (current?, next?);
-        // CQL's actions at the current states: uniform, current-policy, next-state-policy.
-        let cql_actions = match (cql_noise, a_nxt) {
-            (Some((a_rand, _)), Some(a_nxt)) => Some([a_rand, a_cur.clone(), a_nxt]),
-            _ => None,
-        };
-        // Eq. 11-12 and the undiscounted cost backup of Eq. 10.
-        let y = gated_reward_target(
-            &b.rewards,
-            &b.dones,
-            &qc_next,
-            &q_next,
-            cfg.gamma,
-            self.budget,
-        )?;
-        let yc = cost_target(
-            &b.costs,
-            &b.episode_ends,
-            &qc_next,
-            cfg.cost_gamma,
-            self.cost_cap,
-        )?;
-        let xa_data = critic_input(&b.x, &b.actions)?;
+        let mut first: Vec<Task<'_, Sides>> = Vec::new();
+        for s in &shards {
+            first.push(Box::new(move || Ok(Sides::Current(current_side(s)?))));
+            first.push(Box::new(move || Ok(Sides::Next(next_side(s)?))));
+        }
+        let mut sides = run_tasks(self.threads, first)?.into_iter();
+        let mut per_shard = Vec::with_capacity(shards.len());
+        for s in &shards {
+            let (Some(Sides::Current((a_cur, mask))), Some(Sides::Next((q_next, qc_next, a_nxt)))) =
+                (sides.next(), sides.next())
+            else {
+                unreachable!("two sides per shard, in order");
+            };
+            // Eq. 11-12 and the undiscounted cost backup of Eq. 10.
+            let y = gated_reward_target(
+                &s.rewards,
+                &s.dones,
+                &qc_next,
+                &q_next,
+                cfg.gamma,
+                self.budget,
+            )?;
+            let yc = cost_target(
+                &s.costs,
+                &s.episode_ends,
+                &qc_next,
+                cfg.cost_gamma,
+                self.cost_cap,
+            )?;
+            // CQL's actions at the current states: uniform, current-policy, next-state-policy.
+            let cql_actions = match (&cql_noise, a_nxt) {
+                (Some((a_rand, _)), Some(a_nxt)) => {
+                    Some([rows(a_rand, s, k)?, a_cur.clone(), a_nxt])
+                }
+                _ => None,
+            };
+            per_shard.push(Targets {
+                xa_data: critic_input(&s.x, &s.actions)?,
+                y,
+                yc,
+                a_cur,
+                mask,
+                cql_actions,
+            });
+        }
 
-        // Four independent losses with their gradients, on up to `threads` threads.
-        let actor_job = || -> Result<(Tensor, GradStore, Tensor, Tensor)> {
-            let (a_pi, logp) = self.actor.sample(&b.x, &noise_pi)?;
-            let xa = critic_input(&b.x, &a_pi)?;
+        // Four independent losses with their gradients per shard, on up to `threads` threads.
+        let actor_job = |s: &Shard| -> Result<Loss> {
+            let (a_pi, logp) = self.actor.sample(&s.x, &rows(&noise_pi, s, 1)?)?;
+            let xa = critic_input(&s.x, &a_pi)?;
             // The critics are constants here: no gradient for their weights.
             let q_pi = self.critics[0]
                 .forward_frozen(&xa)?
                 .minimum(&self.critics[1].forward_frozen(&xa)?)?;
             let qc_pi = self.critics[2].forward_frozen(&xa)?;
-            let loss = actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)?;
+            let loss = (actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)? * s.share(n))?;
             let grads = loss.backward()?;
-            Ok((loss, grads, logp.detach(), qc_pi))
+            Ok(Loss {
+                value: loss,
+                grads,
+                samples: Some((logp.detach(), qc_pi)),
+            })
         };
-        let reward_job = |q: &Mlp| -> Result<(Tensor, GradStore)> {
-            let q_data = q.forward(&xa_data)?;
-            let mut loss = q_data.sub(&y)?.sqr()?.mean_all()?;
-            if let Some(actions) = &cql_actions {
-                let qs = actions
-                    .iter()
-                    .map(|a| q.forward(&critic_input(&xr, a)?)?.reshape((n, k)))
+        // Each critic sees all its inputs of a shard in one pass: one product per layer.
+        let reward_job = |q: &Mlp, s: &Shard, t: &Targets| -> Result<Loss> {
+            let mut inputs = vec![t.xa_data.clone()];
+            if let Some(actions) = &t.cql_actions {
+                for a in actions {
+                    inputs.push(critic_input(&s.xr, a)?);
+                }
+            }
+            let out = q.forward(&Tensor::cat(&inputs, 0)?)?;
+            let q_data = out.narrow(0, 0, s.len)?;
+            let mut loss = q_data.sub(&t.y)?.sqr()?.mean_all()?;
+            if t.cql_actions.is_some() {
+                let qs = (0..3)
+                    .map(|i| {
+                        out.narrow(0, s.len + i * s.len * k, s.len * k)?
+                            .reshape((s.len, k))
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 let lse = Tensor::cat(&qs, 1)?.log_sum_exp(D::Minus1)?.mean_all()?;
                 loss = (loss + ((lse - q_data.mean_all()?)? * cfg.cql_weight)?)?;
             }
+            let loss = (loss * s.share(n))?;
             let grads = loss.backward()?;
-            Ok((loss, grads))
-        };
-        let cost_job = || -> Result<(Tensor, GradStore)> {
-            let qc = &self.critics[2];
-            let qc_ood = qc.forward(&critic_input(&xr, &a_cur)?)?;
-            let qc_data = qc.forward(&xa_data)?;
-            let loss =
-                cost_critic_loss(&qc_data, &yc, &qc_ood, &mask, cfg.alpha_cpq, self.cost_cap)?;
-            let grads = loss.backward()?;
-            Ok((loss, grads))
-        };
-        let (actor_out, reward0, reward1, cost_out) = if self.threads > 1 {
-            std::thread::scope(|scope| {
-                let r0 = scope.spawn(|| reward_job(&self.critics[0]));
-                let r1 = scope.spawn(|| reward_job(&self.critics[1]));
-                let c = scope.spawn(cost_job);
-                let a = actor_job();
-                let join = |h: std::thread::ScopedJoinHandle<'_, Result<(Tensor, GradStore)>>| {
-                    h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
-                };
-                (a, join(r0), join(r1), join(c))
+            Ok(Loss {
+                value: loss,
+                grads,
+                samples: None,
             })
-        } else {
-            (
-                actor_job(),
-                reward_job(&self.critics[0]),
-                reward_job(&self.critics[1]),
-                cost_job(),
-            )
         };
-        let (loss_actor, actor_grads, logp, qc_pi) = actor_out?;
-        let ((loss_q0, grads_q0), (loss_q1, grads_q1)) = (reward0?, reward1?);
-        let (loss_qc, cost_grads) = cost_out?;
+        let cost_job = |s: &Shard, t: &Targets| -> Result<Loss> {
+            let out = self.critics[2].forward(&Tensor::cat(
+                &[&t.xa_data, &critic_input(&s.xr, &t.a_cur)?],
+                0,
+            )?)?;
+            let (qc_data, qc_ood) = (out.narrow(0, 0, s.len)?, out.narrow(0, s.len, s.len * k)?);
+            let loss = (cost_critic_loss(
+                &qc_data,
+                &t.yc,
+                &qc_ood,
+                &t.mask,
+                cfg.alpha_cpq,
+                self.cost_cap,
+            )? * s.share(n))?;
+            let grads = loss.backward()?;
+            Ok(Loss {
+                value: loss,
+                grads,
+                samples: None,
+            })
+        };
+        // The heaviest first (the cost critic's OOD pass, or with CQL the reward critics'), so
+        // that equal halves run side by side.
+        let mut second: Vec<Task<'_, Loss>> = Vec::new();
+        let pairs: Vec<(&Shard, &Targets)> = shards.iter().zip(&per_shard).collect();
+        for &(s, t) in &pairs {
+            second.push(Box::new(move || cost_job(s, t)));
+        }
+        for q in &self.critics[..2] {
+            for &(s, t) in &pairs {
+                second.push(Box::new(move || reward_job(q, s, t)));
+            }
+        }
+        for &(s, _) in &pairs {
+            second.push(Box::new(move || actor_job(s)));
+        }
+        let mut losses = run_tasks(self.threads, second)?.into_iter();
+        let mut take = |count: usize| -> Vec<Loss> { losses.by_ref().take(count).collect() };
+        let m = shards.len();
+        let (cost, reward0, reward1, actor) = (take(m), take(m), take(m), take(m));
+        let total = |parts: &[Loss]| -> Result<f64> {
+            parts
+                .iter()
+                .map(|l| Ok(l.value.to_scalar::<f32>()? as f64))
+                .sum()
+        };
         let z_grad = match &b.z {
             Some(z) => {
                 let mut sum = z.zeros_like()?;
-                for grads in [&grads_q0, &grads_q1, &cost_grads] {
-                    if let Some(g) = grads.get(z) {
+                for part in reward0.iter().chain(&reward1).chain(&cost) {
+                    if let Some(g) = part.grads.get(z) {
                         sum = (sum + g)?;
                     }
                 }
@@ -548,24 +752,41 @@ impl CpqLearner {
             }
             None => None,
         };
+        let (logp, qc_pi): (Vec<Tensor>, Vec<Tensor>) = actor
+            .iter()
+            .map(|l| {
+                l.samples
+                    .clone()
+                    .expect("the actor's loss keeps its samples")
+            })
+            .unzip();
+        let (logp, qc_pi) = (Tensor::cat(&logp, 0)?, Tensor::cat(&qc_pi, 0)?);
+        let masks: Vec<&Tensor> = per_shard.iter().map(|t| &t.mask).collect();
+        let mask = Tensor::cat(&masks, 0)?;
 
-        self.actor_opt.step(&self.actor.net.vars(), &actor_grads)?;
+        let actor_vars = self.actor.net.vars();
+        self.actor_opt
+            .step(&actor_vars, &summed_grads(&actor_vars, &actor)?)?;
         let loss_alpha = temperature_loss(&self.log_alpha, &logp, -(act_dim as f64))?;
         self.alpha_opt.step(
             std::slice::from_ref(&self.log_alpha),
             &loss_alpha.backward()?,
         )?;
-        self.reward_opts[0].step(&self.critics[0].vars(), &grads_q0)?;
-        self.reward_opts[1].step(&self.critics[1].vars(), &grads_q1)?;
-        self.cost_opt.step(&self.critics[2].vars(), &cost_grads)?;
+        for (i, parts) in [&reward0, &reward1].into_iter().enumerate() {
+            let vars = self.critics[i].vars();
+            self.reward_opts[i].step(&vars, &summed_grads(&vars, parts)?)?;
+        }
+        let cost_vars = self.critics[2].vars();
+        self.cost_opt
+            .step(&cost_vars, &summed_grads(&cost_vars, &cost)?)?;
         let tau = self.config.tau;
         for (t, c) in self.targets.iter().zip(&self.critics) {
             soft_update(&t.vars(), &c.vars(), tau)?;
         }
         let metrics = CpqMetrics {
-            actor_loss: loss_actor.to_scalar::<f32>()? as f64,
-            reward_critic_loss: (loss_q0.to_scalar::<f32>()? + loss_q1.to_scalar::<f32>()?) as f64,
-            cost_critic_loss: loss_qc.to_scalar::<f32>()? as f64,
+            actor_loss: total(&actor)?,
+            reward_critic_loss: total(&reward0)? + total(&reward1)?,
+            cost_critic_loss: total(&cost)?,
             alpha,
             ood_share: mask.mean_all()?.to_scalar::<f32>()? as f64,
             safe_share: qc_pi
