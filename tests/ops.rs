@@ -114,3 +114,63 @@ fn bias_ops_reject_a_bias_of_the_wrong_width() {
     let err = ops::bias_add(&x, &b).unwrap_err().to_string();
     assert!(err.contains("bias must be (4)"), "{err}");
 }
+
+/// The whole-network node against the layer-by-layer graph: the same output and the same
+/// gradients for input, weights and biases, exactly (the same products in the same order),
+/// for ReLU and tanh, float32 and (where oneDNN has one) bf16, odd widths, a frozen pass.
+#[test]
+fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
+    use costa::nn::{Activation, Mlp, Precision};
+    use rand::Rng;
+    use rand_chacha::rand_core::SeedableRng;
+    let bf16 = match costa::nn::dnnl::bf16_support() {
+        Ok(()) => Precision::Bf16,
+        Err(_) => Precision::Fp32,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for (activation, precision, sizes, rows) in [
+        (Activation::Relu, Precision::Fp32, vec![53, 64, 37, 1], 300),
+        (Activation::Tanh, Precision::Fp32, vec![21, 32, 32, 5], 1),
+        (Activation::Relu, bf16, vec![43, 64, 64, 1], 517),
+        (Activation::Tanh, bf16, vec![29, 16, 1], 64),
+    ] {
+        let mut net = Mlp::new(&sizes, activation, &mut rng, DType::F32).unwrap();
+        net.precision = precision;
+        let what = format!("{activation:?} {precision:?} {sizes:?} x{rows}");
+        let values: Vec<f32> = (0..rows * sizes[0])
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        let x = Var::from_tensor(&Tensor::from_vec(values, (rows, sizes[0]), &Device::Cpu).unwrap())
+            .unwrap();
+        let out = sizes[sizes.len() - 1];
+        let r: Vec<f32> = (0..rows * out).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let r = Tensor::from_vec(r, (rows, out), &Device::Cpu).unwrap();
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        for train in [true, false] {
+            let plain = match train {
+                true => net.forward(x.as_tensor()).unwrap(),
+                false => net.forward_frozen(x.as_tensor()).unwrap(),
+            };
+            let (whole, weight_grads) = net.forward_whole(x.as_tensor(), train).unwrap();
+            assert_eq!(flat(&plain), flat(&whole), "{what}: outputs");
+            let plain_grads = (&plain * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut whole_grads = (&whole * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            weight_grads.add_into(&net.vars(), &mut whole_grads).unwrap();
+            assert_eq!(
+                flat(plain_grads.get(&x).unwrap()),
+                flat(whole_grads.get(&x).unwrap()),
+                "{what}: input gradient (train {train})"
+            );
+            for (i, var) in net.vars().iter().enumerate() {
+                match train {
+                    true => assert_eq!(
+                        flat(plain_grads.get(var).unwrap()),
+                        flat(whole_grads.get(var).expect("a weight gradient")),
+                        "{what}: gradient of var {i}"
+                    ),
+                    false => assert!(whole_grads.get(var).is_none(), "{what}: frozen var {i}"),
+                }
+            }
+        }
+    }
+}

@@ -653,10 +653,9 @@ impl CpqLearner {
             let (a_pi, logp) = self.actor.sample(&s.x, &rows(&noise_pi, s, 1)?)?;
             let xa = critic_input(&s.x, &a_pi)?;
             // The critics are constants here: no gradient for their weights.
-            let q_pi = self.critics[0]
-                .forward_frozen(&xa)?
-                .minimum(&self.critics[1].forward_frozen(&xa)?)?;
-            let qc_pi = self.critics[2].forward_frozen(&xa)?;
+            let frozen = |q: &Mlp| Ok::<_, candle_core::Error>(q.forward_whole(&xa, false)?.0);
+            let q_pi = frozen(&self.critics[0])?.minimum(&frozen(&self.critics[1])?)?;
+            let qc_pi = frozen(&self.critics[2])?;
             let loss = (actor_loss(&qc_pi, &q_pi, &logp, alpha, self.budget)? * s.share(n))?;
             let grads = loss.backward()?;
             Ok(Loss {
@@ -673,7 +672,7 @@ impl CpqLearner {
                     inputs.push(critic_input(&s.xr, a)?);
                 }
             }
-            let out = q.forward(&Tensor::cat(&inputs, 0)?)?;
+            let (out, weight_grads) = q.forward_whole(&Tensor::cat(&inputs, 0)?, true)?;
             let q_data = out.narrow(0, 0, s.len)?;
             let mut loss = q_data.sub(&t.y)?.sqr()?.mean_all()?;
             if t.cql_actions.is_some() {
@@ -687,7 +686,8 @@ impl CpqLearner {
                 loss = (loss + ((lse - q_data.mean_all()?)? * cfg.cql_weight)?)?;
             }
             let loss = (loss * s.share(n))?;
-            let grads = loss.backward()?;
+            let mut grads = loss.backward()?;
+            weight_grads.add_into(&q.vars(), &mut grads)?;
             Ok(Loss {
                 value: loss,
                 grads,
@@ -695,10 +695,11 @@ impl CpqLearner {
             })
         };
         let cost_job = |s: &Shard, t: &Targets| -> Result<Loss> {
-            let out = self.critics[2].forward(&Tensor::cat(
-                &[&t.xa_data, &critic_input(&s.xr, &t.a_cur)?],
-                0,
-            )?)?;
+            let qc = &self.critics[2];
+            let (out, weight_grads) = qc.forward_whole(
+                &Tensor::cat(&[&t.xa_data, &critic_input(&s.xr, &t.a_cur)?], 0)?,
+                true,
+            )?;
             let (qc_data, qc_ood) = (out.narrow(0, 0, s.len)?, out.narrow(0, s.len, s.len * k)?);
             let loss = (cost_critic_loss(
                 &qc_data,
@@ -708,7 +709,8 @@ impl CpqLearner {
                 cfg.alpha_cpq,
                 self.cost_cap,
             )? * s.share(n))?;
-            let grads = loss.backward()?;
+            let mut grads = loss.backward()?;
+            weight_grads.add_into(&qc.vars(), &mut grads)?;
             Ok(Loss {
                 value: loss,
                 grads,

@@ -281,6 +281,29 @@ vectorised! {
     }
 }
 
+vectorised! {
+    /// [`pre_activation_grad_f32`] in place: `g` becomes the pre-activation gradient.
+    fn pre_activation_grad_in_place(
+        activation: Fused,
+        g: &mut [f32],
+        y: &[f32],
+        column_sums: &mut [f32],
+    ) {
+        let n = column_sums.len();
+        for (g_row, y_row) in g.chunks_exact_mut(n).zip(y.chunks_exact(n)) {
+            let values = g_row.iter_mut().zip(y_row);
+            match activation {
+                Fused::Identity => {}
+                Fused::Relu => values.for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
+                Fused::Tanh => values.for_each(|(g, &y)| *g *= 1.0 - y * y),
+            }
+            for (s, &o) in column_sums.iter_mut().zip(g_row.iter()) {
+                *s += o;
+            }
+        }
+    }
+}
+
 /// [`bf16_bits`] of every value.
 pub fn to_bf16_bits(src: &[f32]) -> Vec<u16> {
     let mut dst = vec![0u16; src.len()];

@@ -7,6 +7,7 @@ pub mod checkpoint;
 pub mod dnnl;
 pub mod ops;
 pub mod precision;
+pub mod whole;
 
 pub use precision::Precision;
 
