@@ -133,6 +133,8 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
         (Activation::Tanh, Precision::Fp32, vec![21, 32, 32, 5], 1),
         (Activation::Relu, bf16, vec![43, 64, 64, 1], 517),
         (Activation::Tanh, bf16, vec![29, 16, 1], 64),
+        // CPO's value net at Ant sizes, one epoch's states.
+        (Activation::Tanh, Precision::Fp32, vec![29, 256, 256, 1], 6000),
     ] {
         let mut net = Mlp::new(&sizes, activation, &mut rng, DType::F32).unwrap();
         net.precision = precision;

@@ -531,9 +531,11 @@ impl ValueNet {
         let vars = self.net.vars();
         let mut loss_value = f64::NAN;
         for _ in 0..iters {
-            let loss = self.net.forward(obs)?.sub(targets)?.sqr()?.mean_all()?;
+            let (values, weight_grads) = self.net.forward_whole(obs, true)?;
+            let loss = values.sub(targets)?.sqr()?.mean_all()?;
             loss_value = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-            let grads = loss.backward()?;
+            let mut grads = loss.backward()?;
+            weight_grads.add_into(&vars, &mut grads)?;
             self.optimiser.step(&vars, &grads)?;
         }
         Ok(loss_value)
