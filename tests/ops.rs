@@ -134,7 +134,12 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
         (Activation::Relu, bf16, vec![43, 64, 64, 1], 517),
         (Activation::Tanh, bf16, vec![29, 16, 1], 64),
         // CPO's value net at Ant sizes, one epoch's states.
-        (Activation::Tanh, Precision::Fp32, vec![29, 256, 256, 1], 6000),
+        (
+            Activation::Tanh,
+            Precision::Fp32,
+            vec![29, 256, 256, 1],
+            6000,
+        ),
     ] {
         let mut net = Mlp::new(&sizes, activation, &mut rng, DType::F32).unwrap();
         net.precision = precision;
@@ -142,10 +147,13 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
         let values: Vec<f32> = (0..rows * sizes[0])
             .map(|_| rng.random_range(-1.0f32..1.0))
             .collect();
-        let x = Var::from_tensor(&Tensor::from_vec(values, (rows, sizes[0]), &Device::Cpu).unwrap())
-            .unwrap();
+        let x =
+            Var::from_tensor(&Tensor::from_vec(values, (rows, sizes[0]), &Device::Cpu).unwrap())
+                .unwrap();
         let out = sizes[sizes.len() - 1];
-        let r: Vec<f32> = (0..rows * out).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let r: Vec<f32> = (0..rows * out)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
         let r = Tensor::from_vec(r, (rows, out), &Device::Cpu).unwrap();
         let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
         for train in [true, false] {
@@ -155,9 +163,21 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
             };
             let (whole, weight_grads) = net.forward_whole(x.as_tensor(), train).unwrap();
             assert_eq!(flat(&plain), flat(&whole), "{what}: outputs");
-            let plain_grads = (&plain * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            let mut whole_grads = (&whole * &r).unwrap().sum_all().unwrap().backward().unwrap();
-            weight_grads.add_into(&net.vars(), &mut whole_grads).unwrap();
+            let plain_grads = (&plain * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let mut whole_grads = (&whole * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            weight_grads
+                .add_into(&net.vars(), &mut whole_grads)
+                .unwrap();
             assert_eq!(
                 flat(plain_grads.get(&x).unwrap()),
                 flat(whole_grads.get(&x).unwrap()),

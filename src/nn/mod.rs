@@ -98,6 +98,16 @@ impl Mlp {
     }
 
     fn forward_impl(&self, x: &Tensor, frozen: bool) -> Result<Tensor> {
+        // Leading dimensions (contexts, transitions) as rows: the fused layers take (rows, in).
+        if x.rank() > 2 {
+            let dims = x.dims();
+            let inputs = dims[dims.len() - 1];
+            let rows = x.elem_count() / inputs.max(1);
+            let out = self.forward_impl(&x.reshape((rows, inputs))?, frozen)?;
+            let mut out_dims = dims.to_vec();
+            *out_dims.last_mut().expect("rank > 2") = out.dim(1)?;
+            return out.reshape(out_dims);
+        }
         let mut h = x.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
