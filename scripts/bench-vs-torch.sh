@@ -5,17 +5,20 @@
 # encoder step (`bench encoder` against bench/encoder_torch.py).
 # Comparison only: PyTorch is not part of the product.
 # Usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]   (PYTHON: an interpreter with torch)
+# DTYPES="fp32" measures float32 alone (on a CPU without bf16 instructions ours runs bf16 as
+# float32 and PyTorch emulates it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python=${1:?usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]}
 updates=${2:-30}
+dtypes=${DTYPES:-fp32 bf16}
 torch_script=${TORCH_SCRIPT:-../shared/bench/cpq_torch.py}
 cargo build --release --bin bench
 bench=target/release/bench
 for sizes in ant-dir cheetah-walk; do
   for threads in 1 2; do
     for round in 1 2; do
-      for dtype in fp32 bf16; do
+      for dtype in $dtypes; do
         echo "round $round: $("$python" "$torch_script" --workloads cpq --threads "$threads" \
           --sizes "$sizes" --dtype "$dtype" --updates "$updates" | sed 's/^/torch /')"
         echo "round $round: $($bench cpq --threads "$threads" --sizes "$sizes" --precision "$dtype" \
@@ -26,7 +29,7 @@ for sizes in ant-dir cheetah-walk; do
 done
 for threads in 1 2; do
   for round in 1 2; do
-    for dtype in fp32 bf16; do
+    for dtype in $dtypes; do
       echo "round $round: $("$python" "$torch_script" --workloads valuefit --threads "$threads" \
         --dtype "$dtype" | sed 's/^/torch /')"
       echo "round $round: $($bench value-fit --threads "$threads" --precision "$dtype" \
@@ -37,7 +40,7 @@ done
 for sizes in ant-dir cheetah-walk; do
   for threads in 1 2; do
     for round in 1 2; do
-      for dtype in fp32 bf16; do
+      for dtype in $dtypes; do
         echo "round $round: $("$python" bench/encoder_torch.py --sizes "$sizes" --threads "$threads" \
           --dtype "$dtype" | sed 's/^/torch /')"
         echo "round $round: $($bench encoder --sizes "$sizes" --threads "$threads" --precision "$dtype" \
