@@ -283,7 +283,8 @@ pub struct CpqLearner {
     /// Largest possible cost-to-go (the episode length: at most one unit of cost per step).
     pub cost_cap: f64,
     pub config: CpqConfig,
-    /// Threads for the four independent losses of an update (1: in turn).
+    /// Threads for an update's work: the two row shards' sides, then their four losses each
+    /// (1: in turn).
     pub threads: usize,
     actor_opt: crate::nn::adam::Adam,
     /// One Adam per reward critic (element-wise, so the same as one over both).
@@ -391,6 +392,24 @@ struct Loss {
     value: Tensor,
     grads: GradStore,
     samples: Option<(Tensor, Tensor)>,
+}
+
+impl Loss {
+    /// A critic's loss with its gradients: the graph's, and its network's from the
+    /// whole-network node.
+    fn of_critic(
+        value: Tensor,
+        critic: &Mlp,
+        weight_grads: &crate::nn::whole::WeightGrads,
+    ) -> Result<Loss> {
+        let mut grads = value.backward()?;
+        weight_grads.add_into(&critic.vars(), &mut grads)?;
+        Ok(Loss {
+            value,
+            grads,
+            samples: None,
+        })
+    }
 }
 
 /// A unit of an update's work for [`run_tasks`].
@@ -685,14 +704,7 @@ impl CpqLearner {
                 let lse = Tensor::cat(&qs, 1)?.log_sum_exp(D::Minus1)?.mean_all()?;
                 loss = (loss + ((lse - q_data.mean_all()?)? * cfg.cql_weight)?)?;
             }
-            let loss = (loss * s.share(n))?;
-            let mut grads = loss.backward()?;
-            weight_grads.add_into(&q.vars(), &mut grads)?;
-            Ok(Loss {
-                value: loss,
-                grads,
-                samples: None,
-            })
+            Loss::of_critic((loss * s.share(n))?, q, &weight_grads)
         };
         let cost_job = |s: &Shard, t: &Targets| -> Result<Loss> {
             let qc = &self.critics[2];
@@ -709,13 +721,7 @@ impl CpqLearner {
                 cfg.alpha_cpq,
                 self.cost_cap,
             )? * s.share(n))?;
-            let mut grads = loss.backward()?;
-            weight_grads.add_into(&qc.vars(), &mut grads)?;
-            Ok(Loss {
-                value: loss,
-                grads,
-                samples: None,
-            })
+            Loss::of_critic(loss, qc, &weight_grads)
         };
         // The heaviest first (the cost critic's OOD pass, or with CQL the reward critics'), so
         // that equal halves run side by side.

@@ -7,10 +7,10 @@
 //! which the caller adds to the loss's [`GradStore`].
 
 use super::dnnl::{self, Fused};
-use super::precision::Precision;
+use super::precision::{with_values, Precision};
 use super::{Activation, Mlp};
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, Layout, Result, Shape, Storage, Tensor, Var};
+use candle_core::{CpuStorage, Layout, Result, Shape, Tensor, Var};
 use std::sync::{Arc, Mutex};
 
 /// The gradients (weight (in, out), bias (out) per layer) that the backward pass of a
@@ -38,15 +38,6 @@ impl WeightGrads {
 
 fn error(message: impl Into<String>) -> candle_core::Error {
     candle_core::Error::Msg(format!("mlp node: {}", message.into()))
-}
-
-/// Runs `f` on a tensor's contiguous f32 values.
-fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let Storage::Cpu(CpuStorage::F32(v)) = &*storage else {
-        return Err(error("tensors must be f32 on the CPU"));
-    };
-    f(super::ops::contiguous(v, layout, "mlp node")?)
 }
 
 /// What a layer's backward pass needs from the forward one: its input and output values, and
@@ -168,7 +159,7 @@ impl candle_core::CustomOp2 for Node {
         let mut grads: Vec<Tensor> = Vec::with_capacity(2 * layers);
         // The gradient with respect to the current layer's output, then (in place) its
         // pre-activation.
-        let mut g = with_values(&grad.contiguous()?, |g| Ok(g.to_vec()))?;
+        let mut g = with_values(grad, |g| Ok(g.to_vec()))?;
         let mut dx = None;
         for i in (0..layers).rev() {
             let (w, _) = &self.weights[i];
