@@ -56,7 +56,7 @@ fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
     let action = Tensor::new(&[[0.5f32, -0.5, 0.25], [1.0, 0.0, -1.0]], &Device::Cpu).unwrap();
     let state_action = Tensor::cat(&[&state, &action], 1).unwrap();
     let noise = Tensor::new(&[[0.3f32, -0.7], [1.2, 0.4]], &Device::Cpu).unwrap();
-    let (total, reconstruction, kl) = model
+    let (total, reconstruction, kl, _) = model
         .loss(&state_action, &state, &action, &noise, cfg.kl_weight)
         .unwrap();
     let want_reconstruction = ((0.25 + 0.25 + 0.0625) + (1.0 + 0.0 + 1.0)) / 2.0;

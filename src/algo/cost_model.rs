@@ -192,14 +192,17 @@ pub fn train(
                 let x = inputs(data, chunk)?;
                 let y: Vec<f32> = chunk.iter().map(|&r| data.costs[r]).collect();
                 let y = Tensor::from_vec(y, (chunk.len(), 1), &Device::Cpu)?;
-                let mut loss = bce_with_logits(&mlp.forward(&x)?, &y)?;
+                let (logits, weight_grads) = mlp.forward_whole(&x, true)?;
+                let mut loss = bce_with_logits(&logits, &y)?;
                 for (layer, wd) in mlp.layers.iter().zip(&cfg.weight_decay) {
                     let l2 = (layer.weight.as_tensor().sqr()?.sum_all()? * (0.5 * wd))?;
                     loss = (loss + l2)?;
                 }
                 loss_sum += loss.to_scalar::<f32>()? as f64;
                 batches += 1;
-                opt.step(&vars[member], &loss.backward()?)?;
+                let mut grads = loss.backward()?;
+                weight_grads.add_into(&vars[member], &mut grads)?;
+                opt.step(&vars[member], &grads)?;
             }
         }
         let (costly, safe) = accuracies(&model.labels(&val_x)?, &val_y);

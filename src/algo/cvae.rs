@@ -7,6 +7,7 @@
 
 use crate::config::check;
 use crate::data::Transitions;
+use crate::nn::whole::WeightGrads;
 use crate::nn::{self, adam::Adam, Activation, Mlp};
 use candle_core::{DType, Device, Result, Tensor, D};
 use rand::seq::SliceRandom;
@@ -93,7 +94,11 @@ impl Cvae {
 
     /// Posterior mean and clamped log-std, each (n, latent), of `[s, a]` rows.
     pub fn posterior(&self, state_action: &Tensor) -> Result<(Tensor, Tensor)> {
-        let out = self.encoder.forward(state_action)?;
+        self.split(&self.encoder.forward(state_action)?)
+    }
+
+    /// The encoder's output (n, 2 latent) as mean and clamped log-std.
+    fn split(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
         let mu = out.narrow(D::Minus1, 0, self.latent)?;
         let log_std = out
             .narrow(D::Minus1, self.latent, self.latent)?
@@ -116,7 +121,8 @@ impl Cvae {
 
     /// The training loss on a batch with reparameterisation noise `noise` (n, latent):
     /// `(total, reconstruction, kl)`, each a batch mean of a per-sample sum (over action dims,
-    /// over latent dims).
+    /// over latent dims), and the encoder's and decoder's weight gradients, which the loss's
+    /// backward pass fills (see [`crate::nn::whole`]).
     pub fn loss(
         &self,
         state_action: &Tensor,
@@ -124,13 +130,14 @@ impl Cvae {
         action: &Tensor,
         noise: &Tensor,
         kl_weight: f64,
-    ) -> Result<(Tensor, f64, f64)> {
-        let (mu, log_std) = self.posterior(state_action)?;
+    ) -> Result<(Tensor, f64, f64, [WeightGrads; 2])> {
+        let (out, encoder_grads) = self.encoder.forward_whole(state_action, true)?;
+        let (mu, log_std) = self.split(&out)?;
         let z = (&mu + (log_std.exp()? * noise)?)?;
-        let decoded = self
+        let (decoded, decoder_grads) = self
             .decoder
-            .forward(&Tensor::cat(&[state, &z], D::Minus1)?)?
-            .tanh()?;
+            .forward_whole(&Tensor::cat(&[state, &z], D::Minus1)?, true)?;
+        let decoded = decoded.tanh()?;
         let reconstruction = decoded.sub(action)?.sqr()?.sum(D::Minus1)?.mean_all()?;
         let kl = Cvae::kl(&mu, &log_std)?.mean_all()?;
         let total = (&reconstruction + (&kl * kl_weight)?)?;
@@ -138,6 +145,7 @@ impl Cvae {
             total,
             reconstruction.to_scalar::<f32>()? as f64,
             kl.to_scalar::<f32>()? as f64,
+            [encoder_grads, decoder_grads],
         ))
     }
 }
@@ -182,8 +190,12 @@ pub fn train(
                 .map(|_| rng.sample(StandardNormal))
                 .collect();
             let noise = Tensor::from_vec(noise, (chunk.len(), cfg.latent), &Device::Cpu)?;
-            let (loss, reconstruction, kl) = model.loss(&sa, &s, &action, &noise, cfg.kl_weight)?;
-            optimiser.step(&vars, &loss.backward()?)?;
+            let (loss, reconstruction, kl, [encoder_grads, decoder_grads]) =
+                model.loss(&sa, &s, &action, &noise, cfg.kl_weight)?;
+            let mut grads = loss.backward()?;
+            encoder_grads.add_into(&model.encoder.vars(), &mut grads)?;
+            decoder_grads.add_into(&model.decoder.vars(), &mut grads)?;
+            optimiser.step(&vars, &grads)?;
             reconstruction_sum += reconstruction;
             kl_sum += kl;
             batches += 1;
