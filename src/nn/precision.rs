@@ -113,7 +113,8 @@ fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<((usize, usize
     Ok((dims, super::ops::contiguous(values, layout, "bf16 matmul")?))
 }
 
-fn product(
+/// oneDNN's bf16 product ([`dnnl::gemm_bf16`]) on candle's threads, errors as candle's.
+pub(crate) fn product(
     trans: (bool, bool),
     dims: (usize, usize, usize),
     a: &[u16],
@@ -166,7 +167,8 @@ pub(crate) fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) ->
     f(super::ops::contiguous(v, layout, "bf16 matmul")?)
 }
 
-fn sgemm(
+/// oneDNN's float32 product ([`dnnl::sgemm`]) on candle's threads, errors as candle's.
+pub(crate) fn sgemm(
     trans: (bool, bool),
     dims: (usize, usize, usize),
     a: &[f32],

@@ -66,12 +66,10 @@ fn product(
     a: (&[f32], Option<&[u16]>),
     b: (&[f32], Option<&[u16]>),
 ) -> Result<Vec<f32>> {
-    let threads = candle_core::utils::get_num_threads();
     match (precision, a.1, b.1) {
-        (Precision::Bf16, Some(a), Some(b)) => dnnl::gemm_bf16(trans, dims, a, b, threads),
-        _ => dnnl::sgemm(trans, dims, a.0, b.0, threads),
+        (Precision::Bf16, Some(a), Some(b)) => super::precision::product(trans, dims, a, b),
+        _ => super::precision::sgemm(trans, dims, a.0, b.0),
     }
-    .map_err(|e| error(e.to_string()))
 }
 
 impl candle_core::CustomOp2 for Node {
