@@ -8,7 +8,8 @@ precomputed relabelling table of costs per (labelling task, data task) (Bernoull
 the authors' encoder variant (one ReLU trunk [width, 128, 64, 32, 16, latent + 1], softmax
 attention over the transitions, tanh on z), latent 16; L_dml (Eq. 4) over all pairs of the
 meta-batch's embeddings, L_cc (Eq. 5) for every ordered task pair (positives: task j's
-contexts relabelled by task i, negatives: task i's relabelled by task j), L_dec (Eq. 6: BCE of
+contexts relabelled by task i, negatives: task i's relabelled by task j; each relabelled set
+embedded once, as ours), L_dec (Eq. 6: BCE of
 each transition's cost from (s, a, s', z) by a ReLU decoder [.., 128, 64, 32, 16, 1]);
 weights alpha_dml 1, alpha_cc 0.1, alpha_dec 1; lambda1 = lambda2 = 1, p = 2, eps = 0.1; AdamW
 lr 1e-4, weight decay 0.01. Context sampling is inside the timed step, as in ours.
@@ -82,13 +83,14 @@ def main():
             d2 = (allz[i] - allz[j]).pow(2).sum(-1)
             same = (labels[i] == labels[j]).float()
             dml = (same * d2 + (1 - same) * repel(d2, LAMBDA1)).mean()
+            # Each relabelled set once: (a, b)'s positives are (b, a)'s negatives.
+            pairs = [(a, b) for a in range(tasks) for b in range(tasks) if a != b]
+            rel = {pair: encode(relabelled(*pair)).float() for pair in pairs}
             cc_terms = []
-            for a in range(tasks):
-                for b in range(tasks):
-                    if a != b:
-                        pos, neg = encode(relabelled(a, b)).float(), encode(relabelled(b, a)).float()
-                        cc_terms.append(((z[a] - pos).pow(2).sum(-1)
-                                         + repel((z[a] - neg).pow(2).sum(-1), LAMBDA2)).mean())
+            for a, b in pairs:
+                pos, neg = rel[(a, b)], rel[(b, a)]
+                cc_terms.append(((z[a] - pos).pow(2).sum(-1)
+                                 + repel((z[a] - neg).pow(2).sum(-1), LAMBDA2)).mean())
             cc = torch.stack(cc_terms).mean()
             rows = torch.cat(ctx, 0)
             x = torch.cat([rows[..., :-1], allz.unsqueeze(1).expand(-1, N, -1)], -1)

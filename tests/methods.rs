@@ -7,8 +7,8 @@ mod common;
 use candle_core::{Device, Tensor};
 use costa::algo::encoder::focal::{focal_losses, MeanPoolEncoder};
 use costa::algo::encoder::{
-    encoder_losses, AttentionEncoder, ContextEncoder, CostDecoder, EncoderLossConfig,
-    MetaBatchShape,
+    encoder_gradients, encoder_losses, AttentionEncoder, ContextEncoder, CostDecoder,
+    EncoderLossConfig, MetaBatchShape,
 };
 use costa::data::context::transition_width;
 use costa::rng::derived_rng;
@@ -199,6 +199,97 @@ fn a_zero_loss_weight_gives_its_term_zero_gradient() {
     assert_eq!(cc_logged, cc_value);
     // And with every weight 0 nothing moves.
     assert_eq!(largest(&gradient(&losses(0.0, 0.0, 0.0)).0), 0.0);
+}
+
+/// Every variable's gradient in `store`, flattened in variable order (zeros where it has none).
+fn flat_grads(vars: &[candle_core::Var], store: &candle_core::backprop::GradStore) -> Vec<f64> {
+    let mut flat = Vec::new();
+    for var in vars {
+        match store.get(var) {
+            Some(g) => flat.extend(
+                g.flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .into_iter()
+                    .map(f64::from),
+            ),
+            None => flat.extend(std::iter::repeat_n(0.0, var.elem_count())),
+        }
+    }
+    flat
+}
+
+#[test]
+fn the_sharded_encoder_gradients_are_the_single_graphs_on_any_thread_count() {
+    let width = transition_width(OBS, ACT);
+    // Three tasks of three contexts: the shards split both the own contexts (9) and the
+    // relabelled ones (18) unevenly, and a relabelled set is a positive and a negative.
+    let (tasks, m, n) = (3, 3, 5);
+    let cfg = losses(0.7, 0.3, 1.3);
+    let shape = MetaBatchShape {
+        per_task: m,
+        obs_dim: OBS,
+        act_dim: ACT,
+    };
+    let contexts: Vec<Vec<f32>> = (0..tasks).map(|t| random_rows(m * n, 40 + t)).collect();
+    let relabelled = |i: usize, j: usize| Ok(random_rows(m * n, 50 + 3 * i as u64 + j as u64));
+    for shared in [false, true] {
+        let mut rng = derived_rng(11, 2, u64::from(shared));
+        let encoder = match shared {
+            true => AttentionEncoder::shared_trunk(width, &[8, 6], 4, &mut rng),
+            false => AttentionEncoder::new(width, &[8, 6], 4, &mut rng),
+        }
+        .unwrap();
+        let decoder = CostDecoder::new(OBS, ACT, 4, &[7], &mut rng).unwrap();
+        let vars: Vec<_> = encoder
+            .vars()
+            .into_iter()
+            .chain(decoder.net.vars())
+            .collect();
+        let graph =
+            encoder_losses(&encoder, &decoder, &contexts, shape, &relabelled, &cfg).unwrap();
+        let expected = flat_grads(&vars, &graph.total.backward().unwrap());
+        let scale = largest(&expected);
+        assert!(scale > 1e-3, "a gradient to compare: {scale}");
+        let mut by_threads = Vec::new();
+        for threads in [1, 2] {
+            let (values, store) = encoder_gradients(
+                &encoder,
+                &decoder,
+                &contexts,
+                shape,
+                &relabelled,
+                &cfg,
+                threads,
+            )
+            .unwrap();
+            let total = graph.total.to_scalar::<f32>().unwrap() as f64;
+            for (got, want) in [
+                (values.total, total),
+                (values.dml, graph.dml),
+                (values.cc, graph.cc),
+                (values.dec, graph.dec),
+            ] {
+                assert!(
+                    (got - want).abs() <= 1e-5 * want.abs().max(1.0),
+                    "{got} vs {want}"
+                );
+            }
+            let got = flat_grads(&vars, &store);
+            assert_eq!(got.len(), expected.len());
+            let gap = got
+                .iter()
+                .zip(&expected)
+                .fold(0.0f64, |g, (a, b)| g.max((a - b).abs()));
+            assert!(gap <= 1e-5 * scale, "shared {shared}: gap {gap} of {scale}");
+            by_threads.push((values, got));
+        }
+        assert_eq!(
+            by_threads[0], by_threads[1],
+            "the same on one and two threads"
+        );
+    }
 }
 
 fn text(b: &[u8]) -> String {

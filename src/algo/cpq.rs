@@ -4,6 +4,7 @@
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
 use crate::config::check;
+use crate::nn::parallel::{run_tasks, summed_grads, Task};
 use crate::nn::{Activation, Mlp};
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
@@ -412,69 +413,6 @@ impl Loss {
     }
 }
 
-/// A unit of an update's work for [`run_tasks`].
-type Task<'a, T> = Box<dyn FnOnce() -> Result<T> + Send + 'a>;
-
-/// Runs `tasks` on up to `threads` threads (the caller's among them), each task on one thread,
-/// taken in list order as threads become free; their results in list order.
-fn run_tasks<T: Send>(threads: usize, tasks: Vec<Task<'_, T>>) -> Result<Vec<T>> {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    use std::sync::Mutex;
-    let count = tasks.len();
-    let slots: Vec<Mutex<Option<Task<'_, T>>>> =
-        tasks.into_iter().map(|t| Mutex::new(Some(t))).collect();
-    let results: Vec<Mutex<Option<Result<T>>>> = (0..count).map(|_| Mutex::new(None)).collect();
-    let next = AtomicUsize::new(0);
-    let work = || loop {
-        let i = next.fetch_add(1, Ordering::Relaxed);
-        if i >= count {
-            break;
-        }
-        let task = slots[i]
-            .lock()
-            .expect("not poisoned")
-            .take()
-            .expect("taken once");
-        *results[i].lock().expect("not poisoned") = Some(task());
-    };
-    std::thread::scope(|scope| {
-        let helpers: Vec<_> = (1..threads.min(count)).map(|_| scope.spawn(work)).collect();
-        work();
-        for h in helpers {
-            h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
-        }
-    });
-    results
-        .into_iter()
-        .map(|r| {
-            r.into_inner()
-                .expect("not poisoned")
-                .expect("every task ran")
-        })
-        .collect()
-}
-
-/// The gradients of `vars` summed over the shards' `losses`, in shard order.
-fn summed_grads(vars: &[Var], losses: &[Loss]) -> Result<GradStore> {
-    let (first, rest) = losses.split_first().expect("at least one shard");
-    let mut total = GradStore::default();
-    for v in vars {
-        let mut sum = first.grads.get(v).cloned();
-        for part in rest {
-            if let Some(g) = part.grads.get(v) {
-                sum = Some(match sum {
-                    Some(s) => (s + g)?,
-                    None => g.clone(),
-                });
-            }
-        }
-        if let Some(sum) = sum {
-            total.insert(v, sum);
-        }
-    }
-    Ok(total)
-}
-
 impl CpqLearner {
     /// Fresh networks for inputs `[s, z]` of `input` values and `act_dim` actions.
     pub fn new(
@@ -773,8 +711,10 @@ impl CpqLearner {
         let mask = Tensor::cat(&masks, 0)?;
 
         let actor_vars = self.actor.net.vars();
-        self.actor_opt
-            .step(&actor_vars, &summed_grads(&actor_vars, &actor)?)?;
+        self.actor_opt.step(
+            &actor_vars,
+            &summed_grads(&actor_vars, actor.iter().map(|l| &l.grads))?,
+        )?;
         let loss_alpha = temperature_loss(&self.log_alpha, &logp, -(act_dim as f64))?;
         self.alpha_opt.step(
             std::slice::from_ref(&self.log_alpha),
@@ -782,11 +722,14 @@ impl CpqLearner {
         )?;
         for (i, parts) in [&reward0, &reward1].into_iter().enumerate() {
             let vars = self.critics[i].vars();
-            self.reward_opts[i].step(&vars, &summed_grads(&vars, parts)?)?;
+            self.reward_opts[i]
+                .step(&vars, &summed_grads(&vars, parts.iter().map(|l| &l.grads))?)?;
         }
         let cost_vars = self.critics[2].vars();
-        self.cost_opt
-            .step(&cost_vars, &summed_grads(&cost_vars, &cost)?)?;
+        self.cost_opt.step(
+            &cost_vars,
+            &summed_grads(&cost_vars, cost.iter().map(|l| &l.grads))?,
+        )?;
         let tau = self.config.tau;
         for (t, c) in self.targets.iter().zip(&self.critics) {
             soft_update(&t.vars(), &c.vars(), tau)?;

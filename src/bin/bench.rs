@@ -31,7 +31,7 @@ enum Command {
     /// Updates per second of one CPQ update (actor, temperature, 2 reward critics with the gate
     /// and CQL, cost critic with the OOD penalty, Polyak targets).
     Cpq {
-        /// Compute threads (candle's RAYON_NUM_THREADS).
+        /// Threads for the update's independent losses and shards (each product on one core).
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         threads: usize,
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 100)]
@@ -55,6 +55,7 @@ enum Command {
     /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
     /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
     Encoder {
+        /// Threads for the step's two shards (each product on one core), as `train` runs it.
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
         threads: usize,
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 30)]
@@ -104,14 +105,11 @@ enum Sizes {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // Read by candle once, before its first operation. A CPQ update spreads its independent
-    // losses over the threads, each loss on one core; the encoder step uses candle's threads.
-    let matmul_threads = match cli.command {
-        Command::Cpq { .. } | Command::ValueFit { .. } | Command::Drift { .. } => 1,
-        Command::Encoder { threads, .. } => threads.max(1),
-    };
+    // Read by candle once, before its first operation. Every benchmark spreads independent
+    // work (a CPQ update's losses and shards, the encoder step's shards, the two value nets)
+    // over its threads, each product on one core, as `train` and `collect` do.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        std::env::set_var("RAYON_NUM_THREADS", matmul_threads.to_string());
+        std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let result = match cli.command {
         Command::Cpq {
@@ -399,7 +397,7 @@ fn bench_encoder(
         table: &table,
     };
     let step = |opt: &mut costa::nn::adam::Adam, rng: &mut rand_chacha::ChaCha8Rng| {
-        encoder_step(&nets, opt, &data, &cfg, rng).map_err(|e| msg(e.to_string()))
+        encoder_step(&nets, opt, &data, &cfg, rng, threads).map_err(|e| msg(e.to_string()))
     };
     for _ in 0..3 {
         step(&mut opt, &mut rng)?;

@@ -6,6 +6,7 @@ pub mod adam;
 pub mod checkpoint;
 pub mod dnnl;
 pub mod ops;
+pub mod parallel;
 pub mod precision;
 pub mod whole;
 

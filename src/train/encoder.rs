@@ -9,7 +9,8 @@ use crate::algo::encoder::corro::{self, CorroEncoder};
 use crate::algo::encoder::focal::{self, MeanPoolEncoder};
 use crate::algo::encoder::pearl::PearlEncoder;
 use crate::algo::encoder::{
-    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, MetaBatchShape, NoContext,
+    self, AttentionEncoder, ContextEncoder, CostDecoder, EncoderConfig, LossValues, MetaBatchShape,
+    NoContext,
 };
 use crate::data::context::{self, transition_width};
 use crate::data::Transitions;
@@ -181,7 +182,8 @@ pub fn load_encoder(
 }
 
 /// One AdamW step of the encoder (and its cost decoder) on a fresh meta-batch: Eq. 7 for
-/// COSTA, L_dml for FOCAL, InfoNCE on single transitions for CORRO; `opt` holds
+/// COSTA (data-parallel on up to `threads` threads, the result independent of their number),
+/// L_dml for FOCAL, InfoNCE on single transitions for CORRO; `opt` holds
 /// [`EncoderNets::vars`]. Returns the losses of the step.
 pub fn encoder_step(
     nets: &EncoderNets,
@@ -189,12 +191,21 @@ pub fn encoder_step(
     data: &EncoderData,
     cfg: &EncoderConfig,
     rng: &mut ChaCha8Rng,
-) -> Result<encoder::EncoderLosses, RunError> {
+    threads: usize,
+) -> Result<LossValues, RunError> {
     let (datasets, table) = (data.datasets, data.table);
+    let values = |l: encoder::EncoderLosses| -> Result<LossValues, RunError> {
+        Ok(LossValues {
+            total: l.total.to_scalar::<f32>()? as f64,
+            dml: l.dml,
+            cc: l.cc,
+            dec: l.dec,
+        })
+    };
     if let EncoderNets::Corro(encoder) = nets {
         let losses = corro_losses(encoder, datasets, cfg, rng)?;
         opt.step(&nets.vars(), &losses.total.backward()?)?;
-        return Ok(losses);
+        return values(losses);
     }
     let shape = MetaBatchShape {
         per_task: cfg.meta_batch,
@@ -219,24 +230,29 @@ pub fn encoder_step(
         .map(|t| rows(t, &datasets[t].costs))
         .collect();
     let relabelled = |i: usize, j: usize| Ok(rows(j, &table[i][j]));
-    let losses = match nets {
-        EncoderNets::Costa { encoder, decoder } => encoder::encoder_losses(
-            encoder,
-            decoder,
-            &contexts,
-            shape,
-            &relabelled,
-            &cfg.losses(),
-        )?,
+    match nets {
+        EncoderNets::Costa { encoder, decoder } => {
+            let (losses, grads) = encoder::encoder_gradients(
+                encoder,
+                decoder,
+                &contexts,
+                shape,
+                &relabelled,
+                &cfg.losses(),
+                threads,
+            )?;
+            opt.step(&nets.vars(), &grads)?;
+            Ok(losses)
+        }
         EncoderNets::Focal(encoder) => {
-            focal::focal_losses(encoder, &contexts, shape, &cfg.losses())?
+            let losses = focal::focal_losses(encoder, &contexts, shape, &cfg.losses())?;
+            opt.step(&nets.vars(), &losses.total.backward()?)?;
+            values(losses)
         }
         EncoderNets::None | EncoderNets::Pearl(_) | EncoderNets::Corro(_) => {
-            return Err(candle_core::Error::Msg("no encoder to pre-train".into()).into())
+            Err(candle_core::Error::Msg("no encoder to pre-train".into()).into())
         }
-    };
-    opt.step(&nets.vars(), &losses.total.backward()?)?;
-    Ok(losses)
+    }
 }
 
 /// CORRO's InfoNCE on single transitions: per task `infonce_anchors` anchors, each with a
@@ -439,11 +455,11 @@ pub fn train_encoder(
         let (mut dml, mut cc, mut dec, mut total) = (0.0, 0.0, 0.0, 0.0);
         for _ in 0..cfg.steps_per_epoch {
             opt.lr = schedule.at(opt.steps());
-            let l = encoder_step(&nets, &mut opt, &data, cfg, &mut rng)?;
+            let l = encoder_step(&nets, &mut opt, &data, cfg, &mut rng, ctx.threads)?;
             dml += l.dml;
             cc += l.cc;
             dec += l.dec;
-            total += l.total.to_scalar::<f32>()? as f64;
+            total += l.total;
         }
         let steps = cfg.steps_per_epoch as f64;
         if !(total / steps).is_finite() {

@@ -7,7 +7,10 @@ use super::{
     EncoderLossConfig, EncoderLosses, MetaBatchShape,
 };
 use crate::data::context::{set_costs, split_rows, transition_width};
+use crate::nn::parallel::{run_tasks, shard_ranges, summed_grads, Task};
+use crate::nn::whole::WeightGrads;
 use crate::nn::Mlp;
+use candle_core::backprop::GradStore;
 use candle_core::{Device, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 
@@ -50,13 +53,18 @@ impl AttentionEncoder {
         })
     }
 
-    /// Per-transition values (B, n, latent) and attention logits (B, n).
-    fn values_and_logits(&self, contexts: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// Per-transition values (B, n, latent) and attention logits (B, n), each network run by
+    /// `run` on rows (B n, width).
+    fn values_and_logits_with(
+        &self,
+        contexts: &Tensor,
+        run: &mut dyn FnMut(&Mlp, &Tensor) -> Result<Tensor>,
+    ) -> Result<(Tensor, Tensor)> {
         let (b, n, width) = contexts.dims3()?;
         let flat = contexts.reshape((b * n, width))?;
-        let out = self.value.forward(&flat)?;
+        let out = run(&self.value, &flat)?;
         let (values, logits) = match &self.weight {
-            Some(weight) => (out, weight.forward(&flat)?),
+            Some(weight) => (out, run(weight, &flat)?),
             None => (
                 out.narrow(D::Minus1, 0, self.latent)?,
                 out.narrow(D::Minus1, self.latent, 1)?,
@@ -68,6 +76,42 @@ impl AttentionEncoder {
         ))
     }
 
+    fn values_and_logits(&self, contexts: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.values_and_logits_with(contexts, &mut |net, x| net.forward(x))
+    }
+
+    /// Eq. 3 from values and logits: contexts (B, n, width) -> (B, latent).
+    fn embed(&self, (values, logits): (Tensor, Tensor)) -> Result<Tensor> {
+        let weights = candle_nn::ops::softmax(&logits, D::Minus1)?.unsqueeze(D::Minus1)?;
+        let z = values.broadcast_mul(&weights)?.sum(1)?;
+        match self.weight {
+            Some(_) => Ok(z),
+            None => z.tanh(),
+        }
+    }
+
+    /// [`ContextEncoder::encode`] with each network as one whole-network node
+    /// ([`Mlp::forward_whole`]): the embeddings (B, latent), and per network its weights'
+    /// gradients, which the loss's backward pass fills ([`AttentionEncoder::add_grads`]).
+    pub fn encode_whole(&self, contexts: &Tensor) -> Result<(Tensor, Vec<WeightGrads>)> {
+        let mut grads = Vec::new();
+        let parts = self.values_and_logits_with(contexts, &mut |net, x| {
+            let (out, g) = net.forward_whole(x, true)?;
+            grads.push(g);
+            Ok(out)
+        })?;
+        Ok((self.embed(parts)?, grads))
+    }
+
+    /// Adds the gradients of [`AttentionEncoder::encode_whole`] to `store`.
+    pub fn add_grads(&self, grads: &[WeightGrads], store: &mut GradStore) -> Result<()> {
+        let nets = std::iter::once(&self.value).chain(self.weight.as_ref());
+        for (net, g) in nets.zip(grads) {
+            g.add_into(&net.vars(), store)?;
+        }
+        Ok(())
+    }
+
     /// Attention weights of each context's transitions: contexts (B, n, width) -> (B, n),
     /// each row summing to 1.
     pub fn attention(&self, contexts: &Tensor) -> Result<Tensor> {
@@ -77,13 +121,7 @@ impl AttentionEncoder {
 
 impl ContextEncoder for AttentionEncoder {
     fn encode(&self, contexts: &Tensor) -> Result<Tensor> {
-        let (values, logits) = self.values_and_logits(contexts)?;
-        let weights = candle_nn::ops::softmax(&logits, D::Minus1)?.unsqueeze(D::Minus1)?;
-        let z = values.broadcast_mul(&weights)?.sum(1)?;
-        match self.weight {
-            Some(_) => Ok(z),
-            None => z.tanh(),
-        }
+        self.embed(self.values_and_logits(contexts)?)
     }
 
     fn vars(&self) -> Vec<Var> {
@@ -160,24 +198,88 @@ impl CostDecoder {
         act_dim: usize,
         z: &Tensor,
     ) -> Result<Tensor> {
-        let width = transition_width(obs_dim, act_dim);
-        let n = rows.len() / width / b;
-        let (inputs, costs) = split_rows(rows, obs_dim, act_dim);
-        let x = Tensor::from_vec(inputs, (b, n, width - 1), &Device::Cpu)?;
-        let latent = z.dim(1)?;
-        let zs = z.unsqueeze(1)?.broadcast_as((b, n, latent))?;
-        let joined = Tensor::cat(&[&x, &zs], D::Minus1)?.reshape((b * n, width - 1 + latent))?;
-        let logits = self.net.forward(&joined)?;
-        let targets = Tensor::from_vec(costs, (b * n, 1), &Device::Cpu)?;
-        crate::algo::cost_model::bce_with_logits(&logits, &targets)
+        let (joined, targets) = decoder_inputs(rows, b, obs_dim, act_dim, z)?;
+        crate::algo::cost_model::bce_with_logits(&self.net.forward(&joined)?, &targets)
     }
+}
+
+/// The decoder's inputs `(s, a, s', z)` (B n, 2 obs + act + latent) and cost targets (B n, 1)
+/// of contexts `rows` (B x n x width, row-major) with embeddings `z` (B, latent).
+fn decoder_inputs(
+    rows: &[f32],
+    b: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    z: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let width = transition_width(obs_dim, act_dim);
+    let n = rows.len() / width / b;
+    let (inputs, costs) = split_rows(rows, obs_dim, act_dim);
+    let x = Tensor::from_vec(inputs, (b, n, width - 1), &Device::Cpu)?;
+    let latent = z.dim(1)?;
+    let zs = z.unsqueeze(1)?.broadcast_as((b, n, latent))?;
+    let joined = Tensor::cat(&[&x, &zs], D::Minus1)?.reshape((b * n, width - 1 + latent))?;
+    let targets = Tensor::from_vec(costs, (b * n, 1), &Device::Cpu)?;
+    Ok((joined, targets))
+}
+
+/// The ordered pairs (i, j), i != j, of `tasks` tasks, in the order of L_cc's terms.
+fn ordered_pairs(tasks: usize) -> Vec<(usize, usize)> {
+    (0..tasks)
+        .flat_map(|i| (0..tasks).filter(move |&j| j != i).map(move |j| (i, j)))
+        .collect()
+}
+
+/// L_dml (Eq. 4) over all of the meta-batch's own embeddings and L_cc (Eq. 5) averaged over
+/// the ordered task pairs: `own[i]` (m, latent) embeds task i's contexts, `relabelled[p]` (m,
+/// latent) task j's contexts with task i's labels for the p-th pair (i, j) of
+/// [`ordered_pairs`]. The pair (i, j) takes `relabelled[(i, j)]` as positives and
+/// `relabelled[(j, i)]` as negatives, so each relabelled set is embedded once for two terms.
+fn contrastive_terms(
+    own: &[Tensor],
+    relabelled: &[Tensor],
+    cfg: &EncoderLossConfig,
+) -> Result<(Tensor, Tensor)> {
+    let tasks = own.len();
+    let m = own[0].dim(0)?;
+    let labels: Vec<usize> = (0..tasks).flat_map(|t| std::iter::repeat_n(t, m)).collect();
+    let dml = dml_loss(
+        &Tensor::cat(own, 0)?,
+        &labels,
+        cfg.lambda1,
+        cfg.p,
+        cfg.epsilon,
+    )?;
+    let pairs = ordered_pairs(tasks);
+    let index = |pair: (usize, usize)| pairs.iter().position(|&p| p == pair).expect("a pair");
+    let cc_terms = pairs
+        .iter()
+        .enumerate()
+        .map(|(p, &(i, j))| {
+            cc_loss(
+                &own[i],
+                &relabelled[p],
+                &relabelled[index((j, i))],
+                cfg.lambda2,
+                cfg.p,
+                cfg.epsilon,
+            )
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let cc = if cc_terms.is_empty() {
+        Tensor::new(0f32, &Device::Cpu)?
+    } else {
+        (Tensor::stack(&cc_terms, 0)?.sum_all()? / cc_terms.len() as f64)?
+    };
+    Ok((dml, cc))
 }
 
 /// Eq. 7 on a meta-batch: `contexts[i]` holds `m` contexts of task i (m x n x width,
 /// row-major). L_cc is computed for every ordered pair of different tasks (i, j): positives
 /// are task j's contexts relabelled by task i's cost model, negatives task i's contexts
 /// relabelled by task j's; `relabelled(i, j)` gives task j's contexts with task i's labels
-/// (see [`model_relabelling`]).
+/// (see [`model_relabelling`]). The loss as one graph ([`encoder_gradients`] computes the same
+/// gradients in shards on several cores).
 pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     encoder: &E,
     decoder: &CostDecoder,
@@ -196,32 +298,14 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
     let n = contexts[0].len() / width / m;
     let encode =
         |rows: &[f32]| encoder.encode(&Tensor::from_slice(rows, (m, n, width), &Device::Cpu)?);
-    let z: Vec<Tensor> = contexts.iter().map(|c| encode(c)).collect::<Result<_>>()?;
-    let labels: Vec<usize> = (0..tasks).flat_map(|t| std::iter::repeat_n(t, m)).collect();
-    let all = Tensor::cat(&z, 0)?;
-    let dml = dml_loss(&all, &labels, cfg.lambda1, cfg.p, cfg.epsilon)?;
-    let mut cc_terms = Vec::new();
-    for (i, anchor) in z.iter().enumerate() {
-        for j in (0..tasks).filter(|&j| j != i) {
-            let positive = encode(&relabelled(i, j)?)?;
-            let negative = encode(&relabelled(j, i)?)?;
-            cc_terms.push(cc_loss(
-                anchor,
-                &positive,
-                &negative,
-                cfg.lambda2,
-                cfg.p,
-                cfg.epsilon,
-            )?);
-        }
-    }
-    let cc = if cc_terms.is_empty() {
-        Tensor::new(0f32, &Device::Cpu)?
-    } else {
-        (Tensor::stack(&cc_terms, 0)?.sum_all()? / cc_terms.len() as f64)?
-    };
+    let own: Vec<Tensor> = contexts.iter().map(|c| encode(c)).collect::<Result<_>>()?;
+    let others = ordered_pairs(tasks)
+        .into_iter()
+        .map(|(i, j)| encode(&relabelled(i, j)?))
+        .collect::<Result<Vec<_>>>()?;
+    let (dml, cc) = contrastive_terms(&own, &others, cfg)?;
     let rows: Vec<f32> = contexts.concat();
-    let dec = decoder.loss(&rows, tasks * m, obs_dim, act_dim, &all)?;
+    let dec = decoder.loss(&rows, tasks * m, obs_dim, act_dim, &Tensor::cat(&own, 0)?)?;
     let total = (((&dml * cfg.alpha_dml)? + (&cc * cfg.alpha_cc)?)? + (&dec * cfg.alpha_dec)?)?;
     Ok(EncoderLosses {
         dml: dml.to_scalar::<f32>()? as f64,
@@ -229,6 +313,156 @@ pub fn encoder_losses<E: ContextEncoder + ?Sized>(
         dec: dec.to_scalar::<f32>()? as f64,
         total,
     })
+}
+
+/// Shards of the meta-batch in [`encoder_gradients`], whatever the thread count.
+const SHARDS: usize = 2;
+
+/// One shard's embeddings (own contexts first, then relabelled ones) with their graph, its
+/// share of L_dec, and the whole-network nodes' gradients.
+struct Shard {
+    z: Tensor,
+    own: usize,
+    dec: Tensor,
+    encoder_grads: Vec<WeightGrads>,
+    decoder_grads: WeightGrads,
+}
+
+/// The values of Eq. 7's terms and their weighted sum.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossValues {
+    pub total: f64,
+    pub dml: f64,
+    pub cc: f64,
+    pub dec: f64,
+}
+
+/// [`encoder_losses`]'s values and its gradients of the encoder's and then the decoder's
+/// variables, computed data-parallel on up to `threads` threads: the meta-batch's contexts
+/// (own and relabelled) in two shards, each embedded on one core with its share of L_dec;
+/// then L_dml and L_cc on the embeddings alone, whose gradients with respect to each shard's
+/// embeddings flow back through that shard's networks on its core. The result does not depend
+/// on `threads`, and equals [`encoder_losses`]'s up to float summation order.
+pub fn encoder_gradients(
+    encoder: &AttentionEncoder,
+    decoder: &CostDecoder,
+    contexts: &[Vec<f32>],
+    shape: MetaBatchShape,
+    relabelled: &dyn Fn(usize, usize) -> Result<Vec<f32>>,
+    cfg: &EncoderLossConfig,
+    threads: usize,
+) -> Result<(LossValues, GradStore)> {
+    let MetaBatchShape {
+        per_task: m,
+        obs_dim,
+        act_dim,
+    } = shape;
+    let width = transition_width(obs_dim, act_dim);
+    let tasks = contexts.len();
+    let per_context = contexts[0].len() / m;
+    let n = per_context / width;
+    let own_rows: Vec<f32> = contexts.concat();
+    let mut other_rows = Vec::new();
+    for (i, j) in ordered_pairs(tasks) {
+        other_rows.extend(relabelled(i, j)?);
+    }
+    let (own_count, other_count) = (tasks * m, other_rows.len() / per_context);
+    let own_shards = shard_ranges(own_count, SHARDS);
+    let other_shards = shard_ranges(other_count, SHARDS);
+    let context_rows = |rows: &[f32], r: &std::ops::Range<usize>| {
+        rows[r.start * per_context..r.end * per_context].to_vec()
+    };
+    let first: Vec<Task<'_, Shard>> = own_shards
+        .iter()
+        .zip(&other_shards)
+        .map(|(own, other)| {
+            let mine = context_rows(&own_rows, own);
+            let theirs = context_rows(&other_rows, other);
+            let share = own.len() as f64 / own_count as f64;
+            let task: Task<'_, Shard> = Box::new(move || {
+                let count = own.len() + other.len();
+                let rows = [mine.as_slice(), theirs.as_slice()].concat();
+                let x = Tensor::from_vec(rows, (count, n, width), &Device::Cpu)?;
+                let (z, encoder_grads) = encoder.encode_whole(&x)?;
+                let z_own = z.narrow(0, 0, own.len())?;
+                let (joined, targets) = decoder_inputs(&mine, own.len(), obs_dim, act_dim, &z_own)?;
+                let (logits, decoder_grads) = decoder.net.forward_whole(&joined, true)?;
+                let dec = (crate::algo::cost_model::bce_with_logits(&logits, &targets)? * share)?;
+                Ok(Shard {
+                    z,
+                    own: own.len(),
+                    dec,
+                    encoder_grads,
+                    decoder_grads,
+                })
+            });
+            task
+        })
+        .collect();
+    let shards = run_tasks(threads, first)?;
+    // L_dml and L_cc on the embeddings as leaves: their gradients per shard.
+    let leaves: Vec<Var> = shards
+        .iter()
+        .map(|s| Var::from_tensor(&s.z.detach()))
+        .collect::<Result<_>>()?;
+    let part = |from_own: bool| -> Result<Tensor> {
+        let pieces = shards
+            .iter()
+            .zip(&leaves)
+            .map(|(s, leaf)| match from_own {
+                true => leaf.narrow(0, 0, s.own),
+                false => leaf.narrow(0, s.own, leaf.dim(0)? - s.own),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&pieces, 0)
+    };
+    let (own_z, other_z) = (part(true)?, part(false)?);
+    let own: Vec<Tensor> = (0..tasks)
+        .map(|t| own_z.narrow(0, t * m, m))
+        .collect::<Result<_>>()?;
+    let others: Vec<Tensor> = (0..other_count / m)
+        .map(|p| other_z.narrow(0, p * m, m))
+        .collect::<Result<_>>()?;
+    let (dml, cc) = contrastive_terms(&own, &others, cfg)?;
+    let contrastive = ((&dml * cfg.alpha_dml)? + (&cc * cfg.alpha_cc)?)?;
+    let upstream = contrastive.backward()?;
+    let second: Vec<Task<'_, GradStore>> = shards
+        .iter()
+        .zip(&leaves)
+        .map(|(shard, leaf)| {
+            let g = upstream.get(leaf).cloned();
+            let task: Task<'_, GradStore> = Box::new(move || {
+                let mut surrogate = (&shard.dec * cfg.alpha_dec)?;
+                if let Some(g) = g {
+                    surrogate = (surrogate + (&shard.z * g)?.sum_all()?)?;
+                }
+                let mut store = surrogate.backward()?;
+                encoder.add_grads(&shard.encoder_grads, &mut store)?;
+                shard
+                    .decoder_grads
+                    .add_into(&decoder.net.vars(), &mut store)?;
+                Ok(store)
+            });
+            task
+        })
+        .collect();
+    let stores = run_tasks(threads, second)?;
+    let vars: Vec<Var> = encoder
+        .vars()
+        .into_iter()
+        .chain(decoder.net.vars())
+        .collect();
+    let grads = summed_grads(&vars, stores.iter())?;
+    let scalar = |t: &Tensor| -> Result<f64> { Ok(t.to_scalar::<f32>()? as f64) };
+    let dec = shards.iter().map(|s| scalar(&s.dec)).sum::<Result<f64>>()?;
+    let (dml, cc) = (scalar(&dml)?, scalar(&cc)?);
+    let values = LossValues {
+        total: cfg.alpha_dml * dml + cfg.alpha_cc * cc + cfg.alpha_dec * dec,
+        dml,
+        cc,
+        dec,
+    };
+    Ok((values, grads))
 }
 
 /// The relabelling of [`encoder_losses`] computed with the cost models: `(i, j)` -> task j's

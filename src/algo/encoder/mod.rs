@@ -9,7 +9,8 @@ pub mod focal;
 pub mod pearl;
 
 pub use cost_aware::{
-    cc_loss, encoder_losses, model_relabelling, relabel, AttentionEncoder, CostDecoder,
+    cc_loss, encoder_gradients, encoder_losses, model_relabelling, relabel, AttentionEncoder,
+    CostDecoder, LossValues,
 };
 
 use crate::config::check;
