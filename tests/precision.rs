@@ -191,6 +191,7 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
             .arg(&fallback)
             .args(["--precision", "bf16"])
             .env("ONEDNN_MAX_CPU_ISA", isa)
+            .env_remove(costa::nn::precision::EMULATE_BF16)
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
@@ -223,6 +224,38 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
             "{isa}: the fallback run records float32"
         );
     }
+}
+
+#[test]
+fn with_emulation_asked_for_a_bf16_run_keeps_bf16_on_oneDNNs_emulated_product() {
+    let data = common::smoke_cheetah_data();
+    let run = common::temp_dir("bf16-emulated").join("run");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+        .arg(data)
+        .arg("--out")
+        .arg(&run)
+        .args(["--precision", "bf16"])
+        .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
+        .env(costa::nn::precision::EMULATE_BF16, "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    if stderr.contains("oneDNN has no bf16 matrix product") {
+        // A CPU without AVX-512: nothing to emulate with, so float32 as before.
+        assert!(!config.contains("bf16"), "{config}");
+        return;
+    }
+    assert!(
+        stderr.contains("running oneDNN's emulated bf16"),
+        "one notice says so: {stderr}"
+    );
+    assert!(
+        config.contains("precision = \"bf16\""),
+        "the run records bf16: {config}"
+    );
 }
 
 #[test]

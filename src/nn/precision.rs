@@ -7,6 +7,15 @@ use super::dnnl;
 use candle_core::{CpuStorage, Layout, Result, Shape, Storage, Tensor};
 use std::sync::{Mutex, Once};
 
+/// The environment variable that, set to 1, keeps bf16 on a CPU whose oneDNN only emulates
+/// it: bf16's numerics at emulation's speed, for studying bf16 training (its learning curves)
+/// on a machine without AVX512-BF16 or AMX.
+pub const EMULATE_BF16: &str = "COSTA_EMULATE_BF16";
+
+fn emulation_allowed() -> bool {
+    std::env::var(EMULATE_BF16).is_ok_and(|v| v == "1")
+}
+
 /// Precision of a network's matrix products (`precision` in the training configs).
 #[derive(
     Debug,
@@ -30,8 +39,9 @@ pub enum Precision {
 
 impl Precision {
     /// The precision a network actually gets: bf16 only where oneDNN has a bf16 product on
-    /// this CPU and the CPU has bf16 instructions for it ([`dnnl::bf16_native`]); otherwise
-    /// float32, with a one-line notice on stderr (once per process) saying which is missing.
+    /// this CPU and the CPU has bf16 instructions for it ([`dnnl::bf16_native`]), or where it
+    /// emulates them and [`EMULATE_BF16`] is 1; otherwise float32, with a one-line notice on
+    /// stderr (once per process) saying which is missing.
     pub fn effective(self) -> Precision {
         if self == Precision::Fp32 {
             return self;
@@ -42,6 +52,17 @@ impl Precision {
                 dnnl::effective_isa(),
                 status.0
             )),
+            Ok(()) if !dnnl::bf16_native() && emulation_allowed() => {
+                static EMULATED: Once = Once::new();
+                EMULATED.call_once(|| {
+                    eprintln!(
+                        "notice: {EMULATE_BF16}=1: this CPU has no bf16 instructions (ISA {}); \
+                         running oneDNN's emulated bf16 (bf16 numerics, slower than float32)",
+                        dnnl::effective_isa()
+                    )
+                });
+                None
+            }
             Ok(()) if !dnnl::bf16_native() => Some(format!(
                 "this CPU has no bf16 instructions (ISA {}: oneDNN would emulate bf16, slower \
                  than float32)",
