@@ -63,18 +63,23 @@ fn kl_gradient(
 }
 
 #[test]
-fn fisher_vector_product_equals_a_finite_difference_hessian_of_the_kl() {
+fn the_fisher_product_equals_a_finite_difference_hessian_of_the_kl_on_any_thread_count() {
+    // The operator runs in float32 (the collection's policy); the reference is a float64 copy
+    // of the same policy, its KL's Hessian by central differences. 13 states: two uneven
+    // row shards.
     let mut rng = derived_rng(7, 0, 0);
-    let policy = GaussianPolicy::new(3, 2, &[5, 4], -0.3, &mut rng, DType::F64).unwrap();
-    let obs = Tensor::randn(0f64, 1.0, (9, 3), &Device::Cpu).unwrap();
-    let vars = policy.vars();
-    let theta = nn::flatten(&vars).unwrap();
-    let old_mean = policy.mean.forward(&obs).unwrap().detach();
-    let old_log_std = policy.log_std.as_tensor().copy().unwrap().detach();
+    let policy = GaussianPolicy::new(3, 2, &[5, 4], -0.3, &mut rng, DType::F32).unwrap();
+    let exact = GaussianPolicy::new(3, 2, &[5, 4], 0.0, &mut rng, DType::F64).unwrap();
+    let vars = exact.vars();
+    let theta = nn::flatten(&policy.vars()).unwrap();
+    nn::assign(&vars, &theta).unwrap();
+    let obs64 = Tensor::randn(0f64, 1.0, (13, 3), &Device::Cpu).unwrap();
+    let obs = obs64.to_dtype(DType::F32).unwrap();
+    let old_mean = exact.mean.forward(&obs64).unwrap().detach();
+    let old_log_std = exact.log_std.as_tensor().copy().unwrap().detach();
     let v: Vec<f64> = (0..theta.len())
         .map(|i| ((i * 7919) % 13) as f64 / 13.0 - 0.5)
         .collect();
-    let fvp = fisher_vector_product(&policy, &obs, &v, 0.0).unwrap();
     let eps = 1e-5;
     let at = |sign: f64| {
         let shifted: Vec<f64> = theta
@@ -83,10 +88,9 @@ fn fisher_vector_product_equals_a_finite_difference_hessian_of_the_kl() {
             .map(|(t, d)| t + sign * eps * d)
             .collect();
         nn::assign(&vars, &shifted).unwrap();
-        kl_gradient(&policy, &obs, &old_mean, &old_log_std)
+        kl_gradient(&exact, &obs64, &old_mean, &old_log_std)
     };
     let (plus, minus) = (at(1.0), at(-1.0));
-    nn::assign(&vars, &theta).unwrap();
     let hvp: Vec<f64> = plus
         .iter()
         .zip(&minus)
@@ -94,16 +98,95 @@ fn fisher_vector_product_equals_a_finite_difference_hessian_of_the_kl() {
         .collect();
     let scale = hvp.iter().map(|x| x.abs()).fold(0.0, f64::max);
     assert!(scale > 1e-3, "a non-trivial product");
+    let apply = |damping: f64, threads: usize| {
+        Fisher::new(&policy, &obs, damping, threads)
+            .unwrap()
+            .apply(&v)
+            .unwrap()
+    };
+    let fvp = apply(0.0, 1);
     for (i, (a, b)) in fvp.iter().zip(&hvp).enumerate() {
+        // float32 products against a float64 reference.
         assert!(
-            (a - b).abs() <= 1e-6 * scale.max(1.0),
+            (a - b).abs() <= 1e-5 * scale.max(1.0),
             "component {i}: fvp {a} vs fd {b}"
         );
     }
+    assert_eq!(fvp, apply(0.0, 2), "the same on two threads");
     // Damping adds damping * v.
-    let damped = fisher_vector_product(&policy, &obs, &v, 0.1).unwrap();
+    let damped = apply(0.1, 2);
     for ((d, f), x) in damped.iter().zip(&fvp).zip(&v) {
         assert!((d - f - 0.1 * x).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn a_linearised_network_keeps_the_forward_pass_and_its_gauss_newton_product_is_j_t_d_j() {
+    use costa::nn::whole::Linearised;
+    use costa::nn::{Activation, Mlp};
+    // J' diag(d) J v = the gradient of sum(d * (J v) * f(x)) with J v held fixed: checked
+    // against candle's graph, whose J v comes from central differences in float64.
+    for activation in [Activation::Tanh, Activation::Relu] {
+        let mut rng = derived_rng(3, 1, activation as u64);
+        let net = Mlp::new(&[4, 6, 5, 3], activation, &mut rng, DType::F64).unwrap();
+        let net32 = Mlp::new(&[4, 6, 5, 3], activation, &mut rng, DType::F32).unwrap();
+        let theta = nn::flatten(&net.vars()).unwrap();
+        nn::assign(&net32.vars(), &theta).unwrap();
+        let x64 = Tensor::randn(0f64, 1.0, (7, 4), &Device::Cpu).unwrap();
+        let x = x64.to_dtype(DType::F32).unwrap();
+        let linear = Linearised::new(&net32, &x, 2).unwrap();
+        let direct: Vec<f32> = net32
+            .forward(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let kept = linear.outputs();
+        assert!(
+            kept.iter().zip(&direct).all(|(a, b)| (a - b).abs() < 1e-6),
+            "the forward pass"
+        );
+        let v: Vec<f64> = (0..theta.len())
+            .map(|i| ((i * 31) % 7) as f64 / 7.0 - 0.4)
+            .collect();
+        let eps = 1e-6;
+        let shifted = |sign: f64| {
+            let t: Vec<f64> = theta
+                .iter()
+                .zip(&v)
+                .map(|(t, d)| t + sign * eps * d)
+                .collect();
+            nn::assign(&net.vars(), &t).unwrap();
+            net.forward(&x64).unwrap()
+        };
+        let jv = ((shifted(1.0) - shifted(-1.0)).unwrap() / (2.0 * eps)).unwrap();
+        nn::assign(&net.vars(), &theta).unwrap();
+        let d = [0.5f64, 2.0, 1.5];
+        let weighted = jv
+            .broadcast_mul(&Tensor::new(&d, &Device::Cpu).unwrap())
+            .unwrap()
+            .detach();
+        let surrogate = (net.forward(&x64).unwrap() * weighted)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let expected = nn::flat_grad(&surrogate.backward().unwrap(), &net.vars()).unwrap();
+        let d32: Vec<f32> = d.iter().map(|&x| x as f32).collect();
+        let v32: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+        let got = linear.gauss_newton(&v32, &d32).unwrap();
+        let scale = expected.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+        assert!(scale > 1e-2, "{activation:?}: a non-trivial product");
+        for (i, (a, b)) in got.iter().zip(&expected).enumerate() {
+            assert!(
+                (f64::from(*a) - b).abs() <= 1e-4 * scale,
+                "{activation:?} component {i}: {a} vs {b}"
+            );
+        }
+        assert!(
+            linear.gauss_newton(&v32[1..], &d32).is_err(),
+            "a short vector is refused"
+        );
     }
 }
 

@@ -227,7 +227,7 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
 }
 
 #[test]
-fn with_emulation_asked_for_a_bf16_run_keeps_bf16_on_oneDNNs_emulated_product() {
+fn with_emulation_asked_for_a_bf16_run_keeps_bf16_on_the_emulated_product() {
     let data = common::smoke_cheetah_data();
     let run = common::temp_dir("bf16-emulated").join("run");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))

@@ -356,33 +356,49 @@ pub fn mean_gaussian_kl(
     per_dim.sum(D::Minus1)?.mean_all()
 }
 
-/// The Fisher information of the mean KL at the current parameters, times `v` (flat, in
-/// [`GaussianPolicy::vars`] order), plus `damping * v`: exact for the Gaussian policy,
-/// `J' diag(1/sigma^2) J v / n` for the mean network (forward-mode J v, reverse-mode J'), and
+/// The Fisher information of the mean KL at the policy's current parameters and states `obs`
+/// (n, obs), as an operator on flat vectors in [`GaussianPolicy::vars`] order, plus `damping`
+/// times the identity: exact for the Gaussian policy, `J' diag(1/sigma^2) J v / n` for the
+/// mean network (its forward pass kept once for every product, [`nn::whole::Linearised`]) and
 /// `2 v` for the log-std.
-pub fn fisher_vector_product(
-    policy: &GaussianPolicy,
-    obs: &Tensor,
-    v: &[f64],
+pub struct Fisher {
+    mean: nn::whole::Linearised,
+    column_weights: Vec<f32>,
+    mean_params: usize,
     damping: f64,
-) -> Result<Vec<f64>> {
-    let vars = policy.vars();
-    let mean_vars = policy.mean.vars();
-    let n_mean = nn::num_params(&mean_vars);
-    let tangents = nn::unflatten(&mean_vars, &v[..n_mean])?;
-    let (mean, dmean) = policy.mean.jvp(obs, &tangents)?;
-    let n = obs.dim(0)? as f64;
-    let inv_var = (policy.log_std.as_tensor() * -2.0)?.exp()?;
-    let weights = (dmean.broadcast_mul(&inv_var)? / n)?.detach();
-    let surrogate = (mean * weights)?.sum_all()?;
-    let grads = surrogate.backward()?;
-    let mut out = nn::flat_grad(&grads, &mean_vars)?;
-    out.extend(v[n_mean..].iter().map(|x| 2.0 * x));
-    debug_assert_eq!(out.len(), nn::num_params(&vars));
-    for (o, x) in out.iter_mut().zip(v) {
-        *o += damping * x;
+}
+
+impl Fisher {
+    /// The operator at the policy's parameters (float32), its products on up to `threads`
+    /// threads (the result does not depend on their number).
+    pub fn new(
+        policy: &GaussianPolicy,
+        obs: &Tensor,
+        damping: f64,
+        threads: usize,
+    ) -> Result<Self> {
+        let n = obs.dim(0)? as f64;
+        let inv_var = (policy.log_std.as_tensor() * -2.0)?.exp()?;
+        let column_weights = (inv_var / n)?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        Ok(Fisher {
+            mean: nn::whole::Linearised::new(&policy.mean, obs, threads)?,
+            column_weights,
+            mean_params: nn::num_params(&policy.mean.vars()),
+            damping,
+        })
     }
-    Ok(out)
+
+    /// `(F + damping I) v`.
+    pub fn apply(&self, v: &[f64]) -> Result<Vec<f64>> {
+        let direction: Vec<f32> = v[..self.mean_params].iter().map(|&x| x as f32).collect();
+        let product = self.mean.gauss_newton(&direction, &self.column_weights)?;
+        let mut out: Vec<f64> = product.into_iter().map(f64::from).collect();
+        out.extend(v[self.mean_params..].iter().map(|x| 2.0 * x));
+        for (o, x) in out.iter_mut().zip(v) {
+            *o += self.damping * x;
+        }
+        Ok(out)
+    }
 }
 
 /// One epoch's data for the update (row-major, f32).
@@ -422,12 +438,14 @@ fn surrogates(
     Ok((reward, cost))
 }
 
-/// The CPO policy update for constraint value `c` ((mean episode cost - b) / mean length).
+/// The CPO policy update for constraint value `c` ((mean episode cost - b) / mean length), its
+/// Fisher-vector products on up to `threads` threads.
 pub fn update_policy(
     policy: &GaussianPolicy,
     batch: &Batch,
     c: f64,
     cfg: &CpoConfig,
+    threads: usize,
 ) -> Result<PolicyUpdate> {
     let vars = policy.vars();
     let theta_old = nn::flatten(&vars)?;
@@ -441,7 +459,8 @@ pub fn update_policy(
     let b = nn::flat_grad(&surr_cost.backward()?, &vars)?;
     let surr_cost_old = surr_cost.to_dtype(DType::F64)?.to_scalar::<f64>()?;
 
-    let fvp = |v: &[f64]| fisher_vector_product(policy, &batch.obs, v, cfg.cg_damping);
+    let fisher = Fisher::new(policy, &batch.obs, cfg.cg_damping, threads)?;
+    let fvp = |v: &[f64]| fisher.apply(v);
     let x = conjugate_gradient(fvp, &g, cfg.cg_iters)?;
     let v = conjugate_gradient(fvp, &b, cfg.cg_iters)?;
     let dual = cpo_dual(

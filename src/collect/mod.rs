@@ -596,7 +596,7 @@ pub fn collect_task(
         )?;
         let training_steps = clock.steps;
 
-        let update = cpo::update_policy(&learner.policy, &batch, c, cfg)?;
+        let update = cpo::update_policy(&learner.policy, &batch, c, cfg, settings.threads)?;
         let (value, cost_value) = (&mut learner.value, &mut learner.cost_value);
         let (value_loss, cost_value_loss) = std::thread::scope(|scope| {
             let h = scope.spawn(|| value.fit(&batch.obs, &batch.returns, cfg.value_iters));

@@ -304,6 +304,42 @@ vectorised! {
     }
 }
 
+vectorised! {
+    /// A tangent's pre-activation `y + bias` (rows of `bias.len()`) times the activation's
+    /// slope at the layer's output `out`: `y` becomes the output's tangent.
+    fn tangent_activation(activation: Fused, y: &mut [f32], bias: &[f32], out: &[f32]) {
+        let n = bias.len();
+        for (y_row, o_row) in y.chunks_exact_mut(n).zip(out.chunks_exact(n)) {
+            let values = y_row.iter_mut().zip(bias).zip(o_row);
+            match activation {
+                Fused::Identity => values.for_each(|((y, b), _)| *y += b),
+                Fused::Relu => {
+                    values.for_each(|((y, b), &o)| *y = if o > 0.0 { *y + b } else { 0.0 })
+                }
+                Fused::Tanh => values.for_each(|((y, b), &o)| *y = (*y + b) * (1.0 - o * o)),
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// `y += x`, element by element.
+    fn add_assign(y: &mut [f32], x: &[f32]) {
+        for (y, x) in y.iter_mut().zip(x) {
+            *y += x;
+        }
+    }
+}
+
+vectorised! {
+    /// Each row of `y` (cols = `scale.len()`) times `scale`, element by element.
+    fn scale_columns(y: &mut [f32], scale: &[f32]) {
+        for row in y.chunks_exact_mut(scale.len()) {
+            row.iter_mut().zip(scale).for_each(|(y, s)| *y *= s);
+        }
+    }
+}
+
 /// [`bf16_bits`] of every value.
 pub fn to_bf16_bits(src: &[f32]) -> Vec<u16> {
     let mut dst = vec![0u16; src.len()];

@@ -161,40 +161,6 @@ impl Mlp {
         self.forward_impl(x, true)
     }
 
-    /// Forward pass and its directional derivative with respect to the parameters: for the
-    /// parameter tangent `tangent` (one tensor per var, in [`Mlp::vars`] order) returns
-    /// `(f(x), J_theta f(x) . tangent)`, exactly (forward-mode, tanh hidden layers only).
-    pub fn jvp(&self, x: &Tensor, tangent: &[Tensor]) -> Result<(Tensor, Tensor)> {
-        assert_eq!(
-            self.activation,
-            Activation::Tanh,
-            "jvp is written for tanh MLPs"
-        );
-        assert_eq!(tangent.len(), 2 * self.layers.len(), "one tangent per var");
-        let mut h = x.clone();
-        let mut dh: Option<Tensor> = None;
-        let last = self.layers.len() - 1;
-        for (i, layer) in self.layers.iter().enumerate() {
-            let (dw, db) = (&tangent[2 * i], &tangent[2 * i + 1]);
-            let w = layer.weight.as_tensor();
-            let pre = h.matmul(w)?.broadcast_add(layer.bias.as_tensor())?;
-            let mut dpre = h.matmul(dw)?.broadcast_add(db)?;
-            if let Some(dh) = &dh {
-                dpre = (dpre + dh.matmul(w)?)?;
-            }
-            if i < last {
-                let out = ops::tanh(&pre)?;
-                let slope = (1.0 - out.sqr()?)?;
-                dh = Some((dpre * slope)?);
-                h = out;
-            } else {
-                h = pre;
-                dh = Some(dpre);
-            }
-        }
-        Ok((h, dh.expect("at least one layer")))
-    }
-
     /// The trainable variables: weight, bias of each layer in order.
     pub fn vars(&self) -> Vec<Var> {
         self.layers
