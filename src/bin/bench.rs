@@ -93,6 +93,16 @@ enum Command {
         #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
         precision: Vec<Precision>,
     },
+    /// Seconds per CPO policy update at AntDir's sizes: one epoch of states (steps_per_epoch,
+    /// synthetic), the [obs, 256, 256, act] tanh policy, the gradients of both surrogates,
+    /// cg_iters conjugate-gradient iterations on Fisher products for each, and the line
+    /// search, as `collect` runs it; the Fisher products on `--threads` threads.
+    PolicyStep {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 5)]
+        updates: usize,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -146,6 +156,7 @@ fn main() -> ExitCode {
         } => precision
             .iter()
             .try_for_each(|&p| bench_value_fit(threads, epochs, p)),
+        Command::PolicyStep { threads, updates } => bench_policy_step(threads, updates),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -288,6 +299,53 @@ fn bench_drift(
             worst(&|a: f64| a.abs().max(1e-12)),
         );
     }
+    Ok(())
+}
+
+fn bench_policy_step(threads: usize, updates: usize) -> candle_core::Result<()> {
+    use costa::algo::cpo::{update_policy, Batch, CpoConfig, GaussianPolicy};
+    let meta = costa::env::MetaEnv::load("ant-dir").map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (cfg, _): (CpoConfig, _) =
+        costa::config::layered("cpo", &[(&spec.path, spec.overrides("cpo"))])
+            .map_err(|e| msg(e.to_string()))?;
+    let (obs_dim, act_dim, n) = (meta.obs_dim(), meta.act_dim(), cfg.steps_per_epoch);
+    let mut rng = derived_rng(0, 0, 0);
+    let mut normal = |shape: (usize, usize)| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..shape.0 * shape.1)
+            .map(|_| rng.sample(rand_distr::StandardNormal))
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu)
+    };
+    let batch = Batch {
+        obs: normal((n, obs_dim))?,
+        actions: normal((n, act_dim))?,
+        advantages: normal((n, 1))?.squeeze(1)?,
+        cost_advantages: normal((n, 1))?.squeeze(1)?,
+        returns: normal((n, 1))?,
+        cost_returns: normal((n, 1))?,
+    };
+    let mut rng = derived_rng(0, 0, 1);
+    let policy = GaussianPolicy::new(
+        obs_dim,
+        act_dim,
+        &cfg.hidden,
+        cfg.init_log_std,
+        &mut rng,
+        candle_core::DType::F32,
+    )?;
+    // A feasible constraint value: the search may take the full step.
+    let c = -0.05;
+    update_policy(&policy, &batch, c, &cfg, threads)?;
+    let clock = Instant::now();
+    for _ in 0..updates {
+        update_policy(&policy, &batch, c, &cfg, threads)?;
+    }
+    println!(
+        "policy-step sizes=ant-dir states={n} cg_iters={} threads={threads} {:.3} s/update",
+        cfg.cg_iters,
+        clock.elapsed().as_secs_f64() / updates as f64
+    );
     Ok(())
 }
 

@@ -46,7 +46,9 @@ struct RunArgs {
     /// Continue an interrupted collection from its last saved learner state.
     #[arg(long)]
     resume: bool,
-    /// Rollout threads, each acting for and stepping its block of envs (default: the cores this process may use, its CPU affinity).
+    /// Threads for the rollouts (each acting for and stepping its block of envs) and the
+    /// policy step's Fisher products (default: the cores this process may use, its CPU
+    /// affinity; the two value fits run side by side whatever it is).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
     /// Matrix products of CPO's value fitting: fp32, or bf16 (oneDNN; float32 with a notice

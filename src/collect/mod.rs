@@ -81,7 +81,7 @@ pub struct CollectSettings {
     pub schedule_text: String,
     pub trajectories: usize,
     pub seed: u64,
-    /// Worker threads for the environments.
+    /// Worker threads for the environments and the policy step's Fisher products.
     pub threads: usize,
 }
 
