@@ -187,6 +187,20 @@ fn a_linearised_network_keeps_the_forward_pass_and_its_gauss_newton_product_is_j
             linear.gauss_newton(&v32[1..], &d32).is_err(),
             "a short vector is refused"
         );
+        // A sum over rows: one row at a time (a single shard) adds up to all of them.
+        let mut by_rows = vec![0.0f64; got.len()];
+        for row in 0..7 {
+            let one = Linearised::new(&net32, &x.narrow(0, row, 1).unwrap(), 1).unwrap();
+            for (s, g) in by_rows
+                .iter_mut()
+                .zip(one.gauss_newton(&v32, &d32).unwrap())
+            {
+                *s += f64::from(g);
+            }
+        }
+        for (a, b) in by_rows.iter().zip(&got) {
+            assert!((a - f64::from(*b)).abs() <= 1e-5 * scale, "{a} vs {b}");
+        }
     }
 }
 

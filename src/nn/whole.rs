@@ -277,11 +277,11 @@ impl Mlp {
 }
 
 /// A float32 MLP with fused activations (ReLU, tanh) linearised at inputs x (n, in): one
-/// forward pass's layer outputs kept, in [`Linearised::SHARDS`] row shards, for repeated
-/// Gauss-Newton products `J' diag(d) J v` (J: the Jacobian of the outputs, all rows, with
-/// respect to the weights; `d` one weight per output column), each two products per layer
-/// forward (the tangent) and two back, every shard on one core. Vectors are flat in
-/// [`Mlp::vars`] order. The result does not depend on the thread count.
+/// forward pass's layer outputs kept, in [`Linearised::SHARDS`] row shards (fewer for fewer
+/// rows), for repeated Gauss-Newton products `J' diag(d) J v` (J: the Jacobian of the
+/// outputs, all rows, with respect to the weights; `d` one weight per output column), each
+/// two products per layer forward (the tangent) and two back, every shard on one core.
+/// Vectors are flat in [`Mlp::vars`] order. The result does not depend on the thread count.
 pub struct Linearised {
     layers: Vec<KeptLayer>,
     /// Per shard: its rows' input and every layer's output, row-major.
@@ -315,6 +315,9 @@ impl Linearised {
             return Err(error("a linearised network takes float32 inputs"));
         }
         let (rows, inputs) = x.dims2()?;
+        if rows == 0 {
+            return Err(error("a linearised network needs at least one input row"));
+        }
         let last = mlp.layers.len() - 1;
         let layers = mlp
             .layers
@@ -346,6 +349,7 @@ impl Linearised {
         let x = x.flatten_all()?.to_vec1::<f32>()?;
         let forward: Vec<Task<'_, Vec<Vec<f32>>>> = shard_ranges(rows, Self::SHARDS)
             .into_iter()
+            .filter(|range| !range.is_empty())
             .map(|range| {
                 let mut h = x[range.start * inputs..range.end * inputs].to_vec();
                 let layers = &layers;
