@@ -336,11 +336,14 @@ fn study_tsne_on_smoke_runs_writes_the_figure_the_points_and_the_separation() {
 }
 
 /// Smoke CheetahVel datasets of the 3 training tasks and of unseen task 3, once per process.
+/// Each task is collected with its own seed: with one seed, CheetahVel's tasks (whose reward
+/// is the same) get the same policies and rollouts while no saved step is costly, and at the
+/// smoke budget their datasets can then coincide, which `train` refuses.
 fn smoke_vel_data() -> &'static Path {
     static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     DIR.get_or_init(|| {
         let data = common::temp_dir("vel-data");
-        for task in ["all", "3"] {
+        for task in ["0", "1", "2", "3"] {
             common::run_ok(
                 Command::new(env!("CARGO_BIN_EXE_collect"))
                     .args([
@@ -349,6 +352,8 @@ fn smoke_vel_data() -> &'static Path {
                         "--profile",
                         "smoke",
                         "--task",
+                        task,
+                        "--seed",
                         task,
                         "--out",
                     ])
