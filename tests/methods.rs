@@ -148,21 +148,7 @@ fn gradient(cfg: &EncoderLossConfig) -> (Vec<f64>, f64, f64, f64) {
         act_dim: ACT,
     };
     let out = encoder_losses(&encoder, &decoder, &contexts, shape, &relabelled, cfg).unwrap();
-    let grads = out.total.backward().unwrap();
-    let mut flat = Vec::new();
-    for var in encoder.vars() {
-        match grads.get(&var) {
-            Some(g) => flat.extend(
-                g.flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-                    .into_iter()
-                    .map(f64::from),
-            ),
-            None => flat.extend(std::iter::repeat_n(0.0, var.elem_count())),
-        }
-    }
+    let flat = flat_grads(&encoder.vars(), &out.total.backward().unwrap());
     (flat, out.dml, out.cc, out.dec)
 }
 
