@@ -4,7 +4,7 @@
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
 use crate::config::check;
-use crate::nn::parallel::{run_tasks, summed_grads, Task};
+use crate::nn::parallel::{run_tasks, shard_ranges, summed_grads, Task};
 use crate::nn::{Activation, Mlp};
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
@@ -342,10 +342,9 @@ struct Shard {
 }
 
 impl Shard {
-    /// Shard `i` of [`SHARDS`] of the batch `b` of `n` states with `k` samples per state.
-    fn of(b: &CpqBatch, i: usize, n: usize, k: usize) -> Result<Shard> {
-        let start = i * n / SHARDS;
-        let len = (i + 1) * n / SHARDS - start;
+    /// The rows `range` of the batch `b`, with `k` samples per state.
+    fn of(b: &CpqBatch, range: std::ops::Range<usize>, k: usize) -> Result<Shard> {
+        let (start, len) = (range.start, range.len());
         let cut = |t: &Tensor| t.narrow(0, start, len);
         let x = cut(&b.x)?;
         Ok(Shard {
@@ -507,9 +506,10 @@ impl CpqLearner {
         // The batch's states in SHARDS row ranges, each state's k samples with it: every loss
         // below is a sum over states (means scaled by the shard's share), so the shards'
         // gradients add up to the whole batch's.
-        let shards = (0..SHARDS)
-            .map(|i| Shard::of(b, i, n, k))
-            .filter(|s| !matches!(s, Ok(s) if s.len == 0))
+        let shards = shard_ranges(n, SHARDS)
+            .into_iter()
+            .filter(|range| !range.is_empty())
+            .map(|range| Shard::of(b, range, k))
             .collect::<Result<Vec<_>>>()?;
         let rows = |t: &Tensor, s: &Shard, per_state: usize| {
             t.narrow(0, s.start * per_state, s.len * per_state)

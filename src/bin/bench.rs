@@ -303,7 +303,7 @@ fn bench_drift(
 }
 
 fn bench_policy_step(threads: usize, updates: usize) -> candle_core::Result<()> {
-    use costa::algo::cpo::{update_policy, Batch, CpoConfig, GaussianPolicy};
+    use costa::algo::cpo::{update_policy, Batch, CpoConfig};
     let meta = costa::env::MetaEnv::load("ant-dir").map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (cfg, _): (CpoConfig, _) =
@@ -325,15 +325,8 @@ fn bench_policy_step(threads: usize, updates: usize) -> candle_core::Result<()> 
         returns: normal((n, 1))?,
         cost_returns: normal((n, 1))?,
     };
-    let mut rng = derived_rng(0, 0, 1);
-    let policy = GaussianPolicy::new(
-        obs_dim,
-        act_dim,
-        &cfg.hidden,
-        cfg.init_log_std,
-        &mut rng,
-        candle_core::DType::F32,
-    )?;
+    // The collection's own policy, as `collect --seed 0` initialises it.
+    let policy = costa::collect::Learner::new(obs_dim, act_dim, &cfg, 0)?.policy;
     // A feasible constraint value: the search may take the full step.
     let c = -0.05;
     update_policy(&policy, &batch, c, &cfg, threads)?;

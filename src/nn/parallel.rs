@@ -72,7 +72,7 @@ pub fn summed_grads<'a>(
 }
 
 /// The half-open ranges of `count` items in `shards` consecutive parts, as equal as possible
-/// (part `i` starts at `i * count / shards`, as the CPQ update's row shards).
+/// (part `i` starts at `i * count / shards`).
 pub fn shard_ranges(count: usize, shards: usize) -> Vec<std::ops::Range<usize>> {
     (0..shards)
         .map(|i| i * count / shards..(i + 1) * count / shards)

@@ -369,23 +369,19 @@ pub fn encoder_gradients(
     let (own_count, other_count) = (tasks * m, other_rows.len() / per_context);
     let own_shards = shard_ranges(own_count, SHARDS);
     let other_shards = shard_ranges(other_count, SHARDS);
-    let context_rows = |rows: &[f32], r: &std::ops::Range<usize>| {
-        rows[r.start * per_context..r.end * per_context].to_vec()
-    };
     let first: Vec<Task<'_, Shard>> = own_shards
         .iter()
         .zip(&other_shards)
         .map(|(own, other)| {
-            let mine = context_rows(&own_rows, own);
-            let theirs = context_rows(&other_rows, other);
+            let mine = &own_rows[own.start * per_context..own.end * per_context];
+            let theirs = &other_rows[other.start * per_context..other.end * per_context];
             let share = own.len() as f64 / own_count as f64;
             let task: Task<'_, Shard> = Box::new(move || {
                 let count = own.len() + other.len();
-                let rows = [mine.as_slice(), theirs.as_slice()].concat();
-                let x = Tensor::from_vec(rows, (count, n, width), &Device::Cpu)?;
+                let x = Tensor::from_vec([mine, theirs].concat(), (count, n, width), &Device::Cpu)?;
                 let (z, encoder_grads) = encoder.encode_whole(&x)?;
                 let z_own = z.narrow(0, 0, own.len())?;
-                let (joined, targets) = decoder_inputs(&mine, own.len(), obs_dim, act_dim, &z_own)?;
+                let (joined, targets) = decoder_inputs(mine, own.len(), obs_dim, act_dim, &z_own)?;
                 let (logits, decoder_grads) = decoder.net.forward_whole(&joined, true)?;
                 let dec = (crate::algo::cost_model::bce_with_logits(&logits, &targets)? * share)?;
                 Ok(Shard {
