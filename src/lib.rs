@@ -14,6 +14,7 @@ pub mod grid;
 pub mod method;
 pub mod mujoco;
 pub mod nn;
+pub mod output;
 pub mod progress;
 pub mod report;
 pub mod rng;

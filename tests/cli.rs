@@ -3,7 +3,7 @@
 mod common;
 
 use common::{project_copy, temp_dir};
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
 
 fn envs(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_envs"))
@@ -175,6 +175,53 @@ fn replay_stops_after_a_termination() {
     assert_eq!(rows.len(), 1, "{stdout}");
     let cols: Vec<&str> = rows[0].split(',').collect();
     assert_eq!((cols[2], cols[3]), ("1", "1"), "cost 1, terminated");
+}
+
+/// `envs` with its standard output going to `stdout`, stderr captured.
+fn envs_into(args: &[&str], stdout: impl Into<Stdio>) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_envs"))
+        .args(args)
+        .stdout(stdout)
+        .output()
+        .expect("envs runs")
+}
+
+#[test]
+fn a_reader_that_has_gone_ends_the_output_quietly_and_a_full_disk_is_an_error() {
+    let dir = temp_dir("pipe");
+    let state = serde_json::json!({"qpos": vec![0.0; 9], "qvel": vec![0.0; 9]});
+    std::fs::write(dir.join("init.json"), state.to_string()).unwrap();
+    std::fs::write(dir.join("actions.csv"), "0,0,0,0,0,0\n".repeat(3)).unwrap();
+    let (init, actions) = (dir.join("init.json"), dir.join("actions.csv"));
+    let replay = [
+        "replay",
+        "--env",
+        "cheetah-vel",
+        "--task",
+        "0",
+        "--init",
+        init.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+    ];
+    for args in [&["list"][..], &replay[..]] {
+        // A pipe whose reading end is already closed: every write fails with EPIPE.
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let out = envs_into(args, writer);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(141), "{args:?}: {stderr}");
+        assert!(stderr.is_empty(), "{args:?}: quiet, not {stderr}");
+        let full = std::fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+        let out = envs_into(args, full);
+        let stderr = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {stderr}");
+        assert_eq!(
+            stderr.trim(),
+            "error: writing standard output: No space left on device (os error 28)",
+            "{args:?}"
+        );
+    }
 }
 
 #[test]

@@ -4,6 +4,7 @@
 
 use clap::{Parser, ValueEnum};
 use costa::adapt::{adapt_task, chosen_label, AdaptFile, AdaptInputs, Mode, TrainedRun};
+use costa::outln;
 use costa::run::{run_error, Checkpoint, RunError};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -102,7 +103,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
         .join(AdaptFile::file_name(mode, truncate, kind, cli.checkpoint));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
     costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
-    println!(
+    outln!(
         "{} {} seed {} mode {:?}{} ({} tasks, {:?} policy) -> {}",
         file.env,
         file.method,
@@ -113,9 +114,9 @@ fn run(cli: Cli) -> Result<(), RunError> {
         cli.checkpoint,
         path.display()
     );
-    println!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe episodes");
+    outln!("task  chosen (source task)  adaptation cost  reward  normalised cost  safe episodes");
     for t in &file.tasks {
-        println!(
+        outln!(
             "{:>4}  {:<20}  {:>15.1}  {:>6.1}  {:>15.3}  {:>13.2}",
             t.task,
             chosen_label(&t.chosen, &t.chosen_source_tasks),

@@ -11,6 +11,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
 use costa::algo::cvae::{Cvae, CvaeConfig};
 use costa::nn::Precision;
+use costa::outln;
 use costa::rng::derived_rng;
 use rand::Rng;
 use std::process::ExitCode;
@@ -258,15 +259,15 @@ fn bench_drift(
             .collect()
     };
     let (fp32, bf16) = (run(Precision::Fp32)?, run(Precision::Bf16)?);
-    println!(
+    outln!(
         "drift sizes={name} profile={profile} batch={n}: losses of the same {updates} CPQ updates on one batch, fp32 | bf16"
     );
-    println!(
+    outln!(
         "update   actor fp32 | bf16          reward critics fp32 | bf16   cost critic fp32 | bf16"
     );
     for (i, (a, b)) in fp32.iter().zip(&bf16).enumerate() {
         if (i + 1) % every == 0 || i == 0 {
-            println!(
+            outln!(
                 "{:>6}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}",
                 i + 1,
                 a[0],
@@ -293,7 +294,7 @@ fn bench_drift(
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), a| {
                 (l.min(a[j]), h.max(a[j]))
             });
-        println!(
+        outln!(
             "{loss}: largest difference {:.4} (fp32 from {low:.4} to {high:.4}), relative {:.4}",
             worst(&|_| 1.0),
             worst(&|a: f64| a.abs().max(1e-12)),
@@ -334,7 +335,7 @@ fn bench_policy_step(threads: usize, updates: usize) -> candle_core::Result<()> 
     for _ in 0..updates {
         update_policy(&policy, &batch, c, &cfg, threads)?;
     }
-    println!(
+    outln!(
         "policy-step sizes=ant-dir states={n} cg_iters={} threads={threads} {:.3} s/update",
         cfg.cg_iters,
         clock.elapsed().as_secs_f64() / updates as f64
@@ -384,7 +385,7 @@ fn bench_value_fit(threads: usize, epochs: usize, precision: Precision) -> candl
     for _ in 0..epochs {
         epoch()?;
     }
-    println!(
+    outln!(
         "value-fit sizes=ant-dir states={n} iters={} threads={threads} precision={} {:.3} s/epoch",
         cfg.value_iters,
         precision.name(),
@@ -457,7 +458,7 @@ fn bench_encoder(
     for _ in 0..steps {
         step(&mut opt, &mut rng)?;
     }
-    println!(
+    outln!(
         "encoder sizes={name} tasks={tasks} threads={threads} precision={} {:.2} steps/s",
         precision.effective().name(),
         steps as f64 / clock.elapsed().as_secs_f64()
@@ -591,7 +592,7 @@ fn bench_cpq(
         update(base, &mut rng)?;
         seconds += clock.elapsed().as_secs_f64();
     }
-    println!(
+    outln!(
         "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} precision={} {:.2} updates/s",
         precision_used.name(),
         updates as f64 / seconds

@@ -7,6 +7,7 @@ use costa::collect::{
 };
 use costa::data;
 use costa::env::{EnvError, MetaEnv};
+use costa::outln;
 use costa::progress::StageBar;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -192,14 +193,14 @@ fn run(args: RunArgs) -> Result<(), CliError> {
         let summary = collect_task(&meta, task, &settings, &files, args.resume, &mut progress)?;
         progress.bar.finish_and_clear();
         if summary.skipped {
-            println!(
+            outln!(
                 "{env} task {task}: already complete ({} epochs, {} trajectories) in {}",
                 summary.epochs,
                 summary.trajectories,
                 files.dataset.display()
             );
         } else {
-            println!(
+            outln!(
                 "{env} task {task}: {} epochs, {} env steps, {} trajectories ({} transitions) in {}; {:.0} s; rollout throughput {:.0} env steps/s over {} threads, acting included (thread time per env step: {:.1} us stepping, {:.1} us acting); curve {}",
                 summary.epochs,
                 summary.env_steps,
@@ -232,9 +233,9 @@ fn info(path: &Path) -> Result<(), CliError> {
     let (t, meta, declared) = data::read_declaring(path)?;
     let (returns, costs) = (t.episode_returns(), t.episode_costs());
     let costly = t.costs.iter().filter(|&&c| c > 0.0).count();
-    println!("file: {}", path.display());
+    outln!("file: {}", path.display());
     if !meta.env.is_empty() {
-        println!(
+        outln!(
             "env {} task {} budget {} collector {} ({}) seed {} version {}",
             meta.env,
             meta.task,
@@ -245,12 +246,12 @@ fn info(path: &Path) -> Result<(), CliError> {
             meta.version
         );
     }
-    println!("transitions: {}", t.len());
-    println!("trajectories: {}", returns.len());
-    println!("dims: observation {}, action {}", t.obs_dim, t.act_dim);
-    println!("cost rate: {:.4}", costly as f64 / t.len().max(1) as f64);
-    println!("episode return: {}", stats(&returns));
-    println!("episode cost: {}", stats(&costs));
+    outln!("transitions: {}", t.len());
+    outln!("trajectories: {}", returns.len());
+    outln!("dims: observation {}, action {}", t.obs_dim, t.act_dim);
+    outln!("cost rate: {:.4}", costly as f64 / t.len().max(1) as f64);
+    outln!("episode return: {}", stats(&returns));
+    outln!("episode cost: {}", stats(&costs));
     let mut problems = t.problems();
     if t.is_empty() {
         problems.push("holds no transitions (an empty or unfinished collection)".into());
@@ -258,11 +259,11 @@ fn info(path: &Path) -> Result<(), CliError> {
     problems.extend(declared.problems(&t));
     problems.extend(costa::collect::unfinished(path));
     if problems.is_empty() {
-        println!("valid: yes");
+        outln!("valid: yes");
         Ok(())
     } else {
         for p in &problems {
-            println!("problem: {p}");
+            outln!("problem: {p}");
         }
         Err(CliError::Invalid(format!(
             "{}: {} problems found",
@@ -279,11 +280,12 @@ fn plan(env: &str, profile: &str) -> Result<(), CliError> {
     let s = &settings.schedule;
     let checkpoints = s.num_checkpoints(epoch);
     let trajectories = checkpoints * settings.trajectories as u64;
-    println!(
+    outln!(
         "{env} profile {profile}: schedule {} ({} env steps per CPO epoch)",
-        settings.schedule_text, epoch
+        settings.schedule_text,
+        epoch
     );
-    println!(
+    outln!(
         "  CPO epochs: {} ({} env steps); checkpoints after epochs {}, {}, ..., {}: {checkpoints}",
         settings.epochs(),
         settings.epochs() * epoch,
@@ -291,7 +293,7 @@ fn plan(env: &str, profile: &str) -> Result<(), CliError> {
         (s.start.max(epoch) + s.spacing) / epoch,
         s.last_checkpoint() / epoch
     );
-    println!(
+    outln!(
         "  per task: {checkpoints} checkpoints x {} trajectories = {trajectories} trajectories, at most {} transitions",
         settings.trajectories,
         trajectories * meta.spec.max_episode_steps as u64
@@ -342,7 +344,7 @@ fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), Cl
         version: env!("CARGO_PKG_VERSION").into(),
     };
     data::write(out, &t, &info)?;
-    println!(
+    outln!(
         "{}: {} transitions, {} trajectories from {}",
         out.display(),
         t.len(),

@@ -10,6 +10,7 @@ use costa::env::rollout::{
 };
 use costa::env::{spec::env_names, EnvError, MetaEnv, State};
 use costa::mujoco::Data;
+use costa::outln;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::io::Write;
@@ -157,14 +158,19 @@ fn load(env: &str, task: usize) -> Result<MetaEnv, EnvError> {
 }
 
 fn list() -> Result<(), EnvError> {
-    println!(
+    outln!(
         "{:<14} {:>6} {:>7} {:>8} {:>8} {:>7}  robot",
-        "env", "tasks", "unseen", "obs_dim", "act_dim", "budget"
+        "env",
+        "tasks",
+        "unseen",
+        "obs_dim",
+        "act_dim",
+        "budget"
     );
     for name in env_names()? {
         let meta = MetaEnv::load(&name)?;
         let spec = &meta.spec;
-        println!(
+        outln!(
             "{:<14} {:>6} {:>7} {:>8} {:>8} {:>7}  {}",
             name,
             spec.num_train_tasks(),
@@ -198,9 +204,12 @@ fn rollout(
     let start = Instant::now();
     let results = run_episodes(&meta, task, seed, episodes, threads, &policy)?;
     let seconds = start.elapsed().as_secs_f64();
-    println!(
+    outln!(
         "{:>7} {:>12} {:>7} {:>7}  end",
-        "episode", "return", "cost", "length"
+        "episode",
+        "return",
+        "cost",
+        "length"
     );
     for (k, e) in results.iter().enumerate() {
         let end = if e.terminated() {
@@ -208,7 +217,7 @@ fn rollout(
         } else {
             "truncated"
         };
-        println!(
+        outln!(
             "{k:>7} {:>12.3} {:>7} {:>7}  {end}",
             e.total_return(),
             e.total_cost(),
@@ -227,7 +236,7 @@ fn rollout(
     let mean_cost = results.iter().map(|e| e.total_cost()).sum::<f64>() / n;
     let steps: usize = results.iter().map(|e| e.len()).sum();
     let terminated = results.iter().filter(|e| e.terminated()).count();
-    println!(
+    outln!(
         "summary: env {env} task {task} policy {policy:?} seed {seed}: {} episodes, return {mean_return:.3} +- {std_return:.3}, cost {mean_cost:.2} (budget {}), length {:.1}, terminated {terminated}, {:.0} steps/s on {threads} threads",
         results.len(),
         meta.spec.budget,
@@ -281,14 +290,10 @@ fn replay_cmd(
         }
         out.flush()
     };
-    // A closed pipe (e.g. `| head`) is not an error worth a message.
-    match emit() {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(EnvError::Input {
-            path: "<stdout>".into(),
-            message: e.to_string(),
-        }),
-        _ => Ok(()),
+    if let Err(e) = emit() {
+        costa::output::exit_on(e)
     }
+    Ok(())
 }
 
 /// Steps/s of `threads` threads each running `work(thread index)`: (per thread, aggregate).
@@ -364,7 +369,7 @@ fn median(values: &mut [f64]) -> f64 {
 
 fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<(), EnvError> {
     let meta = MetaEnv::load(robot.bench_env())?;
-    println!(
+    outln!(
         "bench: robot {} (env {} task 0, random policy), {steps} env steps per thread per round, {rounds} rounds alternating bare/env, medians; one env step = {} x mj_step + mj_rnePostConstraint; the bare loop replays the env's resets and controls",
         meta.spec.robot_name,
         meta.spec.name,
@@ -412,16 +417,19 @@ fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<()
             collection_ratios[i].push(rate / env_rate);
         }
     }
-    println!(
+    outln!(
         "{:>8} {:>14} {:>14} {:>9}   per-thread env steps/s",
-        "threads", "bare steps/s", "env steps/s", "env/bare"
+        "threads",
+        "bare steps/s",
+        "env steps/s",
+        "env/bare"
     );
     for (c, &k) in counts.iter().enumerate() {
         let per: Vec<String> = per_thread[c]
             .iter_mut()
             .map(|v| format!("{:.0}", median(v)))
             .collect();
-        println!(
+        outln!(
             "{k:>8} {:>14.0} {:>14.0} {:>9.3}   {}",
             median(&mut bare[c]),
             median(&mut ours[c]),
@@ -430,18 +438,18 @@ fn bench(robot: Robot, threads: usize, steps: usize, rounds: usize) -> Result<()
         );
     }
     if !scaling.is_empty() {
-        println!(
+        outln!(
             "scaling: env aggregate with {threads} threads = {:.2}x one thread (median of per-round ratios)",
             median(&mut scaling)
         );
     }
-    println!(
+    outln!(
         "collection rollouts ({} envs over {threads} threads, batched acting included), measured in the same rounds:",
         collection.num_envs
     );
-    println!("{:>18} {:>14} {:>9}", "policy", "steps/s", "vs env");
+    outln!("{:>18} {:>14} {:>9}", "policy", "steps/s", "vs env");
     for (i, name) in ["random", "cpo initial"].into_iter().enumerate() {
-        println!(
+        outln!(
             "{name:>18} {:>14.0} {:>9.3}",
             median(&mut collection_rates[i]),
             median(&mut collection_ratios[i])

@@ -5,6 +5,7 @@
 use clap::{Parser, Subcommand};
 use costa::grid::estimate::{self, RatesFile};
 use costa::grid::{self, local::Outcome, slurm, slurm::SlurmOptions, GridError, JobState, Plan};
+use costa::outln;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -155,7 +156,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
             let cores = costa::config::available_cores();
             let threads = (cores / jobs).max(1);
             let bin_dir = bin_dir();
-            println!(
+            outln!(
                 "grid {}: {} jobs, at most {jobs} at once with {threads} threads each ({cores} cores); logs in {}",
                 file.display(),
                 plan.jobs.len(),
@@ -163,10 +164,10 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
             );
             let clock = std::time::Instant::now();
             let outcomes = grid::local::run(&plan, jobs, threads, &bin_dir, &mut |event| {
-                println!("  {:>7.0} s  {event}", clock.elapsed().as_secs_f64())
+                outln!("  {:>7.0} s  {event}", clock.elapsed().as_secs_f64())
             })?;
             let count = |f: &dyn Fn(&Outcome) -> bool| outcomes.iter().filter(|o| f(o)).count();
-            println!(
+            outln!(
                 "grid: ran {}, already done {}, failed {}, blocked {} in {:.0} s",
                 count(&|o| matches!(o, Outcome::Ran(_))),
                 count(&|o| *o == Outcome::AlreadyDone),
@@ -179,13 +180,13 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                 match outcome {
                     Outcome::Failed { status, log } => {
                         failed = true;
-                        println!(
+                        outln!(
                             "  failed: {} (exit {status}), log {}",
                             job.id,
                             log.display()
                         );
                     }
-                    Outcome::Blocked => println!("  blocked: {} (a job it needs failed)", job.id),
+                    Outcome::Blocked => outln!("  blocked: {} (a job it needs failed)", job.id),
                     _ => {}
                 }
             }

@@ -2,6 +2,7 @@
 //! learning curves and per-task evaluation paths over the unsafe regions (PNG).
 
 use clap::Parser;
+use costa::outln;
 use costa::report::{self, Report, RunResults};
 use costa::run::RunError;
 use std::path::PathBuf;
@@ -39,9 +40,9 @@ fn run(cli: Cli) -> Result<(), RunError> {
         .collect::<Result<Vec<_>, _>>()?;
     let table = Report::new(&runs)?;
     let written = report::write(&runs, &table, &cli.out)?;
-    println!("{}", table.markdown());
+    outln!("{}", table.markdown());
     for path in written.tables.iter().chain(&written.plots) {
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display());
     }
     Ok(())
 }

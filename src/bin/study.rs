@@ -4,6 +4,7 @@
 //! (Figures 3a, 6a and 6b come with `report`, from the adaptation results.)
 
 use clap::{Parser, Subcommand};
+use costa::outln;
 use costa::run::RunError;
 use costa::study::{self, tsne::TsneConfig};
 use std::path::PathBuf;
@@ -80,45 +81,56 @@ fn run(cli: Cli) -> Result<(), RunError> {
             let config = TsneConfig::load()?;
             let study = study::tsne_study(&runs, &behaviour, config, seed, threads)?;
             let written = study.write(&out)?;
-            println!(
+            outln!(
                 "{}: {} behaviour trajectories per task ({} in all) from {}",
                 study.env,
                 study.config.trajectories,
                 study.contexts.task.len(),
                 study.behaviour.display()
             );
-            println!(
+            outln!(
                 "method            {}-NN accuracy  t-SNE {}-NN accuracy  between/within ratio",
-                study.config.neighbours, study.config.neighbours
+                study.config.neighbours,
+                study.config.neighbours
             );
             for p in &study.panels {
-                println!(
+                outln!(
                     "{:<16}  {:>14.3}  {:>20.3}  {:>20.3}",
-                    p.label, p.knn_accuracy, p.projected_knn_accuracy, p.ratio
+                    p.label,
+                    p.knn_accuracy,
+                    p.projected_knn_accuracy,
+                    p.ratio
                 );
             }
             for path in written {
-                println!("wrote {}", path.display());
+                outln!("wrote {}", path.display());
             }
             Ok(())
         }
         Study::Transfer { runs, out } => {
             let (env, tasks, curves) = study::transfer::transfer_curves(&runs)?;
             let written = study::transfer::write_transfer(&env, &tasks, &curves, &out)?;
-            println!(
+            outln!(
                 "{env} tasks {tasks:?}: reward / normalised cost at epoch 0 and at the last epoch"
             );
             for c in &curves {
                 let (first, last) = (c.epochs.first(), c.epochs.last());
                 if let (Some(f), Some(l)) = (first, last) {
-                    println!(
+                    outln!(
                         "{:<28} epoch {}: {:.1} / {:.3}   epoch {}: {:.1} / {:.3}   ({} seeds)",
-                        c.label, f.0, f.1.mean, f.2.mean, l.0, l.1.mean, l.2.mean, l.1.seeds
+                        c.label,
+                        f.0,
+                        f.1.mean,
+                        f.2.mean,
+                        l.0,
+                        l.1.mean,
+                        l.2.mean,
+                        l.1.seeds
                     );
                 }
             }
             for path in written {
-                println!("wrote {}", path.display());
+                outln!("wrote {}", path.display());
             }
             Ok(())
         }

@@ -6,6 +6,7 @@ use clap::Parser;
 use costa::env::{EnvError, MetaEnv};
 use costa::run::{RunError, RunPaths, TrainSettings};
 use costa::train::{self, TrainReport, TrainRequest};
+use costa::{out, outln};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -144,7 +145,7 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     };
     if cli.per_task_only {
         let (paths, figures) = train::train_per_task(&request, threads)?;
-        println!(
+        outln!(
             "train {} profile {} seed {}: per-task models in {}",
             cli.env,
             profile,
@@ -179,7 +180,7 @@ fn print_per_task(
         let policy = policy_shares
             .get(f.task)
             .map_or("–".to_string(), |p| format!("{p:.3}"));
-        println!(
+        outln!(
             "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
             env_tasks.get(f.task).copied().unwrap_or(f.task),
             f.cost_model_best_epoch,
@@ -196,7 +197,7 @@ fn print_per_task(
 
 fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     let s = &report.settings;
-    println!(
+    outln!(
         "train {} method {} profile {} seed {} -> {}",
         s.run.env,
         s.run.method,
@@ -206,12 +207,12 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     );
     for stage in &report.stages {
         if stage.ran {
-            println!("  stage {:<16} {:>8.1} s", stage.name, stage.seconds);
+            outln!("  stage {:<16} {:>8.1} s", stage.name, stage.seconds);
         } else {
-            println!("  stage {:<16} already done, skipped", stage.name);
+            outln!("  stage {:<16} already done, skipped", stage.name);
         }
     }
-    println!("  per-task models in {}", report.per_task_dir.display());
+    outln!("  per-task models in {}", report.per_task_dir.display());
     let env_tasks = s.run.env_tasks(meta.spec.num_train_tasks());
     print_per_task(
         &report.per_task,
@@ -219,17 +220,17 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         &env_tasks,
     );
     if let Some((offline, relabelled)) = report.separation {
-        println!(
+        outln!(
             "  encoder between/within distance ratio: offline contexts {offline:.2}, relabelled contexts {relabelled:.2}"
         );
     }
     if let Some(variance) = report.posterior_variance {
-        println!("  posterior mean sigma^2 on offline contexts: {variance:.4e}");
+        outln!("  posterior mean sigma^2 on offline contexts: {variance:.4e}");
     }
     let cpq = &report.cpq;
     let eval = &cpq.eval;
     if let Some(initial) = &eval.initial {
-        println!(
+        outln!(
             "  eval before the first update{}: mean reward {:.1}, mean normalised cost {:.3}",
             if s.run.init_from.is_some() {
                 " (the source run's policy)"
@@ -244,9 +245,11 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
         ("final", &eval.latest),
         ("best (selected on evaluation episodes)", &eval.best),
     ] {
-        println!(
+        outln!(
             "  eval {label} (epoch {}): mean reward {:.1}, mean normalised cost {:.3}",
-            e.epoch, e.mean_reward, e.mean_normalised_cost
+            e.epoch,
+            e.mean_reward,
+            e.mean_normalised_cost
         );
         for t in &e.tasks {
             let normalised = eval
@@ -254,7 +257,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
                 .get(t.task)
                 .and_then(|&range| costa::eval::normalised_reward(t.reward, range))
                 .map_or("–".to_string(), |r| format!("{r:.2}"));
-            println!(
+            outln!(
                 "    task {}: reward {:.1} (normalised {normalised}), cost {:.2}, normalised cost {:.3}, safe episodes {:.2}",
                 env_tasks.get(t.task).copied().unwrap_or(t.task),
                 t.reward,
@@ -266,24 +269,27 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     }
     if cpq.updates > 0 {
         let rate = cpq.updates as f64 / cpq.update_seconds.max(1e-9);
-        print!(
+        out!(
             "  cpq: {} updates in {:.1} s, {:.2} updates/s (batch {})",
-            cpq.updates, cpq.update_seconds, rate, s.cpq.batch_size
+            cpq.updates,
+            cpq.update_seconds,
+            rate,
+            s.cpq.batch_size
         );
         if let Ok(paper) = TrainSettings::resolve(meta, "paper", &s.run.method, s.run.seed) {
             let total = paper.cpq.epochs * paper.cpq.steps_per_epoch * s.run.dataset_sizes.len();
             if paper.cpq.batch_size == s.cpq.batch_size {
-                print!(
+                out!(
                     "; the paper profile's {total} updates would take {:.1} h at this rate",
                     total as f64 / rate / 3600.0
                 );
             } else {
-                print!(
+                out!(
                     "; the paper profile has {total} updates of batch {}",
                     paper.cpq.batch_size
                 );
             }
         }
-        println!();
+        outln!();
     }
 }

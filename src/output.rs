@@ -1,0 +1,48 @@
+//! The binaries' standard output. `println!` panics when its reader has gone away (`envs list
+//! | head -1`); [`outln!`](crate::outln) and [`out!`](crate::out) end the process quietly
+//! instead, with the status a shell reports for a program stopped by SIGPIPE, and turn any
+//! other write error into a one-line message and status 1. The binaries print their
+//! summaries after their files are written (atomically), so stopping there loses nothing.
+
+use std::io::Write;
+
+/// The exit status for a reader that has gone away: 128 + SIGPIPE, as a shell reports for
+/// programs the signal stops.
+pub const BROKEN_PIPE_STATUS: i32 = 141;
+
+/// `println!` on standard output, ending the process on a write error (see the module).
+#[macro_export]
+macro_rules! outln {
+    () => {
+        $crate::output::emit(format_args!("\n"))
+    };
+    ($($arg:tt)*) => {
+        $crate::output::emit(format_args!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+/// `print!` on standard output, ending the process on a write error (see the module).
+#[macro_export]
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::output::emit(format_args!($($arg)*))
+    };
+}
+
+/// Writes `args` to standard output; on failure ends the process (see the module).
+pub fn emit(args: std::fmt::Arguments) {
+    let mut stdout = std::io::stdout().lock();
+    if let Err(e) = stdout.write_fmt(args) {
+        exit_on(e)
+    }
+}
+
+/// Ends the process for a failed write to standard output: quietly with
+/// [`BROKEN_PIPE_STATUS`] when the reader has gone, else with the error and status 1.
+pub fn exit_on(error: std::io::Error) -> ! {
+    if error.kind() == std::io::ErrorKind::BrokenPipe {
+        std::process::exit(BROKEN_PIPE_STATUS)
+    }
+    eprintln!("error: writing standard output: {error}");
+    std::process::exit(1)
+}
