@@ -569,12 +569,42 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
     let stdout = text(&dry.stdout);
     assert!(dry.status.success(), "{stdout}{}", text(&dry.stderr));
     assert!(stdout.contains("5 batch scripts"), "{stdout}");
-    assert!(
-        stdout.contains(
-            "train=$(sbatch --parsable --dependency=afterok:$collect:$per_task \
-             --kill-on-invalid-dep=yes"
-        ),
-        "{stdout}"
+    // Each job on its own, after exactly the jobs it needs: a training waits for its seed's
+    // per-task models only, not for the other seed's.
+    let sbatch = |job: &str| {
+        stdout
+            .lines()
+            .find_map(|l| {
+                l.trim()
+                    .strip_prefix(&format!("{job}=$(sbatch --parsable "))
+            })
+            .unwrap_or_else(|| panic!("{job} submitted in:\n{stdout}"))
+            .to_string()
+    };
+    let script_path = |stage: &str| root.join("slurm").join(format!("{stage}.sbatch"));
+    assert_eq!(
+        sbatch("collect_cheetah_walk_task1"),
+        format!("--array=1 {})", script_path("collect").display())
+    );
+    assert_eq!(
+        sbatch("per_task_cheetah_walk_seed1"),
+        format!(
+            "--array=1 --dependency=afterok:$collect_cheetah_walk_task0:$collect_cheetah_walk_task1 \
+             --kill-on-invalid-dep=yes {})",
+            script_path("per-task").display()
+        )
+    );
+    assert_eq!(
+        sbatch("train_cheetah_walk_costa_seed1"),
+        format!(
+            "--array=1 --dependency=afterok:$per_task_cheetah_walk_seed1 --kill-on-invalid-dep=yes {})",
+            script_path("train").display()
+        )
+    );
+    assert_eq!(
+        stdout.matches("=$(sbatch ").count(),
+        9,
+        "one submission per job: {stdout}"
     );
     let script = |stage: &str| {
         std::fs::read_to_string(root.join("slurm").join(format!("{stage}.sbatch"))).unwrap()
@@ -615,7 +645,7 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
         text(&submitted.stderr)
     );
     assert!(
-        stdout.contains("train     job ") && stdout.contains(": array of 2"),
+        stdout.contains("train     2 jobs: ") && stdout.contains("adapt     2 jobs: "),
         "{stdout}"
     );
     let finished = cluster.wait_idle(std::time::Duration::from_secs(900));
@@ -670,6 +700,42 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
         again.contains("nothing to submit: every job is done"),
         "{again}"
     );
+
+    // A failed job cancels its dependants only: seed 1's training fails (its run directory
+    // belongs to other settings), seed 0's adaptation still runs.
+    let failing_root = dir.join("failing");
+    let failing = grid_file(&dir.join("cluster"), &failing_root, SMOKE);
+    let seed1 = failing_root.join("runs/smoke/cheetah-walk/costa/seed1");
+    std::fs::create_dir_all(&seed1).unwrap();
+    std::fs::write(seed1.join("config.toml"), "[run]\nenv = \"other\"\n").unwrap();
+    let submitted = cluster
+        .command(env!("CARGO_BIN_EXE_grid"))
+        .arg("slurm")
+        .arg(&failing)
+        .args(["--cpus-per-job", &cpus])
+        .output()
+        .unwrap();
+    assert!(submitted.status.success(), "{}", text(&submitted.stderr));
+    assert!(
+        cluster.wait_idle(std::time::Duration::from_secs(900)),
+        "the failing grid did not finish within 15 min"
+    );
+    let status = text(
+        &cluster
+            .command(env!("CARGO_BIN_EXE_grid"))
+            .arg("status")
+            .arg(&failing)
+            .output()
+            .unwrap()
+            .stdout,
+    );
+    assert!(
+        status.contains("9 jobs: done 6, running 0, failed 1, interrupted 0, pending 2"),
+        "{status}"
+    );
+    assert!(failing_root
+        .join("runs/smoke/cheetah-walk/costa/seed0/adapt.json")
+        .is_file());
 }
 
 #[test]

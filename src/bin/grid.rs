@@ -5,7 +5,7 @@
 use clap::{Parser, Subcommand};
 use costa::grid::estimate::{self, RatesFile};
 use costa::grid::{self, local::Outcome, slurm, slurm::SlurmOptions, GridError, JobState, Plan};
-use costa::outln;
+use costa::{out, outln};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -68,11 +68,6 @@ fn main() -> ExitCode {
 }
 
 /// Writes `text` to stdout; a closed pipe (`grid plan FILE | head`) ends the output quietly.
-fn print_all(text: &str) {
-    use std::io::Write;
-    let _ = std::io::stdout().lock().write_all(text.as_bytes());
-}
-
 /// The directory of this binary, where its siblings (`collect`, `train`, ...) are.
 fn bin_dir() -> PathBuf {
     std::env::current_exe()
@@ -148,7 +143,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                     format!("{hours:.1}"),
                 );
             }
-            print_all(&text);
+            out!("{text}");
             Ok(ExitCode::SUCCESS)
         }
         Command::Run { file, jobs } => {
@@ -225,30 +220,44 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
             );
             if scripts.is_empty() {
                 text.push_str("nothing to submit: every job is done\n");
-                print_all(&text);
+                out!("{text}");
                 return Ok(ExitCode::SUCCESS);
             }
+            let submissions = slurm::submissions(&plan, &done, &scripts);
             if dry_run {
-                // Each stage's job id stands as its shell variable.
-                let names: Vec<String> = scripts
-                    .iter()
-                    .map(|s| format!("${}", s.stage.name().replace('-', "_")))
-                    .collect();
-                for (k, script) in scripts.iter().enumerate() {
-                    let args = slurm::sbatch_args(script, &names[..k]).join(" ");
-                    let _ = writeln!(text, "  {}=$(sbatch {args})", &names[k][1..]);
+                // Each job's Slurm id stands as a shell variable named after the job.
+                for sub in &submissions {
+                    let after: Vec<String> = sub
+                        .after
+                        .iter()
+                        .map(|&d| format!("${}", slurm::variable(&plan, d)))
+                        .collect();
+                    let args =
+                        slurm::sbatch_args(&scripts[sub.script].path, sub.task, &after).join(" ");
+                    let _ = writeln!(
+                        text,
+                        "  {}=$(sbatch {args})",
+                        slurm::variable(&plan, sub.job)
+                    );
                 }
                 text.push_str("dry run: nothing submitted\n");
-                print_all(&text);
+                out!("{text}");
                 return Ok(ExitCode::SUCCESS);
             }
-            let ids = slurm::submit(&scripts)?;
-            for (script, id) in scripts.iter().zip(&ids) {
+            let ids = slurm::submit(&scripts, &submissions)?;
+            for (k, script) in scripts.iter().enumerate() {
+                let stage_ids: Vec<&str> = submissions
+                    .iter()
+                    .zip(&ids)
+                    .filter(|(sub, _)| sub.script == k)
+                    .map(|(_, id)| id.as_str())
+                    .collect();
                 let _ = writeln!(
                     text,
-                    "  {:<9} job {id}: array of {} ({})",
+                    "  {:<9} {} jobs: {} ({})",
                     script.stage.name(),
-                    script.jobs.len(),
+                    stage_ids.len(),
+                    stage_ids.join(" "),
                     script.path.display()
                 );
             }
@@ -258,7 +267,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                 file.display(),
                 plan.grid.log_dir().display()
             );
-            print_all(&text);
+            out!("{text}");
             Ok(ExitCode::SUCCESS)
         }
         Command::Status { file } => {
@@ -292,7 +301,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                 n(&|s| *s == JobState::Interrupted),
                 n(&|s| *s == JobState::Pending)
             );
-            print_all(&lines);
+            out!("{lines}");
             Ok(ExitCode::SUCCESS)
         }
     }

@@ -1,6 +1,8 @@
 //! `grid slurm`: a plan's jobs as one Slurm batch script per stage, a job array over the
-//! stage's jobs that are not done, each stage submitted with `--dependency=afterok` on every
-//! stage submitted before it. A task of an array runs exactly the command `grid run` would,
+//! stage's jobs that are not done. Each job is submitted on its own, as its task of its
+//! stage's array (`--array=K`), with `--dependency=afterok` on exactly the jobs it needs that
+//! are not done: a job starts as soon as its own inputs are ready, as under `grid run`, and a
+//! failed job cancels its dependants only. A task runs exactly the command `grid run` would,
 //! into the same log, between the same marker lines.
 
 use super::{GridError, Plan, Stage, EXIT_MARK, LOG_MARK, PID_MARK, SLURM_MARK};
@@ -136,22 +138,88 @@ exit "$status"
     s
 }
 
-/// The `sbatch` arguments that submit `script` after the stages `after` (their job ids).
-pub fn sbatch_args(script: &StageScript, after: &[String]) -> Vec<String> {
-    let mut args = vec!["--parsable".to_string()];
+/// One job's submission: task `task` of `scripts[script]`'s array, after the plan's jobs
+/// `after` (the ones it needs that are not done).
+#[derive(Debug, Clone)]
+pub struct Submission {
+    /// The plan's job.
+    pub job: usize,
+    pub script: usize,
+    pub task: usize,
+    pub after: Vec<usize>,
+}
+
+/// Every job of `scripts` as its own submission, in plan order (a job's dependencies come
+/// before it in the plan, so they are submitted first).
+pub fn submissions(plan: &Plan, done: &[bool], scripts: &[StageScript]) -> Vec<Submission> {
+    let mut out: Vec<Submission> = scripts
+        .iter()
+        .enumerate()
+        .flat_map(|(script, s)| {
+            s.jobs
+                .iter()
+                .enumerate()
+                .map(move |(task, &job)| Submission {
+                    job,
+                    script,
+                    task,
+                    after: plan.jobs[job]
+                        .deps
+                        .iter()
+                        .copied()
+                        .filter(|&d| !done[d])
+                        .collect(),
+                })
+        })
+        .collect();
+    out.sort_by_key(|s| s.job);
+    out
+}
+
+/// The `sbatch` arguments that submit task `task` of `script` after the jobs `after` (their
+/// Slurm job ids, or shell variables standing for them).
+pub fn sbatch_args(script: &Path, task: usize, after: &[String]) -> Vec<String> {
+    let mut args = vec!["--parsable".to_string(), format!("--array={task}")];
     if !after.is_empty() {
         args.push(format!("--dependency=afterok:{}", after.join(":")));
         args.push("--kill-on-invalid-dep=yes".into());
     }
-    args.push(script.path.display().to_string());
+    args.push(script.display().to_string());
     args
 }
 
-/// Submits `scripts` in order, each after every one before it; returns their job ids.
-pub fn submit(scripts: &[StageScript]) -> Result<Vec<String>, GridError> {
-    let mut ids: Vec<String> = Vec::new();
-    for script in scripts {
-        let args = sbatch_args(script, &ids);
+/// `job`'s id as a shell variable name (for a dry run's lines).
+pub fn variable(plan: &Plan, job: usize) -> String {
+    plan.jobs[job]
+        .id
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect()
+}
+
+/// Submits `submissions` in order; returns their Slurm job ids, in the same order.
+pub fn submit(
+    scripts: &[StageScript],
+    submissions: &[Submission],
+) -> Result<Vec<String>, GridError> {
+    let mut ids: Vec<String> = Vec::with_capacity(submissions.len());
+    let mut id_of: std::collections::HashMap<usize, usize> = Default::default();
+    for sub in submissions {
+        let path = &scripts[sub.script].path;
+        let after = sub
+            .after
+            .iter()
+            .map(|d| {
+                id_of
+                    .get(d)
+                    .map(|&k| ids[k].clone())
+                    .ok_or_else(|| GridError::Io {
+                        path: path.clone(),
+                        message: format!("job {} needs job {d}, not submitted before it", sub.job),
+                    })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let args = sbatch_args(path, sub.task, &after);
         let out = Command::new("sbatch")
             .args(&args)
             .output()
@@ -161,15 +229,16 @@ pub fn submit(scripts: &[StageScript]) -> Result<Vec<String>, GridError> {
             })?;
         if !out.status.success() {
             return Err(GridError::Io {
-                path: script.path.clone(),
+                path: path.clone(),
                 message: format!(
-                    "sbatch failed ({}): {}{}",
+                    "sbatch failed ({}) for task {}: {}{}",
                     out.status,
+                    sub.task,
                     String::from_utf8_lossy(&out.stderr).trim(),
                     if ids.is_empty() {
                         String::new()
                     } else {
-                        format!("; stages already submitted: {}", ids.join(", "))
+                        format!("; jobs already submitted: {}", ids.join(", "))
                     }
                 ),
             });
@@ -179,10 +248,11 @@ pub fn submit(scripts: &[StageScript]) -> Result<Vec<String>, GridError> {
         let id = text.trim().split(';').next().unwrap_or("").to_string();
         if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
             return Err(GridError::Io {
-                path: script.path.clone(),
+                path: path.clone(),
                 message: format!("sbatch printed no job id: `{}`", text.trim()),
             });
         }
+        id_of.insert(sub.job, ids.len());
         ids.push(id);
     }
     Ok(ids)
