@@ -3,13 +3,29 @@
 mod common;
 
 use common::{project_copy, temp_dir};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
-fn envs(args: &[&str]) -> Output {
+fn envs<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_envs"))
         .args(args)
         .output()
         .expect("envs runs")
+}
+
+/// `envs replay`'s arguments: `actions` from the state in `init` on `task` of `env`.
+fn replay_args(env: &str, task: &str, init: &Path, actions: &Path) -> Vec<String> {
+    let path = |p: &Path| p.to_str().unwrap().to_string();
+    ["replay", "--env", env, "--task", task]
+        .map(String::from)
+        .into_iter()
+        .chain([
+            "--init".into(),
+            path(init),
+            "--actions".into(),
+            path(actions),
+        ])
+        .collect()
 }
 
 fn text(bytes: &[u8]) -> String {
@@ -125,17 +141,7 @@ fn replay_reproduces_a_recorded_rollout_byte_for_byte() {
     for k in 0..2 {
         let init = dir.join(format!("episode{k}_init.json"));
         let actions = dir.join(format!("episode{k}_actions.csv"));
-        let out = envs(&[
-            "replay",
-            "--env",
-            "ant-goal",
-            "--task",
-            "2",
-            "--init",
-            init.to_str().unwrap(),
-            "--actions",
-            actions.to_str().unwrap(),
-        ]);
+        let out = envs(&replay_args("ant-goal", "2", &init, &actions));
         assert!(out.status.success(), "{}", text(&out.stderr));
         let expected = std::fs::read_to_string(dir.join(format!("episode{k}_steps.csv"))).unwrap();
         let replayed = text(&out.stdout);
@@ -158,17 +164,12 @@ fn replay_stops_after_a_termination() {
     let state = serde_json::json!({"qpos": qpos, "qvel": vec![0.0; 14]});
     std::fs::write(dir.join("init.json"), state.to_string()).unwrap();
     std::fs::write(dir.join("actions.csv"), "0,0,0,0,0,0,0,0\n".repeat(5)).unwrap();
-    let out = envs(&[
-        "replay",
-        "--env",
+    let out = envs(&replay_args(
         "ant-dir",
-        "--task",
         "0",
-        "--init",
-        dir.join("init.json").to_str().unwrap(),
-        "--actions",
-        dir.join("actions.csv").to_str().unwrap(),
-    ]);
+        &dir.join("init.json"),
+        &dir.join("actions.csv"),
+    ));
     assert!(out.status.success(), "{}", text(&out.stderr));
     let stdout = text(&out.stdout);
     let rows: Vec<&str> = stdout.lines().skip(1).collect();
@@ -178,7 +179,7 @@ fn replay_stops_after_a_termination() {
 }
 
 /// `envs` with its standard output going to `stdout`, stderr captured.
-fn envs_into(args: &[&str], stdout: impl Into<Stdio>) -> Output {
+fn envs_into<S: AsRef<std::ffi::OsStr>>(args: &[S], stdout: impl Into<Stdio>) -> Output {
     Command::new(env!("CARGO_BIN_EXE_envs"))
         .args(args)
         .stdout(stdout)
@@ -193,18 +194,8 @@ fn a_reader_that_has_gone_ends_the_output_quietly_and_a_full_disk_is_an_error() 
     std::fs::write(dir.join("init.json"), state.to_string()).unwrap();
     std::fs::write(dir.join("actions.csv"), "0,0,0,0,0,0\n".repeat(3)).unwrap();
     let (init, actions) = (dir.join("init.json"), dir.join("actions.csv"));
-    let replay = [
-        "replay",
-        "--env",
-        "cheetah-vel",
-        "--task",
-        "0",
-        "--init",
-        init.to_str().unwrap(),
-        "--actions",
-        actions.to_str().unwrap(),
-    ];
-    for args in [&["list"][..], &replay[..]] {
+    let replay = replay_args("cheetah-vel", "0", &init, &actions);
+    for args in [&vec!["list".to_string()], &replay] {
         // A pipe whose reading end is already closed: every write fails with EPIPE.
         let (reader, writer) = std::io::pipe().unwrap();
         drop(reader);
@@ -267,17 +258,7 @@ fn replay_rejects_bad_inputs_naming_the_file() {
         };
         let actions = dir.join(format!("actions{i}.csv"));
         std::fs::write(&actions, actions_text).unwrap();
-        let out = envs(&[
-            "replay",
-            "--env",
-            "cheetah-vel",
-            "--task",
-            "0",
-            "--init",
-            init.to_str().unwrap(),
-            "--actions",
-            actions.to_str().unwrap(),
-        ]);
+        let out = envs(&replay_args("cheetah-vel", "0", &init, &actions));
         assert_eq!(out.status.code(), Some(1));
         let err = text(&out.stderr);
         let named = if init_name.is_empty() {
