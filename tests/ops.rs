@@ -196,3 +196,99 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
         }
     }
 }
+
+/// Eq. 3's pooling as candle's graph: x (groups n, d + 1) -> (groups, d).
+fn graph_attention_pool(x: &Tensor, groups: usize) -> Tensor {
+    let (rows, cols) = x.dims2().unwrap();
+    let (n, d) = (rows / groups, cols - 1);
+    let values = x.narrow(1, 0, d).unwrap().reshape((groups, n, d)).unwrap();
+    let logits = x.narrow(1, d, 1).unwrap().reshape((groups, n)).unwrap();
+    let weights = candle_nn::ops::softmax(&logits, 1)
+        .unwrap()
+        .unsqueeze(2)
+        .unwrap();
+    values.broadcast_mul(&weights).unwrap().sum(1).unwrap()
+}
+
+#[test]
+fn fused_attention_pooling_matches_the_graph_and_its_boundary_cases() {
+    let dev = &Device::Cpu;
+    // 3 groups of 5 rows of 4 values and a logit; one logit of 80 (exp overflows without the
+    // max shift) makes its group's weight one-hot.
+    let (groups, n, d) = (3, 5, 4);
+    let mut data: Vec<f32> = (0..groups * n * (d + 1))
+        .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+        .collect();
+    data[2 * n * (d + 1) + 2 * (d + 1) + d] = 80.0;
+    let x = Var::from_tensor(&Tensor::from_vec(data, (groups * n, d + 1), dev).unwrap()).unwrap();
+    // A weighting of the outputs, so that every output's gradient differs.
+    let mix = Tensor::from_vec(
+        (0..groups * d)
+            .map(|i| 0.5 + i as f32 / 3.0)
+            .collect::<Vec<_>>(),
+        (groups, d),
+        dev,
+    )
+    .unwrap();
+    let run = |pool: &dyn Fn(&Tensor) -> Tensor| {
+        let z = pool(x.as_tensor());
+        let grads = (&z * &mix).unwrap().sum_all().unwrap().backward().unwrap();
+        let g = grads.get(x.as_tensor()).unwrap().flatten_all().unwrap();
+        (
+            z.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            g.to_vec1::<f32>().unwrap(),
+        )
+    };
+    let (fused, fused_grad) = run(&|x| ops::attention_pool(x, groups).unwrap());
+    let (graph, graph_grad) = run(&|x| graph_attention_pool(x, groups));
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(a, b)| (a - b).abs() <= 1e-5);
+    assert!(close(&fused, &graph), "{fused:?}\n{graph:?}");
+    assert!(
+        close(&fused_grad, &graph_grad),
+        "{fused_grad:?}\n{graph_grad:?}"
+    );
+    // The one-hot group is its row's value, and only that row's values get gradient.
+    let row = |r: usize| {
+        x.as_tensor()
+            .get(2 * n + r)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(&fused[2 * d..], &row(2)[..d]);
+    let group2 = &fused_grad[2 * n * (d + 1)..];
+    for r in 0..n {
+        let g = &group2[r * (d + 1)..(r + 1) * (d + 1)];
+        if r == 2 {
+            assert_eq!(&g[..d], &mix.get(2).unwrap().to_vec1::<f32>().unwrap()[..]);
+        } else {
+            assert!(g.iter().all(|v| v.abs() < 1e-12), "row {r}: {g:?}");
+        }
+    }
+
+    // One row per group: the value itself, and no gradient for its logit.
+    let single =
+        Var::from_tensor(&Tensor::new(&[[1.0f32, -2.0, 7.0], [3.0, 4.0, -1.0]], dev).unwrap())
+            .unwrap();
+    let z = ops::attention_pool(single.as_tensor(), 2).unwrap();
+    assert_eq!(z.to_vec2::<f32>().unwrap(), [[1.0, -2.0], [3.0, 4.0]]);
+    let g = z.sum_all().unwrap().backward().unwrap();
+    assert_eq!(
+        g.get(single.as_tensor()).unwrap().to_vec2::<f32>().unwrap(),
+        [[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]]
+    );
+    // Equal logits: the mean.
+    let equal = Tensor::new(&[[1.0f32, 0.5], [3.0, 0.5]], dev).unwrap();
+    assert_eq!(
+        ops::attention_pool(&equal, 1)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap(),
+        [[2.0]]
+    );
+    // Rows that do not form the groups.
+    let err = ops::attention_pool(&Tensor::zeros((7, 5), DType::F32, dev).unwrap(), 2)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("7 x 5 rows do not form 2 groups"), "{err}");
+}

@@ -317,3 +317,108 @@ pub fn bias_add(x: &Tensor, b: &Tensor) -> Result<Tensor> {
 pub fn bias_relu(x: &Tensor, b: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op2(b, BiasAct { relu: true })
 }
+
+/// Softmax-weighted pooling of groups of rows (Eq. 3's attention, fused): rows (groups n,
+/// d + 1), each holding a value (its first d columns) and a logit (its last); per group of n
+/// consecutive rows `sum_j softmax(logits)_j value_j`. Forward and backward in one pass each,
+/// without the graph's softmax, broadcast and sum temporaries.
+struct AttentionPool {
+    groups: usize,
+}
+
+/// The pooling of one group: its softmax weights into `weights` (n), the pooled value into
+/// `pooled` (d), from its rows (n x (d + 1)).
+fn pool_group(rows: &[f32], d: usize, weights: &mut [f32], pooled: &mut [f32]) {
+    let logit = |r: &[f32]| r[d];
+    let max = rows
+        .chunks_exact(d + 1)
+        .map(logit)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let mut total = 0.0f32;
+    for (w, r) in weights.iter_mut().zip(rows.chunks_exact(d + 1)) {
+        *w = (logit(r) - max).exp();
+        total += *w;
+    }
+    pooled.iter_mut().for_each(|p| *p = 0.0);
+    for (w, r) in weights.iter_mut().zip(rows.chunks_exact(d + 1)) {
+        *w /= total;
+        for (p, &v) in pooled.iter_mut().zip(&r[..d]) {
+            *p += *w * v;
+        }
+    }
+}
+
+impl AttentionPool {
+    /// Rows per group and value width of a (groups n, d + 1) layout.
+    fn dims(&self, layout: &Layout) -> Result<(usize, usize)> {
+        let (rows, cols) = layout.shape().dims2()?;
+        if self.groups == 0 || rows % self.groups != 0 || cols < 2 {
+            return Err(candle_core::Error::Msg(format!(
+                "attention pooling: {rows} x {cols} rows do not form {} groups of values and a logit",
+                self.groups
+            )));
+        }
+        Ok((rows / self.groups, cols - 1))
+    }
+}
+
+impl CustomOp1 for AttentionPool {
+    fn name(&self) -> &'static str {
+        "attention-pool"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, d) = self.dims(layout)?;
+        let CpuStorage::F32(x) = storage else {
+            return Err(candle_core::Error::Msg(
+                "attention pooling: dtype must be f32".into(),
+            ));
+        };
+        let x = contiguous(x, layout, "attention pooling")?;
+        let mut out = vec![0.0f32; self.groups * d];
+        let mut weights = vec![0.0f32; n];
+        for (rows, pooled) in x.chunks_exact(n * (d + 1)).zip(out.chunks_exact_mut(d)) {
+            pool_group(rows, d, &mut weights, pooled);
+        }
+        Ok((CpuStorage::F32(out), Shape::from((self.groups, d))))
+    }
+
+    /// With w the weights, z the pooled value and g its gradient: value_j gets `w_j g`, logit_j
+    /// gets `w_j (value_j . g - z . g)`.
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let (n, d) = self.dims(arg.layout())?;
+        let x = arg.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let g = grad_res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let z = res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let mut dx = vec![0.0f32; x.len()];
+        let mut weights = vec![0.0f32; n];
+        let mut pooled = vec![0.0f32; d];
+        let groups = x
+            .chunks_exact(n * (d + 1))
+            .zip(dx.chunks_exact_mut(n * (d + 1)))
+            .zip(g.chunks_exact(d).zip(z.chunks_exact(d)));
+        for ((rows, d_rows), (g, z)) in groups {
+            pool_group(rows, d, &mut weights, &mut pooled);
+            let mean_score: f32 = z.iter().zip(g).map(|(z, g)| z * g).sum();
+            for ((w, r), dr) in weights
+                .iter()
+                .zip(rows.chunks_exact(d + 1))
+                .zip(d_rows.chunks_exact_mut(d + 1))
+            {
+                let mut score = 0.0f32;
+                for ((dv, &v), &gk) in dr[..d].iter_mut().zip(&r[..d]).zip(g) {
+                    *dv = w * gk;
+                    score += v * gk;
+                }
+                dr[d] = w * (score - mean_score);
+            }
+        }
+        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+    }
+}
+
+/// Eq. 3's attention over groups of rows, fused: `x` (groups n, d + 1) f32, each row a value
+/// (d) and a logit -> (groups, d), per group `sum_j softmax(logits)_j value_j`.
+pub fn attention_pool(x: &Tensor, groups: usize) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(AttentionPool { groups })
+}

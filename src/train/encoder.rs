@@ -221,10 +221,12 @@ pub fn encoder_step(
         })
         .collect();
     let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
-        indices[task]
+        let contexts: Vec<Vec<f32>> = indices[task]
             .iter()
-            .flat_map(|ix| context::context_rows(&datasets[task], ix, costs))
-            .collect()
+            .map(|ix| context::context_rows(&datasets[task], ix, costs))
+            .collect();
+        // One copy per context: a flat_map would move the values one by one.
+        contexts.concat()
     };
     let contexts: Vec<Vec<f32>> = (0..datasets.len())
         .map(|t| rows(t, &datasets[t].costs))

@@ -7,6 +7,7 @@ use super::{
     EncoderLossConfig, EncoderLosses, MetaBatchShape,
 };
 use crate::data::context::{set_costs, split_rows, transition_width};
+use crate::nn::ops::attention_pool;
 use crate::nn::parallel::{run_tasks, shard_ranges, summed_grads, Task};
 use crate::nn::whole::WeightGrads;
 use crate::nn::Mlp;
@@ -53,18 +54,13 @@ impl AttentionEncoder {
         })
     }
 
-    /// Per-transition values (B, n, latent) and attention logits (B, n), each network run by
-    /// `run` on rows (B n, width).
-    fn values_and_logits_with(
-        &self,
-        contexts: &Tensor,
-        run: &mut dyn FnMut(&Mlp, &Tensor) -> Result<Tensor>,
-    ) -> Result<(Tensor, Tensor)> {
+    /// Per-transition values (B, n, latent) and attention logits (B, n).
+    fn values_and_logits(&self, contexts: &Tensor) -> Result<(Tensor, Tensor)> {
         let (b, n, width) = contexts.dims3()?;
         let flat = contexts.reshape((b * n, width))?;
-        let out = run(&self.value, &flat)?;
+        let out = self.value.forward(&flat)?;
         let (values, logits) = match &self.weight {
-            Some(weight) => (out, run(weight, &flat)?),
+            Some(weight) => (out, weight.forward(&flat)?),
             None => (
                 out.narrow(D::Minus1, 0, self.latent)?,
                 out.narrow(D::Minus1, self.latent, 1)?,
@@ -76,31 +72,39 @@ impl AttentionEncoder {
         ))
     }
 
-    fn values_and_logits(&self, contexts: &Tensor) -> Result<(Tensor, Tensor)> {
-        self.values_and_logits_with(contexts, &mut |net, x| net.forward(x))
-    }
-
     /// Eq. 3 from values and logits: contexts (B, n, width) -> (B, latent).
     fn embed(&self, (values, logits): (Tensor, Tensor)) -> Result<Tensor> {
         let weights = candle_nn::ops::softmax(&logits, D::Minus1)?.unsqueeze(D::Minus1)?;
-        let z = values.broadcast_mul(&weights)?.sum(1)?;
+        self.squash(values.broadcast_mul(&weights)?.sum(1)?)
+    }
+
+    /// The shared trunk's tanh on z.
+    fn squash(&self, z: Tensor) -> Result<Tensor> {
         match self.weight {
             Some(_) => Ok(z),
             None => z.tanh(),
         }
     }
 
-    /// [`ContextEncoder::encode`] with each network as one whole-network node
-    /// ([`Mlp::forward_whole`]): the embeddings (B, latent), and per network its weights'
-    /// gradients, which the loss's backward pass fills ([`AttentionEncoder::add_grads`]).
+    /// [`ContextEncoder::encode`] of float32 contexts with each network as one whole-network
+    /// node ([`Mlp::forward_whole`]) and the attention fused ([`attention_pool`]): the
+    /// embeddings (B, latent), and per network its weights' gradients, which the loss's
+    /// backward pass fills ([`AttentionEncoder::add_grads`]).
     pub fn encode_whole(&self, contexts: &Tensor) -> Result<(Tensor, Vec<WeightGrads>)> {
-        let mut grads = Vec::new();
-        let parts = self.values_and_logits_with(contexts, &mut |net, x| {
-            let (out, g) = net.forward_whole(x, true)?;
-            grads.push(g);
-            Ok(out)
-        })?;
-        Ok((self.embed(parts)?, grads))
+        let (b, n, width) = contexts.dims3()?;
+        let flat = contexts.reshape((b * n, width))?;
+        let (out, value_grads) = self.value.forward_whole(&flat, true)?;
+        let mut grads = vec![value_grads];
+        // Rows of values with their logit last: the shared trunk's output as it is.
+        let rows = match &self.weight {
+            Some(weight) => {
+                let (logits, weight_grads) = weight.forward_whole(&flat, true)?;
+                grads.push(weight_grads);
+                Tensor::cat(&[&out, &logits], D::Minus1)?
+            }
+            None => out,
+        };
+        Ok((self.squash(attention_pool(&rows, b)?)?, grads))
     }
 
     /// Adds the gradients of [`AttentionEncoder::encode_whole`] to `store`.
