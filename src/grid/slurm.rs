@@ -144,8 +144,11 @@ exit "$status"
 pub struct Submission {
     /// The plan's job.
     pub job: usize,
+    /// Its stage's script, an index into the scripts.
     pub script: usize,
+    /// Its task in that script's array.
     pub task: usize,
+    /// The plan's jobs it waits for.
     pub after: Vec<usize>,
 }
 
