@@ -1,8 +1,11 @@
-//! The binaries' standard output. `println!` panics when its reader has gone away (`envs list
-//! | head -1`); [`outln!`](crate::outln) and [`out!`](crate::out) end the process quietly
-//! instead, with the status a shell reports for a program stopped by SIGPIPE, and turn any
-//! other write error into a one-line message and status 1. The binaries print their
+//! The binaries' standard output and error. `println!` panics when its reader has gone away
+//! (`envs list | head -1`); [`outln!`](crate::outln) and [`out!`](crate::out) end the process
+//! quietly instead, with the status a shell reports for a program stopped by SIGPIPE, and turn
+//! any other write error into a one-line message and status 1. The binaries print their
 //! summaries after their files are written (atomically), so stopping there loses nothing.
+//! `eprintln!` panics the same way; [`errln!`](crate::errln) drops a line that standard error
+//! cannot take (there is nowhere left to say so), so a closed stderr neither stops a long run
+//! nor turns an error's status 1 into a panic's 101.
 
 use std::io::Write;
 
@@ -29,6 +32,19 @@ macro_rules! out {
     };
 }
 
+/// `eprintln!` that drops the line when standard error cannot take it (see the module).
+#[macro_export]
+macro_rules! errln {
+    ($($arg:tt)*) => {
+        $crate::output::emit_error(format_args!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+/// Writes `args` to standard error, dropping them if that fails (see the module).
+pub fn emit_error(args: std::fmt::Arguments) {
+    let _ = std::io::stderr().lock().write_fmt(args);
+}
+
 /// Writes `args` to standard output; on failure ends the process (see the module).
 pub fn emit(args: std::fmt::Arguments) {
     let mut stdout = std::io::stdout().lock();
@@ -43,6 +59,6 @@ pub fn exit_on(error: std::io::Error) -> ! {
     if error.kind() == std::io::ErrorKind::BrokenPipe {
         std::process::exit(BROKEN_PIPE_STATUS)
     }
-    eprintln!("error: writing standard output: {error}");
+    crate::errln!("error: writing standard output: {error}");
     std::process::exit(1)
 }

@@ -119,7 +119,7 @@ impl StageBar {
                     .is_none_or(|t| now.duration_since(t) >= HEADLESS_INTERVAL);
                 if due || l.pos >= l.len {
                     l.last_line = Some(now);
-                    eprintln!("{}", headless_line(&self.stage, l, now));
+                    crate::errln!("{}", headless_line(&self.stage, l, now));
                 }
             }),
         }

@@ -219,6 +219,34 @@ fn a_reader_that_has_gone_ends_the_output_quietly_and_a_full_disk_is_an_error() 
 }
 
 #[test]
+fn an_error_with_standard_error_closed_is_still_status_1() {
+    let dir = temp_dir("closed-stderr");
+    let args = replay_args(
+        "cheetah-vel",
+        "0",
+        &dir.join("missing.json"),
+        &dir.join("missing.csv"),
+    );
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let status = Command::new(env!("CARGO_BIN_EXE_envs"))
+        .args(&args)
+        .stdout(Stdio::null())
+        .stderr(writer)
+        .status()
+        .unwrap();
+    assert_eq!(status.code(), Some(1), "not a panic's 101");
+    // The same error, readable, names the file.
+    let out = envs(&args);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        text(&out.stderr).contains("missing.json"),
+        "{}",
+        text(&out.stderr)
+    );
+}
+
+#[test]
 fn replay_rejects_bad_inputs_naming_the_file() {
     let dir = temp_dir("bad");
     let good_init = dir.join("init.json");

@@ -52,7 +52,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             ExitCode::from(1)
         }
     }

@@ -127,7 +127,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             ExitCode::from(if matches!(e, CliError::Usage(_)) {
                 2
             } else {

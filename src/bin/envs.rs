@@ -105,7 +105,7 @@ fn main() -> ExitCode {
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             // A bad choice on the command line is a usage error, like clap's own.
             let usage = matches!(
                 e,

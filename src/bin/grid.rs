@@ -61,7 +61,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             ExitCode::from(1)
         }
     }

@@ -26,7 +26,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             ExitCode::from(1)
         }
     }

@@ -99,7 +99,7 @@ fn main() -> ExitCode {
     match run(cli, threads) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}");
+            costa::errln!("error: {e}");
             ExitCode::from(if matches!(e, CliError::Usage(_)) {
                 2
             } else {

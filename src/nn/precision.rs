@@ -55,7 +55,7 @@ impl Precision {
             Ok(()) if !dnnl::bf16_native() && emulation_allowed() => {
                 static EMULATED: Once = Once::new();
                 EMULATED.call_once(|| {
-                    eprintln!(
+                    crate::errln!(
                         "notice: {EMULATE_BF16}=1: this CPU has no bf16 instructions (ISA {}); \
                          running oneDNN's emulated bf16 (bf16 numerics, slower than float32)",
                         dnnl::effective_isa()
@@ -73,7 +73,7 @@ impl Precision {
         match missing {
             Some(why) => {
                 static NOTICE: Once = Once::new();
-                NOTICE.call_once(|| eprintln!("notice: {why}; running in float32"));
+                NOTICE.call_once(|| crate::errln!("notice: {why}; running in float32"));
                 Precision::Fp32
             }
             None => self,
