@@ -326,9 +326,8 @@ struct AttentionPool {
     groups: usize,
 }
 
-/// The pooling of one group: its softmax weights into `weights` (n), the pooled value into
-/// `pooled` (d), from its rows (n x (d + 1)).
-fn pool_group(rows: &[f32], d: usize, weights: &mut [f32], pooled: &mut [f32]) {
+/// The softmax of one group's logits into `weights` (n), from its rows (n x (d + 1)).
+fn group_weights(rows: &[f32], d: usize, weights: &mut [f32]) {
     let logit = |r: &[f32]| r[d];
     let max = rows
         .chunks_exact(d + 1)
@@ -339,13 +338,7 @@ fn pool_group(rows: &[f32], d: usize, weights: &mut [f32], pooled: &mut [f32]) {
         *w = (logit(r) - max).exp();
         total += *w;
     }
-    pooled.iter_mut().for_each(|p| *p = 0.0);
-    for (w, r) in weights.iter_mut().zip(rows.chunks_exact(d + 1)) {
-        *w /= total;
-        for (p, &v) in pooled.iter_mut().zip(&r[..d]) {
-            *p += *w * v;
-        }
-    }
+    weights.iter_mut().for_each(|w| *w /= total);
 }
 
 impl AttentionPool {
@@ -378,7 +371,12 @@ impl CustomOp1 for AttentionPool {
         let mut out = vec![0.0f32; self.groups * d];
         let mut weights = vec![0.0f32; n];
         for (rows, pooled) in x.chunks_exact(n * (d + 1)).zip(out.chunks_exact_mut(d)) {
-            pool_group(rows, d, &mut weights, pooled);
+            group_weights(rows, d, &mut weights);
+            for (w, r) in weights.iter().zip(rows.chunks_exact(d + 1)) {
+                for (p, &v) in pooled.iter_mut().zip(&r[..d]) {
+                    *p += w * v;
+                }
+            }
         }
         Ok((CpuStorage::F32(out), Shape::from((self.groups, d))))
     }
@@ -392,13 +390,12 @@ impl CustomOp1 for AttentionPool {
         let z = res.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         let mut dx = vec![0.0f32; x.len()];
         let mut weights = vec![0.0f32; n];
-        let mut pooled = vec![0.0f32; d];
         let groups = x
             .chunks_exact(n * (d + 1))
             .zip(dx.chunks_exact_mut(n * (d + 1)))
             .zip(g.chunks_exact(d).zip(z.chunks_exact(d)));
         for ((rows, d_rows), (g, z)) in groups {
-            pool_group(rows, d, &mut weights, &mut pooled);
+            group_weights(rows, d, &mut weights);
             let mean_score: f32 = z.iter().zip(g).map(|(z, g)| z * g).sum();
             for ((w, r), dr) in weights
                 .iter()

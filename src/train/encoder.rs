@@ -212,22 +212,14 @@ pub fn encoder_step(
         obs_dim: datasets[0].obs_dim,
         act_dim: datasets[0].act_dim,
     };
-    let indices: Vec<Vec<Vec<usize>>> = datasets
+    // Per task its meta_batch contexts' transitions, one context after another (the same
+    // draws as one context at a time).
+    let indices: Vec<Vec<usize>> = datasets
         .iter()
-        .map(|d| {
-            (0..cfg.meta_batch)
-                .map(|_| context::sample_indices(d.len(), cfg.context_size, rng))
-                .collect()
-        })
+        .map(|d| context::sample_indices(d.len(), cfg.meta_batch * cfg.context_size, rng))
         .collect();
-    let rows = |task: usize, costs: &[f32]| -> Vec<f32> {
-        let contexts: Vec<Vec<f32>> = indices[task]
-            .iter()
-            .map(|ix| context::context_rows(&datasets[task], ix, costs))
-            .collect();
-        // One copy per context: a flat_map would move the values one by one.
-        contexts.concat()
-    };
+    let rows =
+        |task: usize, costs: &[f32]| context::context_rows(&datasets[task], &indices[task], costs);
     let contexts: Vec<Vec<f32>> = (0..datasets.len())
         .map(|t| rows(t, &datasets[t].costs))
         .collect();
