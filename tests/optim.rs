@@ -59,6 +59,57 @@ fn adamw_decays_weights_decoupled_from_the_gradient() {
 }
 
 #[test]
+fn a_long_parameter_steps_value_by_value_as_the_formulas_say() {
+    // 37 values: the AVX-512 loop's 8-wide body and its remainder; AdamW, three steps of
+    // gradients that change sign and size. Each value is the formulas' float64 arithmetic
+    // rounded to float32 once, exactly.
+    let start: Vec<f32> = (0..37).map(|i| (i as f32 - 18.0) * 0.37).collect();
+    let p = var(&start);
+    let (lr, wd) = (0.05, 0.01);
+    let mut opt = Adam::with_weight_decay(std::slice::from_ref(&p), lr, wd);
+    let mut want: Vec<f32> = start.clone();
+    let (mut m, mut v) = (vec![0.0f64; 37], vec![0.0f64; 37]);
+    for t in 1..=3 {
+        let g: Vec<f32> = (0..37)
+            .map(|i| ((i * 7 + t * 3) % 11) as f32 - 5.0 + 0.125 * t as f32)
+            .collect();
+        let mut grads = candle_core::backprop::GradStore::default();
+        grads.insert(
+            p.as_tensor(),
+            Tensor::new(g.as_slice(), &Device::Cpu).unwrap(),
+        );
+        opt.step(std::slice::from_ref(&p), &grads).unwrap();
+        let (c1, c2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
+        for i in 0..37 {
+            let (g, mut x) = (g[i] as f64, want[i] as f64);
+            x -= lr * wd * x;
+            m[i] = 0.9 * m[i] + (1.0 - 0.9) * g;
+            v[i] = 0.999 * v[i] + (1.0 - 0.999) * g * g;
+            x -= lr * (m[i] / c1) / ((v[i] / c2).sqrt() + 1e-8);
+            want[i] = x as f32;
+        }
+        assert_eq!(values(&p), want, "step {t}");
+    }
+}
+
+#[test]
+fn a_float64_variable_is_refused_with_its_type() {
+    let p = Var::from_tensor(&Tensor::new(&[1.0f64, 2.0], &Device::Cpu).unwrap()).unwrap();
+    let mut opt = Adam::new(std::slice::from_ref(&p), 0.1);
+    let loss = p.as_tensor().sqr().unwrap().sum_all().unwrap();
+    let err = opt
+        .step(std::slice::from_ref(&p), &loss.backward().unwrap())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("F64") && err.contains("float32"), "{err}");
+    assert_eq!(
+        p.as_tensor().to_vec1::<f64>().unwrap(),
+        [1.0, 2.0],
+        "left as it was"
+    );
+}
+
+#[test]
 fn optimiser_state_round_trips() {
     let p = var(&[1.0, 2.0, 3.0]);
     let mut a = Adam::new(std::slice::from_ref(&p), 0.01);

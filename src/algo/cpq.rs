@@ -4,6 +4,7 @@
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
 use crate::config::check;
+use crate::nn::adam::Adam;
 use crate::nn::parallel::{run_tasks, shard_ranges, summed_grads, Task};
 use crate::nn::{Activation, Mlp};
 use candle_core::{backprop::GradStore, DType, Result, Tensor, Var, D};
@@ -287,11 +288,11 @@ pub struct CpqLearner {
     /// Threads for an update's work: the two row shards' sides, then their four losses each
     /// (1: in turn).
     pub threads: usize,
-    actor_opt: crate::nn::adam::Adam,
+    actor_opt: Adam,
     /// One Adam per reward critic (element-wise, so the same as one over both).
-    reward_opts: [crate::nn::adam::Adam; 2],
-    cost_opt: crate::nn::adam::Adam,
-    alpha_opt: crate::nn::adam::Adam,
+    reward_opts: [Adam; 2],
+    cost_opt: Adam,
+    alpha_opt: Adam,
 }
 
 fn critic_input(x: &Tensor, a: &Tensor) -> Result<Tensor> {
@@ -443,17 +444,14 @@ impl CpqLearner {
         let log_alpha =
             Var::from_tensor(&Tensor::zeros(1, DType::F32, &candle_core::Device::Cpu)?)?;
         Ok(CpqLearner {
-            actor_opt: crate::nn::adam::Adam::new(&actor.net.vars(), config.actor_lr),
+            actor_opt: Adam::new(&actor.net.vars(), config.actor_lr),
             reward_opts: [
-                crate::nn::adam::Adam::new(&critics[0].vars(), config.critic_lr),
-                crate::nn::adam::Adam::new(&critics[1].vars(), config.critic_lr),
+                Adam::new(&critics[0].vars(), config.critic_lr),
+                Adam::new(&critics[1].vars(), config.critic_lr),
             ],
             threads: 1,
-            cost_opt: crate::nn::adam::Adam::new(&critics[2].vars(), config.critic_lr),
-            alpha_opt: crate::nn::adam::Adam::new(
-                std::slice::from_ref(&log_alpha),
-                config.alpha_lr,
-            ),
+            cost_opt: Adam::new(&critics[2].vars(), config.critic_lr),
+            alpha_opt: Adam::new(std::slice::from_ref(&log_alpha), config.alpha_lr),
             actor,
             critics,
             targets,
@@ -710,30 +708,39 @@ impl CpqLearner {
         let masks: Vec<&Tensor> = per_shard.iter().map(|t| &t.mask).collect();
         let mask = Tensor::cat(&masks, 0)?;
 
-        let actor_vars = self.actor.net.vars();
-        self.actor_opt.step(
-            &actor_vars,
-            &summed_grads(&actor_vars, actor.iter().map(|l| &l.grads))?,
-        )?;
         let loss_alpha = temperature_loss(&self.log_alpha, &logp, -(act_dim as f64))?;
         self.alpha_opt.step(
             std::slice::from_ref(&self.log_alpha),
             &loss_alpha.backward()?,
         )?;
-        for (i, parts) in [&reward0, &reward1].into_iter().enumerate() {
-            let vars = self.critics[i].vars();
-            self.reward_opts[i]
-                .step(&vars, &summed_grads(&vars, parts.iter().map(|l| &l.grads))?)?;
-        }
-        let cost_vars = self.critics[2].vars();
-        self.cost_opt.step(
-            &cost_vars,
-            &summed_grads(&cost_vars, cost.iter().map(|l| &l.grads))?,
-        )?;
+        // Each network's optimiser step, then its target's Polyak step: independent of the
+        // other networks', so they run side by side.
         let tau = self.config.tau;
-        for (t, c) in self.targets.iter().zip(&self.critics) {
-            soft_update(&t.vars(), &c.vars(), tau)?;
-        }
+        let step = |opt: &mut Adam, net: &Mlp, parts: &[Loss], target: Option<&Mlp>| {
+            let vars = net.vars();
+            opt.step(&vars, &summed_grads(&vars, parts.iter().map(|l| &l.grads))?)?;
+            match target {
+                Some(t) => soft_update(&t.vars(), &vars, tau),
+                None => Ok(()),
+            }
+        };
+        let CpqLearner {
+            actor: policy,
+            critics: [critic0, critic1, critic2],
+            targets: [target0, target1, target2],
+            actor_opt,
+            reward_opts: [reward_opt0, reward_opt1],
+            cost_opt,
+            threads,
+            ..
+        } = self;
+        let steps: Vec<Task<'_, ()>> = vec![
+            Box::new(|| step(cost_opt, critic2, &cost, Some(target2))),
+            Box::new(|| step(reward_opt0, critic0, &reward0, Some(target0))),
+            Box::new(|| step(reward_opt1, critic1, &reward1, Some(target1))),
+            Box::new(|| step(actor_opt, &policy.net, &actor, None)),
+        ];
+        run_tasks(*threads, steps)?;
         let metrics = CpqMetrics {
             actor_loss: total(&actor)?,
             reward_critic_loss: total(&reward0)? + total(&reward1)?,

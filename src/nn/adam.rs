@@ -2,10 +2,11 @@
 //! moments can be saved and restored: candle's AdamW keeps its state private, and an
 //! interrupted run must resume with the optimiser it had.
 
+use super::dnnl::{adam_update, AdamCoefficients};
 use candle_core::{backprop::GradStore, DType, Device, Result, Tensor, Var};
 use std::collections::HashMap;
 
-/// Adam over a fixed list of variables; one moment pair per variable, stored as f64.
+/// Adam over a fixed list of float32 variables; one moment pair per variable, stored as f64.
 pub struct Adam {
     /// Learning rate.
     pub lr: f64,
@@ -48,34 +49,37 @@ impl Adam {
     }
 
     /// One update of `vars` (the same list, in the same order, as at construction) from the
-    /// gradients in `grads`; a var without a gradient is left as is.
+    /// gradients in `grads`; a var without a gradient is left as is. Every var must be float32
+    /// (else an error, and nothing changes).
     pub fn step(&mut self, vars: &[Var], grads: &GradStore) -> Result<()> {
         assert_eq!(
             vars.len(),
             self.first.len(),
             "Adam built for another var list"
         );
+        if let Some(var) = vars.iter().find(|v| v.dtype() != DType::F32) {
+            candle_core::bail!("Adam: a {:?} variable; it trains float32 ones", var.dtype());
+        }
         self.steps += 1;
         let t = self.steps as i32;
         let (c1, c2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
+        let coefficients = AdamCoefficients {
+            lr: self.lr,
+            weight_decay: self.weight_decay,
+            beta1: self.beta1,
+            beta2: self.beta2,
+            correction1: c1,
+            correction2: c2,
+            eps: self.eps,
+        };
         for ((var, m), v) in vars.iter().zip(&mut self.first).zip(&mut self.second) {
             let Some(grad) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = grad.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
-            let mut p = var
-                .as_tensor()
-                .flatten_all()?
-                .to_dtype(DType::F64)?
-                .to_vec1::<f64>()?;
-            for i in 0..p.len() {
-                p[i] -= self.lr * self.weight_decay * p[i];
-                m[i] = self.beta1 * m[i] + (1.0 - self.beta1) * g[i];
-                v[i] = self.beta2 * v[i] + (1.0 - self.beta2) * g[i] * g[i];
-                p[i] -= self.lr * (m[i] / c1) / ((v[i] / c2).sqrt() + self.eps);
-            }
-            let updated = Tensor::from_vec(p, var.shape(), &Device::Cpu)?.to_dtype(var.dtype())?;
-            var.set(&updated)?;
+            let g = grad.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            adam_update(&mut p, &g, m, v, coefficients);
+            var.set(&Tensor::from_vec(p, var.shape(), &Device::Cpu)?)?;
         }
         Ok(())
     }

@@ -340,6 +340,36 @@ vectorised! {
     }
 }
 
+/// One Adam(W) step's constants: learning rate, decoupled weight decay, the moments' decay
+/// rates, their bias corrections `1 - beta^t`, and the denominator's epsilon.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamCoefficients {
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub correction1: f64,
+    pub correction2: f64,
+    pub eps: f64,
+}
+
+vectorised! {
+    /// One Adam(W) step of float32 parameters `p` from gradients `g`, with float64 moments
+    /// `m` and `v`, every value in float64 arithmetic and rounded to float32 once.
+    fn adam_update(p: &mut [f32], g: &[f32], m: &mut [f64], v: &mut [f64], c: AdamCoefficients) {
+        let values = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
+        for (((p, &g), m), v) in values {
+            let g = g as f64;
+            let mut x = *p as f64;
+            x -= c.lr * c.weight_decay * x;
+            *m = c.beta1 * *m + (1.0 - c.beta1) * g;
+            *v = c.beta2 * *v + (1.0 - c.beta2) * g * g;
+            x -= c.lr * (*m / c.correction1) / ((*v / c.correction2).sqrt() + c.eps);
+            *p = x as f32;
+        }
+    }
+}
+
 /// [`bf16_bits`] of every value.
 pub fn to_bf16_bits(src: &[f32]) -> Vec<u16> {
     let mut dst = vec![0u16; src.len()];
