@@ -76,7 +76,7 @@ impl Adam {
             let Some(grad) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = grad.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            let g = grad.flatten_all()?.to_vec1::<f32>()?;
             let mut p = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
             adam_update(&mut p, &g, m, v, coefficients);
             var.set(&Tensor::from_vec(p, var.shape(), &Device::Cpu)?)?;
