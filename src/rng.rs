@@ -18,6 +18,13 @@ pub fn derived_rng(seed: u64, purpose: u64, index: u64) -> ChaCha8Rng {
     rng
 }
 
+/// The seed of task `task`'s collection under the user's `seed`: every stream of a task's
+/// CPO run (networks, resets, action noise) derives from it, so tasks never share draws.
+pub fn collection_seed(seed: u64, task: usize) -> u64 {
+    use rand::RngCore;
+    derived_rng(seed, purpose::COLLECTION_TASK, task as u64).next_u64()
+}
+
 /// An RNG for networks whose values are overwritten from a file right after (blank shapes),
 /// and for deterministic policies that draw nothing.
 pub fn unused() -> ChaCha8Rng {
@@ -26,6 +33,8 @@ pub fn unused() -> ChaCha8Rng {
 
 /// The purposes of [`derived_rng`] streams.
 pub mod purpose {
+    /// A task's collection seed (index: task; see [`super::collection_seed`]).
+    pub const COLLECTION_TASK: u64 = 4;
     /// CPO's initial networks (index 0).
     pub const CPO_INIT: u64 = 1;
     /// CPO's action noise while training (index: epoch x envs + env).

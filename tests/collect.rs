@@ -158,9 +158,11 @@ fn a_killed_collection_keeps_its_trajectories_and_resumes_to_the_same_result() {
         "{report}"
     );
     assert_eq!(report.matches("problem:").count(), 1, "{report}");
+    // Four progress rows: the dataset holds at least the first three checkpoints (the fourth
+    // may still be staged in its pending file, which a resume commits).
     let (partial, _) = costa::data::read(&file).unwrap();
     assert!(
-        partial.len() >= 4 * 600 && partial.len() % 300 == 0,
+        partial.len() >= 3 * 600 && partial.len() % 300 == 0,
         "{} transitions",
         partial.len()
     );
@@ -278,5 +280,160 @@ fn the_paper_schedule_follows_the_authors_collector() {
                 "{report}"
             );
         }
+    }
+}
+
+/// A project root whose `smoke-many` profile runs 40 short CPO epochs, each a checkpoint.
+fn home_with_many_checkpoints() -> PathBuf {
+    let home = project_copy("home-many");
+    let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();
+    let many = smoke.replace(
+        "schedule = \"600:3000:600\"",
+        "schedule = \"600:24600:600\"",
+    );
+    assert_ne!(smoke, many);
+    std::fs::write(home.join("assets/profiles/smoke-many.toml"), many).unwrap();
+    home
+}
+
+fn many_args(dir: &Path, resume: bool) -> Vec<String> {
+    let mut args: Vec<String> = [
+        "--env",
+        "cheetah-walk",
+        "--task",
+        "1",
+        "--profile",
+        "smoke-many",
+        "--seed",
+        "9",
+        "--threads",
+        "1",
+        "--out",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    args.push(dir.to_str().unwrap().into());
+    if resume {
+        args.push("--resume".into());
+    }
+    args
+}
+
+/// The learning columns of a progress CSV (the timing columns differ between runs).
+fn learning_columns(csv: &Path) -> Vec<String> {
+    std::fs::read_to_string(csv)
+        .unwrap()
+        .lines()
+        .map(|l| l.split(',').take(12).collect::<Vec<_>>().join(","))
+        .collect()
+}
+
+/// Whatever is on disk after an interruption is readable (or not there yet) and holds whole
+/// 300-step trajectories.
+fn assert_readable_whole_trajectories(file: &Path, when: &str) {
+    if file.exists() {
+        let (data, _) = costa::data::read(file).unwrap_or_else(|e| panic!("{when}: {e}"));
+        assert_eq!(data.len() % 300, 0, "{when}: {} transitions", data.len());
+    }
+}
+
+#[test]
+fn a_collection_killed_at_every_phase_or_out_of_disk_resumes_to_the_uninterrupted_dataset() {
+    let home = home_with_many_checkpoints();
+    let whole = temp_dir("many-whole");
+    let out = run(&mut collect(
+        Some(&home),
+        &arg_refs(&many_args(&whole, false)),
+    ));
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let (reference, _) = costa::data::read(&whole.join("task1.hdf5")).unwrap();
+    assert_eq!(reference.trajectories().len(), 40 * 2);
+    let reference_curve = learning_columns(&whole.join("task1.progress.csv"));
+
+    // kill -9 again and again: after each new progress row, a different delay into the next
+    // epoch (0 to 39 ms in steps of 7 ms modulo 40), so the kills fall in every phase of it:
+    // rollouts, the policy step, staging, the state's save, the commit.
+    let killed = temp_dir("many-killed");
+    let (file, csv) = (killed.join("task1.hdf5"), killed.join("task1.progress.csv"));
+    let mut kills = 0;
+    for attempt in 0.. {
+        assert!(attempt < 200, "the collection does not finish");
+        let rows = common::csv_rows(&csv);
+        let mut child = collect(Some(&home), &arg_refs(&many_args(&killed, true)))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut finished = None;
+        while finished.is_none() && common::csv_rows(&csv) <= rows {
+            finished = child.try_wait().unwrap();
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        if finished.is_none() {
+            std::thread::sleep(Duration::from_millis((attempt * 7 % 40) as u64));
+            finished = child.try_wait().unwrap();
+        }
+        match finished {
+            Some(status) => {
+                assert!(status.success(), "attempt {attempt}: {status}");
+                break;
+            }
+            None => {
+                child.kill().unwrap();
+                child.wait().unwrap();
+                kills += 1;
+                assert_readable_whole_trajectories(&file, &format!("after kill {kills}"));
+            }
+        }
+    }
+    assert!(kills >= 20, "only {kills} kills");
+    assert!(
+        costa::data::read(&file).unwrap().0 == reference,
+        "after {kills} kills"
+    );
+    assert_eq!(learning_columns(&csv), reference_curve);
+    assert!(!costa::data::pending_path(&file).exists());
+
+    // A full disk, simulated by a file-size limit (SIGXFSZ ignored, so writes fail with
+    // EFBIG): each limit stops the collection with an error at a different file and point;
+    // what it leaves is readable and resumes to the same dataset.
+    for limit_kb in [8, 24, 48, 96, 160, 240] {
+        let dir = temp_dir(&format!("many-full-{limit_kb}"));
+        let mut limited = Command::new("bash");
+        limited
+            .arg("-c")
+            .arg(format!(
+                "trap '' XFSZ; exec prlimit --fsize={} -- \"$@\"",
+                limit_kb * 1024
+            ))
+            .arg("limited")
+            .arg(env!("CARGO_BIN_EXE_collect"))
+            .args(many_args(&dir, false))
+            .env("COSTA_HOME", &home);
+        let stopped = run(&mut limited);
+        let err = text(&stopped.stderr);
+        assert_eq!(stopped.status.code(), Some(1), "{limit_kb} KB: {err}");
+        let last = err.lines().last().unwrap_or_default();
+        assert!(
+            last.starts_with("error: ") && last.contains(dir.to_str().unwrap()),
+            "{limit_kb} KB: {err}"
+        );
+        let file = dir.join("task1.hdf5");
+        assert_readable_whole_trajectories(&file, &format!("{limit_kb} KB"));
+        let resumed = run(&mut collect(Some(&home), &arg_refs(&many_args(&dir, true))));
+        assert!(
+            resumed.status.success(),
+            "{limit_kb} KB: {}",
+            text(&resumed.stderr)
+        );
+        assert!(
+            costa::data::read(&file).unwrap().0 == reference,
+            "{limit_kb} KB"
+        );
+        assert_eq!(
+            learning_columns(&dir.join("task1.progress.csv")),
+            reference_curve
+        );
     }
 }

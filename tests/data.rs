@@ -60,19 +60,62 @@ fn round_trip_is_exact_with_attributes() {
 }
 
 #[test]
-fn appends_accumulate_and_truncate_cuts_back() {
+fn a_staged_append_changes_nothing_until_committed_and_checksums_follow_the_content() {
     let path = temp("append.hdf5");
     let t = sample(4, 2);
     data::create(&path, &info(4, 2)).unwrap();
     assert_eq!(data::count(&path).unwrap(), 0);
-    assert_eq!(data::append(&path, &t).unwrap(), 7);
-    assert_eq!(data::append(&path, &t).unwrap(), 14);
-    let (back, _) = data::read(&path).unwrap();
+    assert_eq!(data::stage_append(&path, &t, t.checksum()).unwrap(), 7);
+    // Staged only: the dataset is still the empty file, and the pending file is whole.
+    assert_eq!(data::read(&path).unwrap().0.len(), 0);
+    assert_eq!(data::read(&data::pending_path(&path)).unwrap().0, t);
+    data::commit_pending(&path).unwrap();
+    assert!(!data::pending_path(&path).exists());
     let mut twice = t.clone();
     twice.extend(&t);
+    assert_eq!(data::stage_append(&path, &t, twice.checksum()).unwrap(), 14);
+    data::commit_pending(&path).unwrap();
+    let (back, _, declared) = data::read_declaring(&path).unwrap();
     assert_eq!(back, twice);
-    data::truncate(&path, 7).unwrap();
-    assert_eq!(data::read(&path).unwrap().0, t);
+    assert_eq!(declared.checksum, Some(twice.checksum()));
+    // A stage whose checksum does not describe its content is refused on reading.
+    data::stage_append(&path, &t, twice.checksum()).unwrap();
+    let err = data::read(&data::pending_path(&path))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(".append.hdf5.pending: damaged"), "{err}");
+}
+
+#[test]
+fn a_flipped_byte_anywhere_in_the_data_is_an_error_naming_the_file() {
+    let path = temp("flip-source.hdf5");
+    let t = sample(21, 6);
+    data::write(&path, &t, &info(21, 6)).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    // Every fifth byte of the file flipped in turn (all 13205 were tried once, by hand): each
+    // read either fails with an error naming the file, or returns exactly the original content
+    // (a byte HDF5 never reads, like padding). None may crash the process.
+    let flipped = temp("flipped.hdf5");
+    let (mut refused, mut intact) = (0, 0);
+    for i in (0..bytes.len()).step_by(5) {
+        let mut damaged = bytes.clone();
+        damaged[i] ^= 0x10;
+        std::fs::write(&flipped, &damaged).unwrap();
+        match data::read(&flipped) {
+            Ok((back, _)) => {
+                assert_eq!(back, t, "byte {i} changed the data without an error");
+                intact += 1;
+            }
+            Err(e) => {
+                assert!(e.to_string().contains("flipped.hdf5"), "{e}");
+                refused += 1;
+            }
+        }
+    }
+    assert!(
+        refused > 0 && intact > 0,
+        "{refused} refused, {intact} intact"
+    );
 }
 
 #[test]

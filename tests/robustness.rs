@@ -418,6 +418,21 @@ fn bad_config_values_and_npz_inputs_are_one_line_errors_that_write_nothing() {
     let out_dir = dir.join("out");
     std::fs::create_dir_all(&out_dir).unwrap();
     one_line_error(&import(&good, &out_dir), &["is a directory", "task0.hdf5"]);
+    // An existing dataset is replaced only with --force.
+    let existing = dir.join("existing.hdf5");
+    std::fs::write(&existing, b"a finished dataset").unwrap();
+    one_line_error(&import(&good, &existing), &["existing.hdf5", "--force"]);
+    assert_eq!(std::fs::read(&existing).unwrap(), b"a finished dataset");
+    let forced = Command::new(env!("CARGO_BIN_EXE_collect"))
+        .arg("import-npz")
+        .arg(&good)
+        .args(["--env", "cheetah-walk", "--task", "0", "--force", "--out"])
+        .arg(&existing)
+        .output()
+        .unwrap();
+    assert!(forced.status.success(), "{}", text(&forced.stderr));
+    assert_eq!(costa::data::read(&existing).unwrap().0.len(), 300);
+    std::fs::remove_file(&existing).unwrap();
     assert_eq!(
         std::fs::read_dir(&out_dir).unwrap().count(),
         0,

@@ -80,6 +80,9 @@ enum Command {
         task: usize,
         #[arg(long)]
         out: PathBuf,
+        /// Replace an existing file at --out (refused without it).
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -121,7 +124,8 @@ fn main() -> ExitCode {
             env,
             task,
             out,
-        }) => import_npz(&input, &env, task, &out),
+            force,
+        }) => import_npz(&input, &env, task, &out, force),
         None => run(cli.run),
     };
     match result {
@@ -301,7 +305,13 @@ fn plan(env: &str, profile: &str) -> Result<(), CliError> {
     Ok(())
 }
 
-fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), CliError> {
+fn import_npz(
+    input: &Path,
+    env: &str,
+    task: usize,
+    out: &Path,
+    force: bool,
+) -> Result<(), CliError> {
     let meta = MetaEnv::load(env)?;
     meta.spec.check_task(task)?;
     if out.is_dir() {
@@ -317,6 +327,12 @@ fn import_npz(input: &Path, env: &str, task: usize, out: &Path) -> Result<(), Cl
     if same(input, out) {
         return Err(CliError::Invalid(format!(
             "{}: --out is the input file; choose another",
+            out.display()
+        )));
+    }
+    if out.exists() && !force {
+        return Err(CliError::Invalid(format!(
+            "{}: exists; pass --force to replace it",
             out.display()
         )));
     }

@@ -1,7 +1,8 @@
 //! Offline dataset collection: CPO trained online on one task, saving trajectories of the
 //! current stochastic policy at the checkpoints of a schedule, into a DSRL-layout HDF5 file.
-//! Resumable: after every epoch the learner (networks, optimiser moments, counters) is saved
-//! atomically, and the dataset is cut back to what that state had committed.
+//! Resumable and crash-safe: after every epoch the learner (networks, optimiser moments,
+//! counters) is saved atomically; a checkpoint's trajectories are staged in a copy of the
+//! dataset, counted by the saved state, then renamed into place (see [`crate::data`]).
 
 mod rollout;
 
@@ -511,11 +512,28 @@ pub fn collect_task(
     if cfg.precision.effective() == crate::nn::Precision::Bf16 {
         key.push_str(" precision=bf16");
     }
-    let mut learner = Learner::new(obs_dim, act_dim, cfg, settings.seed)?;
+    // Each task its own random streams (networks, resets, noise), so two tasks' datasets
+    // never coincide; `streams=per-task` keeps states of the shared-stream version from
+    // resuming into these.
+    key.push_str(" streams=per-task");
+    let seed = rng::collection_seed(settings.seed, task);
+    let mut learner = Learner::new(obs_dim, act_dim, cfg, seed)?;
     let state_exists = files.learner.is_file();
-    if state_exists {
+    let mut dataset = if state_exists {
         learner.load(&files.learner, &key)?;
-        if learner.counters.finished && files.dataset.is_file() {
+        if !learner.counters.finished && !resume {
+            return Err(CollectError::State {
+                path: files.dataset.clone(),
+                message: format!(
+                    "holds an unfinished collection (epoch {}); pass --resume to continue it, or delete {} and {}",
+                    learner.counters.epoch,
+                    files.dataset.display(),
+                    files.learner.display()
+                ),
+            });
+        }
+        let dataset = committed_dataset(files, learner.counters.transitions as usize)?;
+        if learner.counters.finished {
             let c = learner.counters;
             return Ok(CollectSummary {
                 skipped: true,
@@ -527,20 +545,8 @@ pub fn collect_task(
                 seconds: 0.0,
             });
         }
-        if !resume {
-            return Err(CollectError::State {
-                path: files.dataset.clone(),
-                message: format!(
-                    "holds an unfinished collection (epoch {}); pass --resume to continue it, or delete {} and {}",
-                    learner.counters.epoch,
-                    files.dataset.display(),
-                    files.learner.display()
-                ),
-            });
-        }
-        // Undo an append that happened after the last saved state.
-        data::truncate(&files.dataset, learner.counters.transitions as usize)?;
         truncate_progress(&files.progress, learner.counters.epoch)?;
+        dataset
     } else {
         let info = DatasetInfo {
             env: meta.spec.name.clone(),
@@ -553,7 +559,7 @@ pub fn collect_task(
                 crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
             },
             schedule: format!(
-                "{} x {} trajectories (profile {})",
+                "{} x {} trajectories (profile {}; random streams per task)",
                 settings.schedule_text, settings.trajectories, settings.profile
             ),
             seed: settings.seed,
@@ -563,16 +569,11 @@ pub fn collect_task(
         let mut f =
             std::fs::File::create(&files.progress).map_err(|e| state_io(&files.progress, e))?;
         writeln!(f, "{PROGRESS_HEADER}").map_err(|e| state_io(&files.progress, e))?;
-    }
+        data::Transitions::new(obs_dim, act_dim)
+    };
 
-    let mut venv = VecEnv::new(meta, task, cfg.num_envs, settings.threads, settings.seed)?;
-    let mut dataset_venv = VecEnv::new(
-        meta,
-        task,
-        settings.trajectories,
-        settings.threads,
-        settings.seed,
-    )?;
+    let mut venv = VecEnv::new(meta, task, cfg.num_envs, settings.threads, seed)?;
+    let mut dataset_venv = VecEnv::new(meta, task, settings.trajectories, settings.threads, seed)?;
     let total_epochs = settings.epochs();
     let start = Instant::now();
     let mut session_clock = RolloutClock::default();
@@ -582,7 +583,7 @@ pub fn collect_task(
         let mut clock = RolloutClock::default();
         let mut rngs = seed_rollout(
             &mut venv,
-            settings.seed,
+            seed,
             (rng::reset::CPO_TRAINING, rng::purpose::CPO_TRAINING_NOISE),
             epoch,
         );
@@ -611,7 +612,7 @@ pub fn collect_task(
         if settings.schedule.is_checkpoint(learner.counters.env_steps) {
             let mut rngs = seed_rollout(
                 &mut dataset_venv,
-                settings.seed,
+                seed,
                 (rng::reset::CPO_DATASET, rng::purpose::CPO_DATASET_NOISE),
                 epoch,
             );
@@ -623,7 +624,8 @@ pub fn collect_task(
                 &mut rngs,
                 &mut clock,
             )?;
-            let end = data::append(&files.dataset, &trajectories)?;
+            dataset.extend(&trajectories);
+            let end = data::stage_append(&files.dataset, &trajectories, dataset.checksum())?;
             saved = settings.trajectories as u64;
             learner.counters.transitions = end as u64;
             learner.counters.trajectories += saved;
@@ -652,7 +654,12 @@ pub fn collect_task(
             .open(&files.progress)
             .map_err(|e| state_io(&files.progress, e))?;
         writeln!(f, "{}", stats.csv_row()).map_err(|e| state_io(&files.progress, e))?;
+        // The state that counts the staged trajectories first, then the dataset that holds
+        // them: a crash between the two leaves the pending file, which a resume commits.
         learner.save(&files.learner, &key)?;
+        if saved > 0 {
+            data::commit_pending(&files.dataset)?;
+        }
         progress.epoch(&stats, total_epochs);
     }
     let c = learner.counters;
@@ -665,6 +672,38 @@ pub fn collect_task(
         clock: session_clock,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The dataset that the learner state's `transitions` count committed (read and verified):
+/// the file itself, or its pending successor when a crash came between saving the state and
+/// renaming the pending file into place (then it is committed now). Any other pending file
+/// is a stage the state never counted, and is removed.
+fn committed_dataset(
+    files: &TaskFiles,
+    transitions: usize,
+) -> Result<data::Transitions, CollectError> {
+    let pending = data::pending_path(&files.dataset);
+    if pending.is_file() {
+        if let Ok((staged, _)) = data::read(&pending) {
+            if staged.len() == transitions {
+                data::commit_pending(&files.dataset)?;
+                return Ok(staged);
+            }
+        }
+        let _ = std::fs::remove_file(&pending);
+    }
+    let (dataset, _) = data::read(&files.dataset)?;
+    if dataset.len() != transitions {
+        return Err(CollectError::State {
+            path: files.dataset.clone(),
+            message: format!(
+                "holds {} transitions, but its learner state {} counts {transitions}; delete both to collect again",
+                dataset.len(),
+                files.learner.display()
+            ),
+        });
+    }
+    Ok(dataset)
 }
 
 fn state_io(path: &Path, e: std::io::Error) -> CollectError {

@@ -1,11 +1,16 @@
 //! Offline datasets: transitions in memory, and HDF5 files in the DSRL layout (flat gzip
 //! datasets `observations`, `next_observations`, `actions`, `rewards`, `costs` as float32,
 //! `terminals`, `timeouts` as bool), written incrementally.
+//!
+//! Every file written here carries the attribute `checksum` ([`Transitions::checksum`] of its
+//! whole content), verified on every read; and no write changes a dataset in place: an append
+//! goes to a copy (the *pending* file, see [`stage_append`]) that [`commit_pending`] renames
+//! over the dataset, so a crash or a full disk leaves either the old or the new file.
 
 pub mod context;
 pub mod npz;
 
-use hdf5::types::{TypeDescriptor, VarLenUnicode};
+use hdf5::types::{FixedUnicode, TypeDescriptor, VarLenUnicode};
 use ndarray::{s, Array1, Array2};
 use std::path::{Path, PathBuf};
 
@@ -226,18 +231,21 @@ pub struct DatasetInfo {
     pub version: String,
 }
 
-const FLOAT_KEYS: [&str; 5] = [
-    "observations",
-    "next_observations",
-    "actions",
-    "rewards",
-    "costs",
-];
 const FLAG_KEYS: [&str; 2] = ["terminals", "timeouts"];
+/// The size of the string attributes (fixed-length, UTF-8).
+const STRING_BYTES: usize = 1024;
 const CHUNK_ROWS: usize = 4096;
 
+/// An HDF5 result as a one-line error naming `path` and what was done.
 fn h5<T>(path: &Path, what: &str, r: hdf5::Result<T>) -> Result<T, DataError> {
-    r.map_err(|e| data_error(path, format!("{what}: {e}")))
+    r.map_err(|e| {
+        let message = e
+            .to_string()
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ");
+        data_error(path, format!("{what}: {message}"))
+    })
 }
 
 /// An empty, resizable, gzip-compressed 1-D dataset.
@@ -245,6 +253,7 @@ fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::D
     file.new_dataset::<T>()
         .chunk(CHUNK_ROWS)
         .deflate(4)
+        .fletcher32()
         .shape(hdf5::Extent::resizable(0))
         .create(key)
 }
@@ -261,7 +270,15 @@ pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
 
 /// Writes the empty file of [`create`] at `tmp` and returns it open; errors name `path`.
 fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, DataError> {
-    let file = h5(path, "create", hdf5::File::create(tmp))?;
+    // The 1.10 file format: checksums on the superblock and on every metadata object, so a
+    // damaged header is an HDF5 error rather than a misread; each chunk carries Fletcher-32.
+    let file = h5(
+        path,
+        "create",
+        hdf5::File::with_options()
+            .with_fapl(|p| p.libver_v110())
+            .create(tmp),
+    )?;
     {
         let (o, a) = (info.obs_dim, info.act_dim);
         for (key, cols) in [
@@ -275,6 +292,7 @@ fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, 
                 file.new_dataset::<f32>()
                     .chunk((CHUNK_ROWS, cols))
                     .deflate(4)
+                    .fletcher32()
                     .shape((hdf5::Extent::resizable(0), hdf5::Extent::fixed(cols)))
                     .create(key),
             )?;
@@ -285,11 +303,21 @@ fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, 
         for key in FLAG_KEYS {
             h5(path, key, column::<bool>(&file, key))?;
         }
+        // Fixed-length strings live in the (checksummed) object header; variable-length ones
+        // would live in a global heap, which has no checksum and which a damaged byte makes
+        // HDF5 read out of bounds.
         let put_str = |name: &str, value: &str| -> Result<(), DataError> {
-            let v: VarLenUnicode = value
-                .parse()
-                .map_err(|e| data_error(path, format!("attribute {name}: {e:?}")))?;
-            let attr = h5(path, name, file.new_attr::<VarLenUnicode>().create(name))?;
+            let v: FixedUnicode<STRING_BYTES> = value.parse().map_err(|e| {
+                data_error(
+                    path,
+                    format!("attribute {name} (at most {STRING_BYTES} bytes): {e:?}"),
+                )
+            })?;
+            let attr = h5(
+                path,
+                name,
+                file.new_attr::<FixedUnicode<STRING_BYTES>>().create(name),
+            )?;
             h5(path, name, attr.write_scalar(&v))
         };
         put_str("env", &info.env)?;
@@ -307,14 +335,74 @@ fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, 
         }
         let attr = h5(path, "budget", file.new_attr::<f64>().create("budget"))?;
         h5(path, "budget", attr.write_scalar(&info.budget))?;
+        let attr = h5(path, CHECKSUM, file.new_attr::<u64>().create(CHECKSUM))?;
+        h5(
+            path,
+            CHECKSUM,
+            attr.write_scalar(&Transitions::default().checksum()),
+        )?;
     }
     Ok(file)
 }
 
-/// Appends transitions at the end of an existing file (opened, extended, closed).
-pub fn append(path: &Path, data: &Transitions) -> Result<usize, DataError> {
-    let file = h5(path, "open for append", hdf5::File::open_rw(path))?;
-    append_to(path, &file, data)
+/// The attribute holding [`Transitions::checksum`] of a file's whole content.
+const CHECKSUM: &str = "checksum";
+
+/// Sets the `checksum` attribute of the open `file` (named `path` in errors).
+fn set_checksum(path: &Path, file: &hdf5::File, checksum: u64) -> Result<(), DataError> {
+    let attr = h5(path, CHECKSUM, file.attr(CHECKSUM))?;
+    h5(path, CHECKSUM, attr.write_scalar(&checksum))
+}
+
+/// Where the next state of the dataset `path` is written before it replaces it:
+/// `.<name>.pending` beside it.
+pub fn pending_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map_or_else(|| "dataset".into(), |n| n.to_string_lossy().into_owned());
+    path.with_file_name(format!(".{name}.pending"))
+}
+
+/// Writes the dataset `path` with `new` appended to its pending file ([`pending_path`]), its
+/// `checksum` attribute set to `checksum` (that of the whole new content), flushed to disk;
+/// `path` itself is not touched. Returns the new number of transitions. On failure (a full
+/// disk, say) the pending file is removed.
+pub fn stage_append(path: &Path, new: &Transitions, checksum: u64) -> Result<usize, DataError> {
+    let pending = pending_path(path);
+    let staged = (|| {
+        std::fs::copy(path, &pending)
+            .map_err(|e| data_error(&pending, format!("copy of {}: {e}", path.display())))?;
+        let end = {
+            let file = h5(&pending, "open for append", hdf5::File::open_rw(&pending))?;
+            let end = append_to(&pending, &file, new)?;
+            set_checksum(&pending, &file, checksum)?;
+            h5(&pending, "flush", file.flush())?;
+            end
+        };
+        sync(&pending)?;
+        Ok(end)
+    })();
+    if staged.is_err() {
+        let _ = std::fs::remove_file(&pending);
+    }
+    staged
+}
+
+/// Renames the pending file of `path` ([`stage_append`]) over it, durably.
+pub fn commit_pending(path: &Path) -> Result<(), DataError> {
+    std::fs::rename(pending_path(path), path)
+        .map_err(|e| data_error(path, format!("commit: {e}")))?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        // The rename is durable once the directory is; an error here loses nothing.
+        let _ = std::fs::File::open(dir).and_then(|d| d.sync_all());
+    }
+    Ok(())
+}
+
+fn sync(path: &Path) -> Result<(), DataError> {
+    std::fs::File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| data_error(path, format!("sync: {e}")))
 }
 
 /// Appends transitions at the end of the open `file` (named `path` in errors) and flushes it.
@@ -359,21 +447,6 @@ fn append_column<T: hdf5::H5Type + Clone>(
     )
 }
 
-/// Cuts the file back to its first `len` transitions (undoing an append that was not
-/// committed before an interruption).
-pub fn truncate(path: &Path, len: usize) -> Result<(), DataError> {
-    let file = h5(path, "open for truncation", hdf5::File::open_rw(path))?;
-    for key in FLOAT_KEYS.iter().chain(&FLAG_KEYS) {
-        let ds = h5(path, key, file.dataset(key))?;
-        let mut shape = ds.shape();
-        if shape[0] > len {
-            shape[0] = len;
-            h5(path, key, ds.resize(shape))?;
-        }
-    }
-    h5(path, "flush", file.flush())
-}
-
 /// Number of transitions in a dataset file.
 pub fn count(path: &Path) -> Result<usize, DataError> {
     let file = open(path)?;
@@ -387,14 +460,33 @@ fn open(path: &Path) -> Result<hdf5::File, DataError> {
     hdf5::File::open(path).map_err(|_| data_error(path, "not an HDF5 file, or truncated/damaged"))
 }
 
+/// The dataset `key` of `file`, refused when its shape claims more values than a file of
+/// this size can hold even at deflate's largest ratio (1032:1): a damaged shape, which would
+/// otherwise be allocated before any read could fail.
+fn dataset(path: &Path, file: &hdf5::File, key: &str) -> Result<hdf5::Dataset, DataError> {
+    let ds = file
+        .dataset(key)
+        .map_err(|_| data_error(path, format!("missing dataset `{key}`")))?;
+    let file_bytes = std::fs::metadata(path).map_or(0, |m| m.len()) as u128;
+    let claimed = ds.shape().iter().map(|&d| d as u128).product::<u128>();
+    if claimed > 1100 * file_bytes + (1 << 20) {
+        return Err(data_error(
+            path,
+            format!(
+                "damaged: `{key}` claims shape {:?}, more values than a file of {file_bytes} bytes can hold",
+                ds.shape()
+            ),
+        ));
+    }
+    Ok(ds)
+}
+
 fn read_floats(
     path: &Path,
     file: &hdf5::File,
     key: &str,
 ) -> Result<(Vec<f32>, Vec<usize>), DataError> {
-    let ds = file
-        .dataset(key)
-        .map_err(|_| data_error(path, format!("missing dataset `{key}`")))?;
+    let ds = dataset(path, file, key)?;
     let values = h5(path, key, ds.read_raw::<f32>())?;
     Ok((values, ds.shape()))
 }
@@ -405,9 +497,7 @@ fn read_flags(
     file: &hdf5::File,
     key: &str,
 ) -> Result<(Vec<bool>, Vec<usize>), DataError> {
-    let ds = file
-        .dataset(key)
-        .map_err(|_| data_error(path, format!("missing dataset `{key}`")))?;
+    let ds = dataset(path, file, key)?;
     let descriptor = h5(path, key, ds.dtype().and_then(|t| t.to_descriptor()))?;
     let values = match descriptor {
         TypeDescriptor::Boolean => h5(path, key, ds.read_raw::<bool>())?,
@@ -478,21 +568,27 @@ pub fn read_declaring(path: &Path) -> Result<(Transitions, DatasetInfo, Declared
     }
     let info = read_info(&file, obs_dim, act_dim);
     let declared = Declared::of(&file);
-    Ok((
-        Transitions {
-            obs_dim,
-            act_dim,
-            observations,
-            next_observations,
-            actions,
-            rewards,
-            costs,
-            terminals,
-            timeouts,
-        },
-        info,
-        declared,
-    ))
+    let data = Transitions {
+        obs_dim,
+        act_dim,
+        observations,
+        next_observations,
+        actions,
+        rewards,
+        costs,
+        terminals,
+        timeouts,
+    };
+    if let Some(stored) = declared.checksum {
+        let actual = data.checksum();
+        if actual != stored {
+            return Err(data_error(
+                path,
+                format!("damaged: its content hashes to {actual:016x}, but its `checksum` attribute says {stored:016x}"),
+            ));
+        }
+    }
+    Ok((data, info, declared))
 }
 
 /// The attributes a file declares about its own contents, where present.
@@ -501,6 +597,8 @@ pub struct Declared {
     pub task: Option<usize>,
     pub obs_dim: Option<usize>,
     pub act_dim: Option<usize>,
+    /// The `checksum` attribute (files written by this program; verified by every read).
+    pub checksum: Option<u64>,
 }
 
 impl Declared {
@@ -516,6 +614,10 @@ impl Declared {
             task: number("task"),
             obs_dim: number("obs_dim"),
             act_dim: number("act_dim"),
+            checksum: file
+                .attr(CHECKSUM)
+                .and_then(|a| a.read_scalar::<u64>())
+                .ok(),
         }
     }
 
@@ -538,11 +640,21 @@ impl Declared {
 
 /// Attributes, where present (files from elsewhere may have none).
 fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
+    // Ours are fixed-length; h5py writes variable-length ones.
     let string = |name: &str| -> String {
-        file.attr(name)
-            .and_then(|a| a.read_scalar::<VarLenUnicode>())
-            .map(|v| v.as_str().to_string())
-            .unwrap_or_default()
+        let Ok(attr) = file.attr(name) else {
+            return String::new();
+        };
+        match attr.dtype().and_then(|t| t.to_descriptor()) {
+            Ok(TypeDescriptor::VarLenUnicode | TypeDescriptor::VarLenAscii) => attr
+                .read_scalar::<VarLenUnicode>()
+                .map(|v| v.as_str().to_string())
+                .unwrap_or_default(),
+            _ => attr
+                .read_scalar::<FixedUnicode<STRING_BYTES>>()
+                .map(|v| v.as_str().to_string())
+                .unwrap_or_default(),
+        }
     };
     let number =
         |name: &str| -> Option<u64> { file.attr(name).and_then(|a| a.read_scalar::<u64>()).ok() };
@@ -567,7 +679,14 @@ pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), 
     crate::run::write_atomic_with(
         path,
         // One open file from creation to the last row.
-        |tmp| append_to(path, &create_at(tmp, path, info)?, data).map(drop),
+        |tmp| {
+            let file = create_at(tmp, path, info)?;
+            append_to(path, &file, data)?;
+            set_checksum(path, &file, data.checksum())?;
+            h5(path, "flush", file.flush())?;
+            drop(file);
+            sync(tmp)
+        },
         |path, e| data_error(path, format!("rename: {e}")),
     )
 }
