@@ -72,6 +72,20 @@ impl Method {
         let spec: MethodSpec = method.try_into().map_err(|e: toml::de::Error| {
             ConfigError::invalid(&path, "method", e.message().trim().to_string())
         })?;
+        // Every mode embeds a context (bank, exploration or an offline one): none works
+        // without an encoder, and `adapt` must never meet a run that `train` accepted but
+        // cannot adapt.
+        if spec.encoder == EncoderKind::None && !spec.modes.is_empty() {
+            let names: Vec<&str> = spec.modes.iter().map(|m| m.name()).collect();
+            return Err(ConfigError::invalid(
+                &path,
+                "method.modes",
+                format!(
+                    "a method with encoder = \"none\" has no embedding to adapt; remove {}",
+                    names.join(", ")
+                ),
+            ));
+        }
         for (key, value) in &table {
             if !OVERRIDE_SECTIONS.contains(&key.as_str()) || !value.is_table() {
                 return Err(ConfigError::invalid(

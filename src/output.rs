@@ -47,10 +47,32 @@ pub fn emit_error(args: std::fmt::Arguments) {
 
 /// Writes `args` to standard output; on failure ends the process (see the module).
 pub fn emit(args: std::fmt::Arguments) {
+    static CLOSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if *CLOSED.get_or_init(stdout_was_closed) {
+        exit_on(std::io::Error::from_raw_os_error(9))
+    }
     let mut stdout = std::io::stdout().lock();
     if let Err(e) = stdout.write_fmt(args) {
         exit_on(e)
     }
+}
+
+/// Whether the process started with standard output closed (`>&-`). Rust's runtime then
+/// opens /dev/null read-write in its place, so every write would succeed into nothing; a
+/// shell's `>/dev/null` opens it write-only. Linux's /proc tells the two apart (elsewhere:
+/// never closed).
+fn stdout_was_closed() -> bool {
+    let target = std::fs::read_link("/proc/self/fd/1");
+    let flags = std::fs::read_to_string("/proc/self/fdinfo/1")
+        .ok()
+        .and_then(|info| {
+            let line = info.lines().find(|l| l.starts_with("flags:"))?;
+            u32::from_str_radix(line.trim_start_matches("flags:").trim(), 8).ok()
+        });
+    const ACCESS_MODE: u32 = 0o3;
+    const READ_WRITE: u32 = 0o2;
+    target.is_ok_and(|t| t == std::path::Path::new("/dev/null"))
+        && flags.is_some_and(|f| f & ACCESS_MODE == READ_WRITE)
 }
 
 /// Ends the process for a failed write to standard output: quietly with

@@ -219,6 +219,35 @@ fn a_reader_that_has_gone_ends_the_output_quietly_and_a_full_disk_is_an_error() 
 }
 
 #[test]
+fn a_closed_standard_output_is_status_1_not_a_silent_success() {
+    // `>&-`: the descriptor is closed (Rust's runtime puts /dev/null there, so the writes
+    // would vanish); `>/dev/null` is a wish to discard, and succeeds.
+    let discarded = Command::new("bash")
+        .arg("-c")
+        .arg("exec \"$0\" list >/dev/null")
+        .arg(env!("CARGO_BIN_EXE_envs"))
+        .output()
+        .unwrap();
+    assert_eq!(
+        discarded.status.code(),
+        Some(0),
+        "{}",
+        text(&discarded.stderr)
+    );
+    let out = Command::new("bash")
+        .arg("-c")
+        .arg("exec \"$0\" list >&-")
+        .arg(env!("CARGO_BIN_EXE_envs"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(
+        text(&out.stderr).trim(),
+        "error: writing standard output: Bad file descriptor (os error 9)"
+    );
+}
+
+#[test]
 fn an_error_with_standard_error_closed_is_still_status_1() {
     let dir = temp_dir("closed-stderr");
     let args = replay_args(

@@ -471,3 +471,26 @@ fn replay_refuses_non_finite_actions() {
     );
     assert!(out.stdout.is_empty(), "nothing replayed");
 }
+
+#[test]
+fn a_method_without_an_encoder_cannot_list_adaptation_modes() {
+    let dir = temp_dir("robust-method-modes");
+    for modes in ["[\"sids\"]", "[\"avg\"]", "[\"ts\"]"] {
+        let method = dir.join("no-encoder.toml");
+        std::fs::write(
+            &method,
+            format!("[method]\nencoder = \"none\"\nmodes = {modes}\n"),
+        )
+        .unwrap();
+        let out = dir.join("run");
+        let refused = train(None, &out, &["--method", method.to_str().unwrap()]);
+        one_line_error(
+            &refused,
+            &["no-encoder.toml", "method.modes", "encoder = \"none\""],
+        );
+        assert!(
+            !out.join("config.toml").exists(),
+            "{modes}: nothing trained"
+        );
+    }
+}
