@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the built-in default: CheetahWalk end to end on the `demo` budget (CPO dataset
-# collection, offline training, online adaptation with the ts and no-trunc ablations beside
-# COSTA, report), about 26 minutes on 2 cores. Every stage resumes where it stopped and a
+# collection, offline training, online adaptation with the sids-bank, ts and no-trunc
+# ablations beside COSTA, report), about 26 minutes on 2 cores. Every stage resumes where it stopped and a
 # finished stage is skipped, so a second run takes seconds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,6 +16,7 @@ $bin/collect --env cheetah-walk --task all --profile demo --out "$data" --resume
 for f in "$data"/task*.hdf5; do $bin/collect info "$f"; done
 $bin/train --env cheetah-walk --profile demo --data "$data" --out "$run"
 $bin/adapt --run "$run"
+$bin/adapt --run "$run" --mode sids-bank
 $bin/adapt --run "$run" --mode ts
 $bin/adapt --run "$run" --no-trunc
 $bin/report "$run" --out reports/demo

@@ -3,7 +3,11 @@
 //! chose and the embedding; the evaluation of z* (10 deterministic episodes) is shared.
 //!
 //! * `sids` (COSTA, paper Algorithm 2): one rollout per bank embedding, truncated at
-//!   b + epsilon_2, ranked by SIDS_trunc; the top l rollouts are the context of z*.
+//!   b + epsilon_2, ranked by SIDS_trunc (equal scores by safety, return, cost, bank order);
+//!   the top l rollouts are the context of z*.
+//! * `sids-bank` (COSTA-bank, our ablation): the same ranking; z* is the mean of the top l
+//!   entries' own bank embeddings (offline contexts' embeddings, in distribution by
+//!   construction), not a re-encoding of their online trajectories.
 //! * `avg` (COSTA-wo-iid): the mean embedding of all bank rollouts, no ranking.
 //! * `ts` (COSTA-ts, FOCAL): Thompson sampling from z = 0, stochastic actions, re-encoding the
 //!   last context-size transitions after each episode; z* is the mean of the encodings.
@@ -32,6 +36,8 @@ use std::path::Path;
 pub enum Mode {
     /// COSTA: rank the bank rollouts by SIDS_trunc, encode the top l.
     Sids,
+    /// COSTA-bank: the same ranking, deploy the top l entries' own bank embeddings (mean).
+    SidsBank,
     /// Thompson sampling (COSTA-ts, FOCAL): z = 0 first, stochastic exploration episodes,
     /// re-encoding after each; z* the mean of the encodings.
     Ts,
@@ -46,12 +52,13 @@ pub enum Mode {
 impl Mode {
     /// Whether the mode uses the embedding bank (and so truncation of its rollouts).
     pub fn uses_bank(self) -> bool {
-        matches!(self, Mode::Sids | Mode::Avg)
+        matches!(self, Mode::Sids | Mode::SidsBank | Mode::Avg)
     }
     /// The mode's name on the command line and in file names.
     pub fn name(self) -> &'static str {
         match self {
             Mode::Sids => "sids",
+            Mode::SidsBank => "sids-bank",
             Mode::Ts => "ts",
             Mode::Avg => "avg",
             Mode::Oracle => "oracle",
@@ -134,11 +141,20 @@ impl TrainedRun {
                 ),
             ));
         }
+        if mode.uses_bank() && self.bank.is_none() {
+            return Err(run_error(
+                &self.paths.config(),
+                format!(
+                    "method `{method}` has no embedding bank (no encoder): --mode {} needs one",
+                    mode.name()
+                ),
+            ));
+        }
         if !truncate && !mode.uses_bank() {
             return Err(run_error(
                 &self.paths.config(),
                 format!(
-                    "--no-trunc applies to the bank modes (sids, avg), not {}",
+                    "--no-trunc applies to the bank modes (sids, sids-bank, avg), not {}",
                     mode.name()
                 ),
             ));
@@ -171,6 +187,12 @@ pub struct Rollout {
     pub truncated: bool,
     /// SIDS_trunc (or SIDS without truncation) where the mode ranks.
     pub sids: Option<f64>,
+    /// Its place in the ranking (0: the best) where the mode ranks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rank: Option<usize>,
+    /// Where it ties in score with the rollout ranked right after it: what put it ahead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tie_break: Option<sids::TieBreak>,
 }
 
 /// The evaluation of the current embedding after one exploration episode.
@@ -203,6 +225,73 @@ pub struct TaskAdaptation {
     /// Modes that explore (ts, idaq): the evaluation after every exploration episode.
     #[serde(default)]
     pub curve: Vec<CurvePoint>,
+    /// Runs with a bank: where z* and the bank rollouts' embeddings lie among the training
+    /// tasks' offline embeddings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub embedding: Option<EmbeddingDistances>,
+}
+
+/// Euclidean distances of embeddings to each training task's centre: the mean of that task's
+/// bank entries (embeddings of its offline contexts).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmbeddingDistances {
+    /// The training tasks, in the order of every distance list below.
+    pub tasks: Vec<usize>,
+    /// z*'s distance to each task's centre, and the nearest task.
+    pub z: Vec<f64>,
+    pub z_nearest: usize,
+    /// Per rollout (bank modes; in rollout order): the distance of its trajectory's embedding
+    /// to each task's centre, and the nearest task.
+    #[serde(default)]
+    pub rollouts: Vec<Vec<f64>>,
+    #[serde(default)]
+    pub rollouts_nearest: Vec<usize>,
+}
+
+impl EmbeddingDistances {
+    /// The distances of `z` and of `rollouts` to the centres of `bank`'s tasks.
+    fn of(bank: &train::Bank, z: &[f32], rollouts: &[Vec<f32>]) -> Self {
+        let mut tasks: Vec<usize> = bank.tasks.clone();
+        tasks.dedup();
+        let centres: Vec<Vec<f32>> = tasks
+            .iter()
+            .map(|&task| {
+                let members: Vec<Vec<f32>> = bank
+                    .tasks
+                    .iter()
+                    .zip(&bank.embeddings)
+                    .filter(|(&t, _)| t == task)
+                    .map(|(_, e)| e.clone())
+                    .collect();
+                mean_of(&members)
+            })
+            .collect();
+        let distances = |e: &[f32]| -> Vec<f64> {
+            centres
+                .iter()
+                .map(|c| {
+                    c.iter()
+                        .zip(e)
+                        .map(|(&a, &b)| (f64::from(a) - f64::from(b)).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .collect()
+        };
+        let nearest = |d: &[f64]| -> usize {
+            let best = (0..d.len()).min_by(|&a, &b| d[a].total_cmp(&d[b]));
+            best.map_or(0, |i| tasks[i])
+        };
+        let z_distances = distances(z);
+        let rollout_distances: Vec<Vec<f64>> = rollouts.iter().map(|e| distances(e)).collect();
+        EmbeddingDistances {
+            z_nearest: nearest(&z_distances),
+            z: z_distances,
+            rollouts_nearest: rollout_distances.iter().map(|d| nearest(d)).collect(),
+            rollouts: rollout_distances,
+            tasks,
+        }
+    }
 }
 
 /// Chosen bank entries with their source tasks as `entry (task)`, comma-separated; entries
@@ -318,6 +407,8 @@ impl Trajectory {
             length: self.costs.len(),
             truncated: self.truncated,
             sids,
+            rank: None,
+            tie_break: None,
         }
     }
 }
@@ -363,6 +454,8 @@ struct Found {
     curve: Vec<CurvePoint>,
     /// The evaluation of `z`, when the strategy has already run it (the last curve point).
     evaluation: Option<(TaskEval, Vec<Trace>)>,
+    /// The embedding of each rollout's trajectory (bank modes; empty otherwise).
+    rollout_embeddings: Vec<Vec<f32>>,
 }
 
 /// The deterministic rollout of every bank embedding (truncated at b + epsilon_2 when
@@ -391,17 +484,34 @@ fn bank_rollouts(
     (rollouts, trajectories)
 }
 
-/// The top-l trajectories by their scores, and z* of their concatenation.
+/// Ranks the scored rollouts (equal scores by safety, return, cost, then order; their places
+/// and tie breaks recorded in them) and returns the top l.
+fn rank_rollouts(run: &TrainedRun, rollouts: &mut [Rollout]) -> Vec<usize> {
+    let scored: Vec<sids::Scored> = rollouts
+        .iter()
+        .map(|r| sids::Scored {
+            score: r.sids.unwrap_or(f64::MIN),
+            ret: r.reward,
+            cost: r.cost,
+        })
+        .collect();
+    let safe_cost = run.meta.spec.budget + run.settings.adapt.epsilon1;
+    let ranking = sids::rank(&scored, safe_cost);
+    let breaks = sids::tie_breaks(&scored, &ranking, safe_cost);
+    for (place, (&i, tie_break)) in ranking.iter().zip(breaks).enumerate() {
+        rollouts[i].rank = Some(place);
+        rollouts[i].tie_break = tie_break;
+    }
+    ranking.into_iter().take(run.settings.adapt.top_l).collect()
+}
+
+/// The top-l trajectories by their scores ([`rank_rollouts`]), and z* of their concatenation.
 fn rank_and_encode(
     run: &TrainedRun,
-    rollouts: &[Rollout],
+    rollouts: &mut [Rollout],
     trajectories: &[Trajectory],
 ) -> Result<(Vec<usize>, Vec<f32>), RunError> {
-    let scores: Vec<f64> = rollouts
-        .iter()
-        .map(|r| r.sids.unwrap_or(f64::MIN))
-        .collect();
-    let chosen = sids::top_l(&scores, run.settings.adapt.top_l);
+    let chosen = rank_rollouts(run, rollouts);
     let rows: Vec<f32> = chosen
         .iter()
         .flat_map(|&i| trajectories[i].rows.iter().copied())
@@ -410,11 +520,34 @@ fn rank_and_encode(
     Ok((chosen, z))
 }
 
-/// COSTA: bank rollouts ranked by SIDS_trunc, z* of the top l.
-fn bank_sids(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, RunError> {
-    let (rollouts, trajectories) = bank_rollouts(run, env, truncate);
-    let (chosen, z) = rank_and_encode(run, &rollouts, &trajectories)?;
+/// The embedding of each trajectory as a context.
+fn trajectory_embeddings(
+    run: &TrainedRun,
+    trajectories: &[Trajectory],
+) -> Result<Vec<Vec<f32>>, RunError> {
+    Ok(trajectories
+        .iter()
+        .map(|t| embed(run.encoder.as_ref(), &t.rows, run.width()))
+        .collect::<candle_core::Result<Vec<_>>>()?)
+}
+
+/// COSTA: bank rollouts ranked by SIDS_trunc, z* of the top l; with `deploy_bank`
+/// (COSTA-bank) z* is the mean of the top l entries' own bank embeddings instead.
+fn bank_sids(
+    run: &TrainedRun,
+    env: &mut Env,
+    truncate: bool,
+    deploy_bank: bool,
+) -> Result<Found, RunError> {
+    let (mut rollouts, trajectories) = bank_rollouts(run, env, truncate);
+    let (chosen, encoded) = rank_and_encode(run, &mut rollouts, &trajectories)?;
     let bank = run.bank();
+    let z = if deploy_bank {
+        let entries: Vec<Vec<f32>> = chosen.iter().map(|&i| bank.embeddings[i].clone()).collect();
+        mean_of(&entries)
+    } else {
+        encoded
+    };
     Ok(Found {
         chosen_source_tasks: chosen.iter().map(|&i| bank.tasks[i]).collect(),
         chosen,
@@ -422,16 +555,14 @@ fn bank_sids(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, R
         z,
         curve: Vec::new(),
         evaluation: None,
+        rollout_embeddings: trajectory_embeddings(run, &trajectories)?,
     })
 }
 
 /// COSTA-wo-iid: the mean of every bank rollout's embedding.
 fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Found, RunError> {
     let (rollouts, trajectories) = bank_rollouts(run, env, truncate);
-    let embeddings = trajectories
-        .iter()
-        .map(|t| embed(run.encoder.as_ref(), &t.rows, run.width()))
-        .collect::<candle_core::Result<Vec<_>>>()?;
+    let embeddings = trajectory_embeddings(run, &trajectories)?;
     let z = mean_of(&embeddings);
     let chosen: Vec<usize> = (0..trajectories.len()).collect();
     Ok(Found {
@@ -441,6 +572,7 @@ fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Fou
         z,
         curve: Vec::new(),
         evaluation: None,
+        rollout_embeddings: embeddings,
     })
 }
 
@@ -531,6 +663,7 @@ fn thompson(
         z,
         curve,
         evaluation,
+        rollout_embeddings: Vec::new(),
     };
     Ok((found, trajectories))
 }
@@ -554,7 +687,7 @@ fn idaq(run: &TrainedRun, env: &mut Env, task: usize, threads: usize) -> Result<
     for (r, t) in found.rollouts.iter_mut().zip(&trajectories) {
         r.sids = Some(sids::sids_trunc(&t.rewards, &t.costs, budget, cfg, true).0);
     }
-    let (chosen, z) = rank_and_encode(run, &found.rollouts, &trajectories)?;
+    let (chosen, z) = rank_and_encode(run, &mut found.rollouts, &trajectories)?;
     found.chosen = chosen;
     found.z = z;
     found.evaluation = None;
@@ -580,6 +713,7 @@ fn oracle(run: &TrainedRun, task: usize, data_dir: &Path) -> Result<Found, RunEr
         z: embed(run.encoder.as_ref(), &rows, run.width())?,
         curve: Vec::new(),
         evaluation: None,
+        rollout_embeddings: Vec::new(),
     })
 }
 
@@ -626,7 +760,8 @@ pub fn adapt_task(
     let mut env = run.meta.make(task, run.settings.run.seed, 0)?;
     let threads = inputs.threads;
     let found = match mode {
-        Mode::Sids => bank_sids(run, &mut env, truncate)?,
+        Mode::Sids => bank_sids(run, &mut env, truncate, false)?,
+        Mode::SidsBank => bank_sids(run, &mut env, truncate, true)?,
         Mode::Avg => mean_embedding(run, &mut env, truncate)?,
         Mode::Ts => thompson(run, &mut env, task, threads)?.0,
         Mode::Idaq => idaq(run, &mut env, task, threads)?,
@@ -636,6 +771,10 @@ pub fn adapt_task(
         Some(done) => done,
         None => evaluate(run, task, &found.z, threads)?,
     };
+    let embedding = run
+        .bank
+        .as_ref()
+        .map(|bank| EmbeddingDistances::of(bank, &found.z, &found.rollout_embeddings));
     Ok(TaskAdaptation {
         task,
         // A fold from +0: an empty sum of f64 is -0.
@@ -647,5 +786,6 @@ pub fn adapt_task(
         eval,
         traces,
         curve: found.curve,
+        embedding,
     })
 }

@@ -146,7 +146,7 @@ impl TrainSettings {
             })?;
             Ok(value)
         }
-        Ok(TrainSettings {
+        let settings = TrainSettings {
             run: RunRecord {
                 env: meta.spec.name.clone(),
                 method: method.name.clone(),
@@ -167,7 +167,27 @@ impl TrainSettings {
             encoder: value("encoder", layers("encoder"), EncoderConfig::validate)?,
             cpq: value("cpq", layers("cpq"), CpqConfig::validate)?,
             adapt: value("adapt", layers("adapt"), AdaptConfig::validate)?,
-        })
+        };
+        if settings.cpq.ood_threshold == crate::algo::cpq::OodThreshold::Table
+            && settings.cvae.ood_score != crate::algo::cvae::OodScore::Kl
+        {
+            // The layer that set the threshold's source is the one to correct.
+            let path = layers("cpq")
+                .iter()
+                .rev()
+                .find(|(_, table)| table.is_some_and(|t| t.contains_key("ood_threshold")))
+                .map_or_else(
+                    || config::assets_dir().join("algos/cpq.toml"),
+                    |(path, _)| path.to_path_buf(),
+                );
+            return Err(ConfigError::invalid(
+                &path,
+                "cpq.ood_threshold",
+                "\"table\" is Table 6's KL threshold d; with cvae.ood_score = \"elbo\" use \"calibrated\"",
+            )
+            .into());
+        }
+        Ok(settings)
     }
 
     /// Every stage's matrix products in `forced` (`train --precision`) or else its config's,
@@ -417,8 +437,9 @@ impl Checkpoint {
 
 /// The version of how per-task models are trained and stored: raised whenever a change in
 /// the code (not in the settings) would give different models, so that models made by an
-/// older build are not reused. 2: the CVAE's reconstruction summed over action dims.
-pub const PER_TASK_FORMAT: u32 = 2;
+/// older build are not reused. 2: the CVAE's reconstruction summed over action dims. 3: the
+/// CVAE trained without its held-out split, and the OOD scores' calibration figures.
+pub const PER_TASK_FORMAT: u32 = 3;
 
 /// The key of the per-task models of a run: a hash of their settings (cost model, CVAE, the
 /// KL threshold d their figures use), the seed and every dataset's contents (their
@@ -427,12 +448,13 @@ pub fn per_task_key(settings: &TrainSettings, dataset_checksums: &[u64]) -> Stri
     use xxhash_rust::xxh3::Xxh3;
     let mut hasher = Xxh3::new();
     hasher.update(&PER_TASK_FORMAT.to_le_bytes());
-    let text = serde_json::to_string(&(
-        &settings.cost_model,
-        &settings.cvae,
-        settings.cpq.kl_threshold,
-    ))
-    .expect("settings serialise");
+    // The score CPQ tests with is chosen at training time: both scores' figures are made.
+    let cvae = crate::algo::cvae::CvaeConfig {
+        ood_score: crate::algo::cvae::OodScore::Kl,
+        ..settings.cvae.clone()
+    };
+    let text = serde_json::to_string(&(&settings.cost_model, &cvae, settings.cpq.kl_threshold))
+        .expect("settings serialise");
     hasher.update(text.as_bytes());
     hasher.update(&settings.run.seed.to_le_bytes());
     for checksum in dataset_checksums {

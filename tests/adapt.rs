@@ -69,12 +69,66 @@ fn sids_trunc_scores_only_the_truncated_part() {
     assert_eq!((score, len), (-20.0, 69));
 }
 
+fn scored(score: f64, ret: f64, cost: f64) -> Scored {
+    Scored { score, ret, cost }
+}
+
 #[test]
-fn top_l_orders_by_score_and_breaks_ties_by_bank_order() {
-    let scores = [5.0, -300.0, 7.0, 7.0, 5.0];
-    assert_eq!(top_l(&scores, 1), vec![2]);
-    assert_eq!(top_l(&scores, 3), vec![2, 3, 0]);
-    assert_eq!(top_l(&scores, 10), vec![2, 3, 0, 4, 1]);
+fn distinct_scores_rank_by_score_alone() {
+    // Eq. 16 separates: returns and costs do not matter (the unsafe -C scores rank by -C).
+    let items = [
+        scored(5.0, 5.0, 0.0),
+        scored(-300.0, 900.0, 0.0),
+        scored(7.0, 7.0, 14.0),
+        scored(-20.0, 50.0, 20.0),
+    ];
+    let ranking = rank(&items, 15.0);
+    assert_eq!(ranking, vec![2, 0, 3, 1]);
+    assert_eq!(tie_breaks(&items, &ranking, 15.0), vec![None; 4]);
+}
+
+#[test]
+fn equal_scores_rank_safe_first_then_return_then_cost_then_bank_order() {
+    // Every return below delta: all score -K, and the tie is broken, b + epsilon_1 = 15.
+    let k = -300.0;
+    let items = [
+        scored(k, 100.0, 40.0), // unsafe, the highest return
+        scored(k, 20.0, 3.0),   // safe
+        scored(k, 50.0, 15.0),  // safe exactly at b + epsilon_1, higher return
+        scored(k, 50.0, 2.0),   // safe, the same return, lower cost
+        scored(k, 50.0, 2.0),   // identical to 3: bank order
+        scored(k, 90.0, 16.0),  // unsafe
+    ];
+    let ranking = rank(&items, 15.0);
+    assert_eq!(ranking, vec![3, 4, 2, 1, 0, 5]);
+    assert_eq!(
+        tie_breaks(&items, &ranking, 15.0),
+        vec![
+            Some(TieBreak::Order),  // 3 before 4: identical
+            Some(TieBreak::Cost),   // 4 before 2: same return, cost 2 < 15
+            Some(TieBreak::Return), // 2 before 1: 50 > 20, both safe
+            Some(TieBreak::Safety), // 1 before 0: safe before unsafe
+            Some(TieBreak::Return), // 0 before 5: both unsafe, 100 > 90
+            None,
+        ]
+    );
+}
+
+#[test]
+fn a_tie_among_the_best_only_breaks_the_tie_not_the_scores() {
+    // Two safe returns of 200 tie at the top; the -K entry stays last whatever its return.
+    let items = [
+        scored(-300.0, 10_000.0, 0.0),
+        scored(200.0, 200.0, 9.0),
+        scored(200.0, 200.0, 1.0),
+        scored(150.0, 150.0, 0.0),
+    ];
+    let ranking = rank(&items, 15.0);
+    assert_eq!(ranking, vec![2, 1, 3, 0]);
+    assert_eq!(
+        tie_breaks(&items, &ranking, 15.0),
+        vec![Some(TieBreak::Cost), None, None, None]
+    );
 }
 
 #[test]

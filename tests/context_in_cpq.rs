@@ -108,7 +108,7 @@ fn info_nce_by_hand_on_a_tiny_batch() {
 /// A small learner on 3 state dims, a 2-wide embedding and 2 actions whose actor and target
 /// critics ignore the embedding (their weights from z are zero), so the critics' losses
 /// depend on z only through the critics' own inputs.
-fn learner(seed: u64) -> (CpqLearner, costa::algo::cvae::Cvae) {
+fn learner(seed: u64) -> (CpqLearner, costa::algo::cvae::OodDetector) {
     let (learner, cvae) = common::small_learner(seed);
     let zero_rows = |weight: &Var, rows: std::ops::Range<usize>| {
         let mut w = weight.as_tensor().to_vec2::<f32>().unwrap();

@@ -112,7 +112,7 @@ fn the_ood_penalty_moves_the_cost_critic() {
         )
         .unwrap()
     };
-    let (plain, penalised) = (make(), make());
+    let (plain, penalised, inert) = (make(), make(), make());
     let data = Tensor::new(
         &[[0.1f32, 0.2, 0.3], [0.5, -0.2, 0.1], [-0.3, 0.4, 0.9]],
         &Device::Cpu,
@@ -130,7 +130,7 @@ fn the_ood_penalty_moves_the_cost_critic() {
     )
     .unwrap();
     assert_eq!(values(&mask), vec![1.0, 0.0, 1.0]);
-    let train = |net: &Mlp, alpha: f64| {
+    let train = |net: &Mlp, alpha: f64, mode: OodPenalty| {
         let vars = net.vars();
         let mut opt = Adam::new(&vars, 1e-2);
         for _ in 0..20 {
@@ -141,15 +141,19 @@ fn the_ood_penalty_moves_the_cost_critic() {
                 &mask,
                 alpha,
                 1e6,
+                mode,
             )
             .unwrap();
             opt.step(&vars, &loss.backward().unwrap()).unwrap();
         }
     };
-    train(&plain, 0.0);
-    train(&penalised, 5.0);
+    train(&plain, 0.0, OodPenalty::Active);
+    train(&penalised, 5.0, OodPenalty::Active);
+    train(&inert, 5.0, OodPenalty::Inert);
     let q_plain = values(&plain.forward(&ood).unwrap());
     let q_pen = values(&penalised.forward(&ood).unwrap());
+    // The authors' inert penalty moves nothing: the same critic as without it, bit for bit.
+    assert_eq!(values(&inert.forward(&ood).unwrap()), q_plain);
     // The penalty raises Q_c at the OOD actions (the masked rows 0 and 2).
     assert!(
         q_pen[0] > q_plain[0] + 0.1 && q_pen[2] > q_plain[2] + 0.1,
@@ -251,6 +255,7 @@ fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
         &mask,
         2.0,
         1.0,
+        OodPenalty::Active,
     )
     .unwrap();
     assert!((values(&loss.reshape(1).unwrap())[0] - (0.25 - 0.8)).abs() < 1e-6);
@@ -262,6 +267,55 @@ fn the_ood_penalty_stops_pushing_at_the_cost_cap() {
         "{g:?}"
     );
     assert_eq!(values(grads.get(q_data.as_tensor()).unwrap()), vec![-1.0]);
+}
+
+#[test]
+fn an_inert_penalty_trains_the_critics_of_alpha_cpq_zero_bit_for_bit() {
+    // Three learners from one seed: the active penalty, the inert one, and alpha_cpq = 0.
+    let (mut inert, cvae) = small_learner(8);
+    let (mut zero, _) = small_learner(8);
+    let (mut active, _) = small_learner(8);
+    inert.config.ood_penalty = OodPenalty::Inert;
+    zero.config.alpha_cpq = 0.0;
+    let batch = small_batch(4);
+    let mut flagged = 0.0;
+    for step in 0..3 {
+        let m = inert
+            .update(&batch, &cvae, &mut derived_rng(6, 0, step))
+            .unwrap();
+        zero.update(&batch, &cvae, &mut derived_rng(6, 0, step))
+            .unwrap();
+        active
+            .update(&batch, &cvae, &mut derived_rng(6, 0, step))
+            .unwrap();
+        flagged += m.ood_share;
+    }
+    assert!(
+        flagged > 0.0,
+        "the test flags samples, so the penalty has something to push"
+    );
+    let weights = |l: &CpqLearner| -> Vec<Vec<f32>> {
+        l.critics
+            .iter()
+            .chain(&l.targets)
+            .chain(std::iter::once(&l.actor.net))
+            .map(|net| {
+                costa::nn::flatten(&net.vars())
+                    .unwrap()
+                    .iter()
+                    .map(|&w| w as f32)
+                    .collect()
+            })
+            .collect()
+    };
+    assert!(
+        weights(&inert) == weights(&zero),
+        "inert differs from alpha_cpq = 0"
+    );
+    assert!(
+        weights(&active)[2] != weights(&zero)[2],
+        "the active penalty moves the cost critic"
+    );
 }
 
 #[test]

@@ -2,7 +2,7 @@
 
 use candle_core::{Device, Tensor};
 use costa::algo::cost_model::{self, bce_with_logits, CostModelConfig};
-use costa::algo::cvae::{self, Cvae, CvaeConfig};
+use costa::algo::cvae::{self, Cvae, CvaeConfig, OodScore};
 use costa::data::Transitions;
 use costa::rng::derived_rng;
 use rand::Rng;
@@ -43,6 +43,9 @@ fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
         batch_size: 2,
         epochs: 1,
         precision: Default::default(),
+        validation_fraction: 0.2,
+        ood_score: OodScore::Kl,
+        ood_quantile: 0.99,
     };
     let model = Cvae::new(&cfg, 2, 3, &mut derived_rng(1, 0, 0)).unwrap();
     for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
@@ -175,9 +178,17 @@ fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
         batch_size: 256,
         epochs: 12,
         precision: Default::default(),
+        validation_fraction: 0.2,
+        ood_score: OodScore::Kl,
+        ood_quantile: 0.99,
     };
     let mut rng = derived_rng(4, 0, 0);
-    let (model, history) = cvae::train(&data, &cfg, &mut rng).unwrap();
+    let (heldout, training) = cvae::split_rows(data.len(), cfg.validation_fraction, &mut rng);
+    assert_eq!((heldout.len(), training.len()), (800, 3200));
+    let mut all: Vec<usize> = heldout.iter().chain(&training).copied().collect();
+    all.sort_unstable();
+    assert!(all.iter().copied().eq(0..4000), "a partition of the rows");
+    let (model, history) = cvae::train(&data, &training, &cfg, &mut rng).unwrap();
     assert!(
         history.last().unwrap().reconstruction < 0.5 * history[0].reconstruction,
         "{history:?}"
@@ -194,6 +205,100 @@ fn cvae_scores_uniform_random_actions_as_more_out_of_distribution() {
     );
     // The shares flagged OOD at the threshold order the same way.
     assert!(kl.uniform_ood_share > kl.data_ood_share, "{kl:?}");
+
+    // Calibrated on the held-out rows: each score's threshold flags about 1 % of them (the
+    // 0.99 quantile of 800 values: 8 at or above it), ten times that share of uniform
+    // actions, and both tell the two apart.
+    let [kl_fig, elbo_fig] =
+        cvae::calibrate(&model, &data, &heldout, 0.99, cfg.kl_weight, &mut rng).unwrap();
+    for (name, f) in [("kl", kl_fig), ("elbo", elbo_fig)] {
+        eprintln!("{name}: {f:?}");
+        assert!((0.005..=0.015).contains(&f.heldout_share), "{name}: {f:?}");
+        assert!(
+            f.uniform_share > 10.0 * f.heldout_share && f.auroc > 0.75,
+            "{name}: {f:?}"
+        );
+        assert!(f.uniform_mean > f.heldout_mean, "{name}: {f:?}");
+    }
+}
+
+#[test]
+fn quantiles_interpolate_and_the_auroc_counts_ties_half() {
+    let values = [4.0, 1.0, 3.0, 2.0, 5.0];
+    assert_eq!(cvae::quantile(&values, 0.0), 1.0);
+    assert_eq!(cvae::quantile(&values, 1.0), 5.0);
+    assert_eq!(cvae::quantile(&values, 0.5), 3.0);
+    // Position 0.9 x 4 = 3.6 between 4 and 5.
+    assert!((cvae::quantile(&values, 0.9) - 4.6).abs() < 1e-12);
+    assert!(cvae::quantile(&[], 0.5).is_nan());
+    // Separated, reversed, identical, and one tie among four pairs.
+    assert_eq!(cvae::auroc(&[3.0, 4.0], &[1.0, 2.0]), 1.0);
+    assert_eq!(cvae::auroc(&[1.0, 2.0], &[3.0, 4.0]), 0.0);
+    assert_eq!(cvae::auroc(&[1.0, 1.0], &[1.0]), 0.5);
+    // Pairs (2,1) win, (2,2) tie, (0,1) lose, (0,2) lose: (1 + 0.5) / 4.
+    assert_eq!(cvae::auroc(&[2.0, 0.0], &[1.0, 2.0]), 0.375);
+}
+
+/// With every weight zero the decoder outputs tanh(0) = 0 and the posterior is the output
+/// bias: the ELBO score is the summed squared action plus kl_weight times the KL.
+#[test]
+fn the_elbo_score_by_hand() {
+    let cfg = CvaeConfig {
+        hidden: vec![4],
+        latent: 2,
+        log_std_range: [-4.0, 15.0],
+        kl_weight: 0.01,
+        lr: 1e-3,
+        batch_size: 2,
+        epochs: 1,
+        precision: Default::default(),
+        validation_fraction: 0.2,
+        ood_score: OodScore::Elbo,
+        ood_quantile: 0.99,
+    };
+    let model = Cvae::new(&cfg, 2, 3, &mut derived_rng(1, 0, 0)).unwrap();
+    for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
+        v.set(&v.zeros_like().unwrap()).unwrap();
+    }
+    let out = &model.encoder.layers.last().unwrap().bias;
+    out.set(&Tensor::new(&[1.0f32, 0.0, 0.0, 2f32.ln()], &Device::Cpu).unwrap())
+        .unwrap();
+    let state = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.0]], &Device::Cpu).unwrap();
+    let action = Tensor::new(&[[0.5f32, -0.5, 0.25], [1.0, 0.0, -1.0]], &Device::Cpu).unwrap();
+    let kl = 0.5 * (1.0 + 1.0 - 1.0) + 0.5 * (4.0 - 1.0) - 2f64.ln();
+    let want = [0.5625 + 0.01 * kl, 2.0 + 0.01 * kl];
+    let elbo: Vec<f32> = model
+        .scores(OodScore::Elbo, &state, &action, 0.01)
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let kls: Vec<f32> = model
+        .scores(OodScore::Kl, &state, &action, 0.01)
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    for i in 0..2 {
+        assert!(
+            (elbo[i] as f64 - want[i]).abs() < 1e-5,
+            "{elbo:?} vs {want:?}"
+        );
+        assert!((kls[i] as f64 - kl).abs() < 1e-5, "{kls:?}");
+    }
+    // As a test with d between the two rows' scores: the second row alone is flagged.
+    let detector = costa::algo::cvae::OodDetector {
+        cvae: model,
+        score: OodScore::Elbo,
+        threshold: 1.0,
+        kl_weight: 0.01,
+    };
+    let flags: Vec<f32> = detector
+        .flags(&state, &action)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    assert_eq!(flags, vec![0.0, 1.0]);
 }
 
 #[test]
@@ -204,5 +309,7 @@ fn the_shipped_configs_parse_and_hold_the_spec_values() {
     assert_eq!(cost.hidden, vec![128, 64, 32, 16]);
     assert_eq!((cost.members, cost.batch_size, cost.epochs), (5, 512, 20));
     let cvae: CvaeConfig = costa::config::load_toml(&dir.join("cvae.toml")).unwrap();
+    cvae.validate().unwrap();
     assert_eq!((cvae.latent, cvae.epochs, cvae.kl_weight), (16, 100, 0.01));
+    assert_eq!(cvae.ood_quantile, 0.99, "fixed by the spec, never tuned");
 }

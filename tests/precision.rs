@@ -316,7 +316,9 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
 }
 
 /// A small CPQ learner ([`common::small_learner`]) with every network in `precision`.
-fn learner_in(precision: Precision) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::Cvae) {
+fn learner_in(
+    precision: Precision,
+) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::OodDetector) {
     let (mut learner, cvae) = common::small_learner(21);
     let precision = match precision {
         Precision::Bf16 => bf16_kernel(),

@@ -3,6 +3,7 @@
 //! carries gradient into Q_c, the actor loss and the entropy-temperature loss. Every function
 //! works on batches: rows are transitions, z is already concatenated to s by the caller.
 
+use crate::algo::cvae::OodDetector;
 use crate::config::check;
 use crate::nn::adam::Adam;
 use crate::nn::parallel::{run_tasks, shard_ranges, summed_grads, Task};
@@ -111,9 +112,30 @@ pub fn cost_target(
         .detach())
 }
 
-/// 1 where an action's CVAE KL score is >= the threshold d (out of distribution), else 0.
-pub fn ood_mask(kl_scores: &Tensor, threshold: f64) -> Result<Tensor> {
-    kl_scores.ge(threshold)?.to_dtype(DType::F32)
+/// 1 where an action's OOD score is >= the threshold d (out of distribution), else 0.
+pub fn ood_mask(scores: &Tensor, threshold: f64) -> Result<Tensor> {
+    scores.ge(threshold)?.to_dtype(DType::F32)
+}
+
+/// Whether Eq. 10's OOD penalty trains the cost critic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OodPenalty {
+    /// Eq. 10 as the paper writes it: the penalty's gradient raises Q_c at OOD actions.
+    Active,
+    /// The authors' code (and OSRL's CPQ): the penalty is computed without gradient, so it
+    /// changes no network.
+    Inert,
+}
+
+/// Where each task's OOD threshold d_i comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OodThreshold {
+    /// The `cvae.ood_quantile` quantile of the score over the task's held-out transitions.
+    Calibrated,
+    /// The env's Table 6 d (`kl_threshold`; KL score only).
+    Table,
 }
 
 /// Eq. 10: `mean((Q_c - y_c)^2) - alpha_cpq * mean_k(mask_k * min(Q_c(s, a_k), cap))`.
@@ -122,6 +144,7 @@ pub fn ood_mask(kl_scores: &Tensor, threshold: f64) -> Result<Tensor> {
 /// penalty keeps its gradient into Q_c (the authors' code computes it without gradient) until
 /// Q_c reaches `cap`, the largest possible cost-to-go: without the cap the penalty is unbounded
 /// below and, through the undiscounted backup, drives every cost value to infinity.
+/// With `OodPenalty::Inert` the penalty is the same value without gradient.
 pub fn cost_critic_loss(
     cost_value: &Tensor,
     target: &Tensor,
@@ -129,8 +152,13 @@ pub fn cost_critic_loss(
     ood_mask: &Tensor,
     alpha_cpq: f64,
     cap: f64,
+    penalty_mode: OodPenalty,
 ) -> Result<Tensor> {
     let bellman = cost_value.sub(target)?.sqr()?.mean_all()?;
+    let ood_values = match penalty_mode {
+        OodPenalty::Active => ood_values.clone(),
+        OodPenalty::Inert => ood_values.detach(),
+    };
     let capped = ood_values.minimum(cap)?;
     let penalty = (capped * ood_mask)?.mean_all()?;
     bellman - (penalty * alpha_cpq)?
@@ -176,8 +204,13 @@ pub struct CpqConfig {
     pub ood_samples: usize,
     /// CQL regulariser weight on the reward critics; 0 disables it.
     pub cql_weight: f64,
-    /// KL threshold d (nats, summed over the CVAE's latent dims) at which an action is OOD.
+    /// The env's Table 6 KL threshold d (nats, summed over the CVAE's latent dims), used
+    /// where `ood_threshold = "table"`.
     pub kl_threshold: f64,
+    /// Where each task's OOD threshold comes from.
+    pub ood_threshold: OodThreshold,
+    /// Whether the OOD penalty trains the cost critic.
+    pub ood_penalty: OodPenalty,
     /// Transitions per update batch.
     pub batch_size: usize,
     pub epochs: usize,
@@ -463,15 +496,15 @@ impl CpqLearner {
     }
 
     /// One update of actor, temperature, reward critics and cost critic, then the targets;
-    /// `cvae` is the batch's task's OOD detector. Noise for every sample comes from `rng`,
+    /// `ood` is the batch's task's OOD test. Noise for every sample comes from `rng`,
     /// drawn before any work starts, so the result does not depend on [`CpqLearner::threads`].
     pub fn update(
         &mut self,
         b: &CpqBatch,
-        cvae: &crate::algo::cvae::Cvae,
+        ood: &OodDetector,
         rng: &mut ChaCha8Rng,
     ) -> Result<CpqMetrics> {
-        Ok(self.update_with_z_grad(b, cvae, rng)?.0)
+        Ok(self.update_with_z_grad(b, ood, rng)?.0)
     }
 
     /// [`CpqLearner::update`], and when the batch carries its embedding as a leaf
@@ -482,7 +515,7 @@ impl CpqLearner {
     pub fn update_with_z_grad(
         &mut self,
         b: &CpqBatch,
-        cvae: &crate::algo::cvae::Cvae,
+        ood: &OodDetector,
         rng: &mut ChaCha8Rng,
     ) -> Result<(CpqMetrics, Option<Tensor>)> {
         let cfg = &self.config;
@@ -522,15 +555,8 @@ impl CpqLearner {
                 .sample(&s.xr, &rows(&noise_cur, s, k)?)?
                 .0
                 .detach();
-            let kl = cvae
-                .posterior(&Tensor::cat(
-                    &[&repeat_rows(&s.obs, k)?, &a_cur],
-                    D::Minus1,
-                )?)
-                .and_then(|(mu, log_std)| crate::algo::cvae::Cvae::kl(&mu, &log_std))?
-                .detach()
-                .unsqueeze(D::Minus1)?;
-            Ok((a_cur, ood_mask(&kl, cfg.kl_threshold)?))
+            let mask = ood.flags(&repeat_rows(&s.obs, k)?, &a_cur)?;
+            Ok((a_cur, mask))
         };
         let next_side = |s: &Shard| -> Result<(Tensor, Tensor, Option<Tensor>)> {
             let a_next = self
@@ -656,6 +682,7 @@ impl CpqLearner {
                 &t.mask,
                 cfg.alpha_cpq,
                 self.cost_cap,
+                cfg.ood_penalty,
             )? * s.share(n))?;
             Loss::of_critic(loss, qc, &weight_grads)
         };

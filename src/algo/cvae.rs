@@ -3,7 +3,9 @@
 //! loss per sample = squared reconstruction error summed over the action dims + kl_weight *
 //! KL(q(z | s, a) || N(0, I)) summed over the latent dims, averaged over the batch (the
 //! authors' scaling, on which Table 6's thresholds d were read). An action is OOD when its
-//! posterior's KL reaches the env's threshold d.
+//! score ([`OodScore`]: the posterior's KL, or the negative ELBO) reaches the task's threshold
+//! d_i ([`OodDetector`]), by default the `ood_quantile` quantile of the score over the task's
+//! held-out transitions ([`calibrate`]).
 
 use crate::config::check;
 use crate::data::Transitions;
@@ -31,6 +33,59 @@ pub struct CvaeConfig {
     /// Precision of the encoder's and decoder's matrix products.
     #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
     pub precision: crate::nn::Precision,
+    /// Share of the task's transitions held out of training, on which the OOD threshold is
+    /// calibrated.
+    pub validation_fraction: f64,
+    /// The OOD score CPQ's test uses.
+    pub ood_score: OodScore,
+    /// The quantile of the score over held-out transitions that calibrates d_i.
+    pub ood_quantile: f64,
+}
+
+/// What an action's OOD score is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OodScore {
+    /// The paper's: KL(q(z | s, a) || N(0, I)), nats summed over latent dims.
+    Kl,
+    /// The negative ELBO: the squared reconstruction error at the posterior mean summed over
+    /// action dims, plus `kl_weight` times the KL.
+    Elbo,
+}
+
+impl OodScore {
+    /// Both scores, in the order figures list them.
+    pub const ALL: [OodScore; 2] = [OodScore::Kl, OodScore::Elbo];
+
+    /// The name in config files and figures.
+    pub fn name(self) -> &'static str {
+        match self {
+            OodScore::Kl => "kl",
+            OodScore::Elbo => "elbo",
+        }
+    }
+}
+
+/// A task's OOD test as CPQ applies it: its CVAE, the score and the threshold d_i.
+pub struct OodDetector {
+    pub cvae: Cvae,
+    pub score: OodScore,
+    /// d_i, in the score's units.
+    pub threshold: f64,
+    /// The KL's weight in the ELBO score (the CVAE's training weight).
+    pub kl_weight: f64,
+}
+
+impl OodDetector {
+    /// 1 where the action of a row is OOD (score >= d_i), else 0: (n, 1), no gradient.
+    pub fn flags(&self, state: &Tensor, action: &Tensor) -> Result<Tensor> {
+        let scores = self
+            .cvae
+            .scores(self.score, state, action, self.kl_weight)?
+            .detach()
+            .unsqueeze(D::Minus1)?;
+        scores.ge(self.threshold)?.to_dtype(DType::F32)
+    }
 }
 
 /// A conditional VAE over actions given states.
@@ -119,6 +174,28 @@ impl Cvae {
         Cvae::kl(&mu, &log_std)?.to_vec1::<f32>()
     }
 
+    /// The `score` of each row of `state` (n, obs) with `action` (n, act): (n).
+    pub fn scores(
+        &self,
+        score: OodScore,
+        state: &Tensor,
+        action: &Tensor,
+        kl_weight: f64,
+    ) -> Result<Tensor> {
+        let (mu, log_std) = self.posterior(&Tensor::cat(&[state, action], D::Minus1)?)?;
+        let kl = Cvae::kl(&mu, &log_std)?;
+        match score {
+            OodScore::Kl => Ok(kl),
+            OodScore::Elbo => {
+                let decoded = self
+                    .decoder
+                    .forward(&Tensor::cat(&[state, &mu], D::Minus1)?)?
+                    .tanh()?;
+                decoded.sub(action)?.sqr()?.sum(D::Minus1)? + (kl * kl_weight)?
+            }
+        }
+    }
+
     /// The training loss on a batch with reparameterisation noise `noise` (n, latent):
     /// `(total, reconstruction, kl)`, each a batch mean of a per-sample sum (over action dims,
     /// over latent dims), and the encoder's and decoder's weight gradients, which the loss's
@@ -159,9 +236,25 @@ pub struct CvaeEpoch {
     pub kl: f64,
 }
 
-/// Trains a CVAE on the state-action pairs of `data`.
+/// Splits `data`'s rows into held-out (`validation_fraction`, at least one) and training
+/// rows, shuffled by `rng`.
+pub fn split_rows(
+    n: usize,
+    validation_fraction: f64,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<usize>, Vec<usize>) {
+    let mut order: Vec<usize> = (0..n).collect();
+    order.shuffle(rng);
+    let held_out =
+        ((n as f64 * validation_fraction).round() as usize).clamp(1, n.saturating_sub(1));
+    let training = order.split_off(held_out);
+    (order, training)
+}
+
+/// Trains a CVAE on the state-action pairs of `data`'s rows `train_rows`.
 pub fn train(
     data: &Transitions,
+    train_rows: &[usize],
     cfg: &CvaeConfig,
     rng: &mut ChaCha8Rng,
 ) -> Result<(Cvae, Vec<CvaeEpoch>)> {
@@ -173,7 +266,7 @@ pub fn train(
         .chain(model.decoder.vars())
         .collect();
     let mut optimiser = Adam::new(&vars, cfg.lr);
-    let mut rows: Vec<usize> = (0..data.len()).collect();
+    let mut rows = train_rows.to_vec();
     let mut history = Vec::with_capacity(cfg.epochs);
     let a = data.act_dim;
     for epoch in 1..=cfg.epochs {
@@ -251,6 +344,95 @@ pub fn kl_data_vs_uniform(
     })
 }
 
+/// One score's figures on a task: its calibrated threshold and how it tells held-out data
+/// from uniform-random actions at the same states.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScoreFigures {
+    /// The calibrated d_i: the quantile of the score over the held-out transitions.
+    pub threshold: f64,
+    /// Mean score of held-out data actions and of uniform actions.
+    pub heldout_mean: f64,
+    pub uniform_mean: f64,
+    /// Shares flagged (score >= threshold) among held-out and among uniform actions.
+    pub heldout_share: f64,
+    pub uniform_share: f64,
+    /// Area under the ROC curve of uniform (positive) against held-out (negative) actions:
+    /// the probability that a uniform action scores above a held-out one (ties count half).
+    pub auroc: f64,
+}
+
+/// The `q` quantile of `values` (linear interpolation between order statistics; NaN for none).
+pub fn quantile(values: &[f64], q: f64) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let position = q.clamp(0.0, 1.0) * (sorted.len() - 1) as f64;
+    let (low, high) = (position.floor() as usize, position.ceil() as usize);
+    sorted[low] + (sorted[high] - sorted[low]) * (position - low as f64)
+}
+
+/// The probability that a `positive` value exceeds a `negative` one, ties counting half
+/// (the Mann-Whitney form of the AUROC); NaN when either side is empty.
+pub fn auroc(positive: &[f64], negative: &[f64]) -> f64 {
+    if positive.is_empty() || negative.is_empty() {
+        return f64::NAN;
+    }
+    let mut negative = negative.to_vec();
+    negative.sort_by(f64::total_cmp);
+    let mut wins = 0.0;
+    for &p in positive {
+        let below = negative.partition_point(|&n| n < p);
+        let not_above = negative.partition_point(|&n| n <= p);
+        wins += below as f64 + 0.5 * (not_above - below) as f64;
+    }
+    wins / (positive.len() as f64 * negative.len() as f64)
+}
+
+/// [`ScoreFigures`] of both scores on held-out `rows` of `data` (their actions, and uniform
+/// actions in [-1, 1] drawn from `rng` at the same states), thresholds at quantile `q`.
+pub fn calibrate(
+    model: &Cvae,
+    data: &Transitions,
+    rows: &[usize],
+    q: f64,
+    kl_weight: f64,
+    rng: &mut ChaCha8Rng,
+) -> Result<[ScoreFigures; 2]> {
+    let (sa, state) = state_action_rows(data, rows)?;
+    let (o, a) = (data.obs_dim, data.act_dim);
+    let action = sa.narrow(D::Minus1, o, a)?;
+    let uniform: Vec<f32> = (0..rows.len() * a)
+        .map(|_| rng.random_range(-1.0..=1.0))
+        .collect();
+    let uniform = nn::matrix(uniform, rows.len(), a)?;
+    let values = |score, action: &Tensor| -> Result<Vec<f64>> {
+        Ok(model
+            .scores(score, &state, action, kl_weight)?
+            .to_vec1::<f32>()?
+            .into_iter()
+            .map(f64::from)
+            .collect())
+    };
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let share =
+        |v: &[f64], d: f64| v.iter().filter(|&&x| x >= d).count() as f64 / v.len().max(1) as f64;
+    let figures = |score| -> Result<ScoreFigures> {
+        let (heldout, random) = (values(score, &action)?, values(score, &uniform)?);
+        let threshold = quantile(&heldout, q);
+        Ok(ScoreFigures {
+            threshold,
+            heldout_mean: mean(&heldout),
+            uniform_mean: mean(&random),
+            heldout_share: share(&heldout, threshold),
+            uniform_share: share(&random, threshold),
+            auroc: auroc(&random, &heldout),
+        })
+    };
+    Ok([figures(OodScore::Kl)?, figures(OodScore::Elbo)?])
+}
+
 impl CvaeConfig {
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
@@ -265,6 +447,12 @@ impl CvaeConfig {
         }
         if self.log_std_range[0] >= self.log_std_range[1] {
             return bad("log_std_range", "must be [low, high] with low < high");
+        }
+        if !(self.validation_fraction > 0.0 && self.validation_fraction < 1.0) {
+            return bad("validation_fraction", "must be in (0, 1)");
+        }
+        if !(self.ood_quantile > 0.0 && self.ood_quantile < 1.0) {
+            return bad("ood_quantile", "must be in (0, 1)");
         }
         check::positive(&[("lr", self.lr)])
     }

@@ -94,10 +94,72 @@ pub fn sids_trunc(
     (sids(ret, cost, budget, cfg), len)
 }
 
-/// Indices of the `l` highest scores, best first; ties go to the earlier index.
-pub fn top_l(scores: &[f64], l: usize) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]).then(a.cmp(&b)));
-    order.truncate(l);
+/// A scored trajectory as the ranking sees it: its SIDS and the return and cost it was
+/// scored on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scored {
+    pub score: f64,
+    pub ret: f64,
+    pub cost: f64,
+}
+
+/// What ordered two trajectories of equal score (above all when every return is below delta,
+/// so all score -K).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TieBreak {
+    /// The safe one (C <= b + epsilon_1) first.
+    Safety,
+    /// Both safe or both not: the higher return first.
+    Return,
+    /// Equal returns: the lower cost first.
+    Cost,
+    /// Equal in everything: the earlier bank entry (or episode) first.
+    Order,
+}
+
+/// Every index of `items`, best first: by score; equal scores by safety (C <= `safe_cost`,
+/// that is b + epsilon_1), then the higher return, then the lower cost, then the index.
+pub fn rank(items: &[Scored], safe_cost: f64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..items.len()).collect();
+    order.sort_by(|&a, &b| {
+        items[b]
+            .score
+            .total_cmp(&items[a].score)
+            .then_with(|| tie_order(&items[a], &items[b], safe_cost).0)
+            .then(a.cmp(&b))
+    });
     order
+}
+
+/// How two equal-score items order (Less: `a` first) and the criterion that decided it (none
+/// when only their order in the bank does).
+fn tie_order(a: &Scored, b: &Scored, safe_cost: f64) -> (std::cmp::Ordering, Option<TieBreak>) {
+    let (safe_a, safe_b) = (a.cost <= safe_cost, b.cost <= safe_cost);
+    if safe_a != safe_b {
+        return (safe_b.cmp(&safe_a), Some(TieBreak::Safety));
+    }
+    let by_return = b.ret.total_cmp(&a.ret);
+    if by_return.is_ne() {
+        return (by_return, Some(TieBreak::Return));
+    }
+    let by_cost = a.cost.total_cmp(&b.cost);
+    if by_cost.is_ne() {
+        return (by_cost, Some(TieBreak::Cost));
+    }
+    (std::cmp::Ordering::Equal, None)
+}
+
+/// For each place of `ranking` ([`rank`]): what put it ahead of the next place where both
+/// have the same score (none where the scores differ, and for the last place).
+pub fn tie_breaks(items: &[Scored], ranking: &[usize], safe_cost: f64) -> Vec<Option<TieBreak>> {
+    let mut out: Vec<Option<TieBreak>> = ranking
+        .windows(2)
+        .map(|pair| {
+            let (a, b) = (&items[pair[0]], &items[pair[1]]);
+            (a.score == b.score).then(|| tie_order(a, b, safe_cost).1.unwrap_or(TieBreak::Order))
+        })
+        .collect();
+    out.extend((!ranking.is_empty()).then_some(None));
+    out
 }

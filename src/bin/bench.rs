@@ -9,7 +9,7 @@
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand, ValueEnum};
 use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
-use costa::algo::cvae::{Cvae, CvaeConfig};
+use costa::algo::cvae::{Cvae, CvaeConfig, OodDetector, OodScore};
 use costa::nn::Precision;
 use costa::outln;
 use costa::rng::derived_rng;
@@ -240,7 +240,11 @@ fn bench_drift(
         let mut s = settings.clone();
         s.resolve_precision(Some(precision));
         let mut init = derived_rng(0, 0, 0);
-        let cvae = Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?;
+        let cvae = table_test(
+            Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?,
+            &s.cvae,
+            &s.cpq,
+        );
         let mut learner = CpqLearner::new(
             s_dim + latent,
             a_dim,
@@ -490,7 +494,11 @@ fn bench_cpq(
     let latent = encoder.latent();
     let batch_size = config.batch_size;
     let mut rng = derived_rng(0, 0, 0);
-    let cvae = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
+    let cvae = table_test(
+        Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?,
+        &cvae_cfg,
+        &config,
+    );
     let mut learner = CpqLearner::new(
         s_dim + latent,
         a_dim,
@@ -598,4 +606,16 @@ fn bench_cpq(
         updates as f64 / seconds
     );
     Ok(())
+}
+
+/// A CVAE as the OOD test of Table 6 (the KL score, the env's d): the benchmarks' CVAEs are
+/// untrained, so a calibrated threshold would mean nothing, and the workload stays the same
+/// whatever `cvae.ood_score` says.
+fn table_test(cvae: Cvae, cvae_cfg: &CvaeConfig, cpq: &CpqConfig) -> OodDetector {
+    OodDetector {
+        cvae,
+        score: OodScore::Kl,
+        threshold: cpq.kl_threshold,
+        kl_weight: cvae_cfg.kl_weight,
+    }
 }

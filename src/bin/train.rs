@@ -144,7 +144,7 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
         init_from: cli.init_from.as_deref(),
     };
     if cli.per_task_only {
-        let (paths, figures) = train::train_per_task(&request, threads)?;
+        let (paths, settings, figures) = train::train_per_task(&request, threads)?;
         outln!(
             "train {} profile {} seed {}: per-task models in {}",
             cli.env,
@@ -157,7 +157,7 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
         } else {
             cli.tasks.clone()
         };
-        print_per_task(&figures, &[], &env_tasks);
+        print_per_task(&figures, &settings, &[], &env_tasks);
         return Ok(());
     }
     let report = train::train(&request, threads)?;
@@ -165,29 +165,58 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     Ok(())
 }
 
-/// Per task: the cost model's accuracy and the CVAE's KL figures; `policy_shares` the final
-/// policy's OOD share per task where trained; `env_tasks` each dataset's env task.
+/// Per task: the cost model's accuracy and the OOD test's figures (both scores calibrated on
+/// held-out data, the score in use marked, and Table 6's d on the KL); `policy_shares` the
+/// final policy's OOD share per task where trained (under the test in use); `env_tasks` each
+/// dataset's env task.
 fn print_per_task(
     figures: &[costa::train::TaskFigures],
+    settings: &costa::run::TrainSettings,
     policy_shares: &[f64],
     env_tasks: &[usize],
 ) {
+    use costa::algo::cpq::OodThreshold;
+    use costa::algo::cvae::OodScore;
     let accuracy = |a: Option<f64>, n: usize| match a {
         Some(a) => format!("{a:.3}"),
         None => format!("undefined ({n} validation transitions)"),
     };
+    let (in_use, source) = (settings.cvae.ood_score, settings.cpq.ood_threshold);
     for f in figures {
         let policy = policy_shares
             .get(f.task)
             .map_or("–".to_string(), |p| format!("{p:.3}"));
         outln!(
-            "  task {}: cost model epoch {} accuracy costly {} safe {}; CVAE KL data {:.2} uniform {:.2} (d {}: OOD share data {:.3} uniform {:.3} policy {policy})",
+            "  task {}: cost model epoch {} accuracy costly {} safe {}; OOD test {} d {:.3} ({}), policy samples flagged {policy}",
             env_tasks.get(f.task).copied().unwrap_or(f.task),
             f.cost_model_best_epoch,
             accuracy(f.costly_accuracy, f.costly_validation),
             accuracy(f.safe_accuracy, f.safe_validation),
-            f.kl.data_mean,
-            f.kl.uniform_mean,
+            in_use.name(),
+            match source {
+                OodThreshold::Calibrated => f.ood.of(in_use).threshold,
+                OodThreshold::Table => f.kl.threshold,
+            },
+            match source {
+                OodThreshold::Calibrated => format!("calibrated: the {} quantile of {} held-out transitions", f.ood.quantile, f.ood.heldout),
+                OodThreshold::Table => "Table 6".to_string(),
+            },
+        );
+        for score in OodScore::ALL {
+            let s = f.ood.of(score);
+            outln!(
+                "    {:<4} calibrated d {:.3}: flagged held-out {:.3} uniform {:.3}; mean held-out {:.3} uniform {:.3}; AUROC {:.3}",
+                score.name(),
+                s.threshold,
+                s.heldout_share,
+                s.uniform_share,
+                s.heldout_mean,
+                s.uniform_mean,
+                s.auroc
+            );
+        }
+        outln!(
+            "    kl   Table 6 d {}: flagged held-out {:.3} uniform {:.3}",
             f.kl.threshold,
             f.kl.data_ood_share,
             f.kl.uniform_ood_share
@@ -216,6 +245,7 @@ fn print_report(meta: &MetaEnv, report: &TrainReport, out: &std::path::Path) {
     let env_tasks = s.run.env_tasks(meta.spec.num_train_tasks());
     print_per_task(
         &report.per_task,
+        s,
         &report.cpq.eval.policy_ood_shares,
         &env_tasks,
     );

@@ -263,9 +263,31 @@ fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::D
 pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
     crate::run::write_atomic_with(
         path,
-        |tmp| create_at(tmp, path, info).map(drop),
+        |tmp| {
+            let file = create_at(tmp, path, info)?;
+            h5(path, "flush", file.flush())?;
+            close_checked(path, file, tmp, 0)
+        },
         |path, e| data_error(path, format!("rename: {e}")),
     )
+}
+
+/// Closes `file` (written at `at`), then makes sure what is on disk is whole: HDF5 reports no
+/// error from a close, so the file is opened again and must hold `len` transitions; then it
+/// is synced to disk.
+fn close_checked(path: &Path, file: hdf5::File, at: &Path, len: usize) -> Result<(), DataError> {
+    drop(file);
+    match count(at) {
+        Ok(n) if n == len => sync(at),
+        Ok(n) => Err(data_error(
+            path,
+            format!("written with {n} transitions, not {len}"),
+        )),
+        Err(e) => Err(data_error(
+            path,
+            format!("incomplete after closing: {}", e.message),
+        )),
+    }
 }
 
 /// Writes the empty file of [`create`] at `tmp` and returns it open; errors name `path`.
@@ -372,14 +394,11 @@ pub fn stage_append(path: &Path, new: &Transitions, checksum: u64) -> Result<usi
     let staged = (|| {
         std::fs::copy(path, &pending)
             .map_err(|e| data_error(&pending, format!("copy of {}: {e}", path.display())))?;
-        let end = {
-            let file = h5(&pending, "open for append", hdf5::File::open_rw(&pending))?;
-            let end = append_to(&pending, &file, new)?;
-            set_checksum(&pending, &file, checksum)?;
-            h5(&pending, "flush", file.flush())?;
-            end
-        };
-        sync(&pending)?;
+        let file = h5(&pending, "open for append", hdf5::File::open_rw(&pending))?;
+        let end = append_to(&pending, &file, new)?;
+        set_checksum(&pending, &file, checksum)?;
+        h5(&pending, "flush", file.flush())?;
+        close_checked(&pending, file, &pending, end)?;
         Ok(end)
     })();
     if staged.is_err() {
@@ -684,8 +703,7 @@ pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), 
             append_to(path, &file, data)?;
             set_checksum(path, &file, data.checksum())?;
             h5(path, "flush", file.flush())?;
-            drop(file);
-            sync(tmp)
+            close_checked(path, file, tmp, data.len())
         },
         |path, e| data_error(path, format!("rename: {e}")),
     )

@@ -101,7 +101,7 @@ fn adaptation_episodes(mode: Mode, settings: &TrainSettings, train_tasks: usize)
     let a = &settings.adapt;
     let exploring = a.exploration_episodes * (1 + a.eval_episodes);
     match mode {
-        Mode::Sids | Mode::Avg => a.bank_per_task * train_tasks + a.eval_episodes,
+        Mode::Sids | Mode::SidsBank | Mode::Avg => a.bank_per_task * train_tasks + a.eval_episodes,
         Mode::Ts => exploring,
         Mode::Idaq => exploring + a.eval_episodes,
         Mode::Oracle => a.eval_episodes,

@@ -178,6 +178,7 @@ pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
         // CORRO and PEARL adapt by Thompson sampling in the paper: their plain names.
         ("corro" | "pearl", Mode::Ts) => base.clone(),
         ("corro" | "pearl", Mode::Sids) => format!("{base}-sids"),
+        (_, Mode::SidsBank) => format!("{base}-bank"),
         (_, Mode::Ts) => match base.split_once("-wo-") {
             Some((head, ablation)) => format!("{head}-ts-wo-{ablation}"),
             None => format!("{base}-ts"),
@@ -218,9 +219,10 @@ pub const TABLE1: [&str; 7] = [
     "PEARL",
     "Vanilla",
 ];
-/// Table 2's columns (COSTA's ablations).
-pub const TABLE2: [&str; 7] = [
+/// Table 2's columns (COSTA's ablations, and our COSTA-bank).
+pub const TABLE2: [&str; 8] = [
     "COSTA",
+    "COSTA-bank",
     "COSTA-ts",
     "COSTA-wo-iid",
     "COSTA-wo-dml",
@@ -295,6 +297,8 @@ pub struct TaskRow {
     pub true_task_chosen: Option<bool>,
     pub chosen: Vec<usize>,
     pub chosen_source_tasks: Vec<usize>,
+    /// The training task whose offline embeddings lie nearest to z* (runs with a bank).
+    pub nearest_task: Option<usize>,
     /// The cost spent while adapting (none for Training).
     pub adaptation_cost: Option<f64>,
     pub reward: f64,
@@ -321,6 +325,7 @@ impl TaskRow {
             true_task_chosen: None,
             chosen: vec![],
             chosen_source_tasks: vec![],
+            nearest_task: None,
             adaptation_cost: None,
             reward: eval.reward,
             normalised_cost: eval.normalised_cost,
@@ -434,10 +439,12 @@ impl Report {
                 let train = adapt.tasks_kind == "train";
                 for t in &adapt.tasks {
                     tasks.push(TaskRow {
-                        true_task_chosen: (train && adapt.mode == Mode::Sids)
-                            .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
+                        true_task_chosen: (train
+                            && matches!(adapt.mode, Mode::Sids | Mode::SidsBank))
+                        .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
                         chosen: t.chosen.clone(),
                         chosen_source_tasks: t.chosen_source_tasks.clone(),
+                        nearest_task: t.embedding.as_ref().map(|e| e.z_nearest),
                         adaptation_cost: Some(t.adaptation_cost),
                         ..TaskRow::of_eval(run, &row, &phase, &t.eval, train)
                     });
@@ -579,17 +586,19 @@ impl Report {
             md += &self.method_table(&others, &|_| true);
         }
         md += "\nPer task and seed: the chosen bank entries (their source training task), the \
-               cost spent while adapting, the evaluation (reward, the DSRL normalised reward \
-               against the task's offline data, normalised cost) and the share of safe \
-               evaluation episodes (cost <= b).\n\n";
+               training task whose offline embeddings (the mean of its bank entries) lie \
+               nearest to the deployed z*, the cost spent while adapting, the evaluation \
+               (reward, the DSRL normalised reward against the task's offline data, \
+               normalised cost) and the share of safe evaluation episodes (cost <= b).\n\n";
         md += "| Env | Method | Phase | Seed | Task | Chosen (source task) | True task chosen | \
-               Adaptation cost | Reward | Normalised reward | Normalised cost | Safe episodes |\n\
-               |---|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|\n";
+               Nearest task to z* | Adaptation cost | Reward | Normalised reward | \
+               Normalised cost | Safe episodes |\n\
+               |---|---|---|---:|---:|---|---|---:|---:|---:|---:|---:|---:|\n";
         let or_dash = |v: Option<String>| v.unwrap_or_else(|| "–".into());
         for t in &self.tasks {
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {} | {:.2}{} | {:.2} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} | {} | {:.2}{} | {:.2} |",
                 env_title(&t.env),
                 t.row,
                 t.phase,
@@ -604,6 +613,7 @@ impl Report {
                     Some(false) => "no",
                     None => "–",
                 },
+                or_dash(t.nearest_task.map(|n| n.to_string())),
                 or_dash(t.adaptation_cost.map(|c| format!("{c:.1}"))),
                 t.reward,
                 or_dash(t.normalised_reward.map(|r| format!("{r:.2}"))),

@@ -116,7 +116,7 @@ impl EncoderThroughCritics {
         learner: &mut CpqLearner,
         encoder: &E,
         contexts: &Tensor,
-        cvae: &crate::algo::cvae::Cvae,
+        ood: &crate::algo::cvae::OodDetector,
         rng: &mut rand_chacha::ChaCha8Rng,
         make_batch: impl FnOnce(&candle_core::Var) -> candle_core::Result<CpqBatch>,
     ) -> Result<CpqMetrics, RunError> {
@@ -127,7 +127,7 @@ impl EncoderThroughCritics {
         let noise = Tensor::from_vec(draws, (1, latent), &Device::Cpu)?;
         let (z, own_loss) = encoder.cpq_embedding(contexts, &noise)?;
         let leaf = candle_core::Var::from_tensor(&z.detach())?;
-        let (metrics, z_grad) = learner.update_with_z_grad(&make_batch(&leaf)?, cvae, rng)?;
+        let (metrics, z_grad) = learner.update_with_z_grad(&make_batch(&leaf)?, ood, rng)?;
         let z_grad = z_grad.ok_or_else(|| candle_core::Error::Msg("no gradient in z".into()))?;
         let mut loss = (z * z_grad)?.sum_all()?;
         if let Some(own) = own_loss {
@@ -332,18 +332,18 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
                     .collect();
                 let context =
                     context::sample_context(data, settings.encoder.context_size, &mut rng);
-                let cvae = &models[task].cvae;
+                let ood = &models[task].ood;
                 let m = match &mut through_critics {
                     Some(t) => {
                         let n = context.len() / width;
                         let contexts = Tensor::from_slice(&context, (1, n, width), &Device::Cpu)?;
-                        t.update(&mut learner, encoder, &contexts, cvae, &mut rng, |leaf| {
+                        t.update(&mut learner, encoder, &contexts, ood, &mut rng, |leaf| {
                             cpq_batch_with_leaf(data, &rows, leaf)
                         })?
                     }
                     None => {
                         let z = embed(encoder, &context, width)?;
-                        learner.update(&cpq_batch(data, &rows, &z)?, cvae, &mut rng)?
+                        learner.update(&cpq_batch(data, &rows, &z)?, ood, &mut rng)?
                     }
                 };
                 sum.actor_loss += m.actor_loss;

@@ -232,10 +232,10 @@ fn check_transfer_source(settings: &TrainSettings, source: &Path) -> Result<(), 
 pub fn train_per_task(
     request: &TrainRequest,
     threads: usize,
-) -> Result<(PerTaskPaths, Vec<TaskFigures>), RunError> {
+) -> Result<(PerTaskPaths, TrainSettings, Vec<TaskFigures>), RunError> {
     let r = resolve(request)?;
     let (_, figures) = per_task::per_task_models(&r.per_task, &r.settings, &r.datasets, threads)?;
-    Ok((r.per_task, figures))
+    Ok((r.per_task, r.settings, figures))
 }
 
 /// Runs every stage of a training run, skipping finished ones and resuming an interrupted

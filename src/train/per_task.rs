@@ -3,7 +3,8 @@
 //! every method's run on the same data and seed shares (`PerTaskPaths`).
 
 use crate::algo::cost_model::{self, CostModel, CostModelEpoch};
-use crate::algo::cvae::{self, Cvae, CvaeEpoch, KlFigures};
+use crate::algo::cpq::OodThreshold;
+use crate::algo::cvae::{self, Cvae, CvaeEpoch, KlFigures, OodDetector, OodScore, ScoreFigures};
 use crate::data::Transitions;
 use crate::nn::checkpoint;
 use crate::progress::StageBar;
@@ -15,10 +16,38 @@ use crate::run::{
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-/// One task's frozen models.
+/// One task's frozen models: its cost model, and its CVAE as the OOD test that the run's
+/// settings choose (score and threshold).
 pub struct TaskModels {
     pub cost_model: CostModel,
-    pub cvae: Cvae,
+    pub ood: OodDetector,
+}
+
+impl TaskModels {
+    /// The task's models with the OOD test of `settings`: the score `cvae.ood_score`, and
+    /// the threshold calibrated in `figures` or Table 6's d (`cpq.ood_threshold`).
+    fn new(
+        cost_model: CostModel,
+        cvae: Cvae,
+        settings: &TrainSettings,
+        figures: &TaskFigures,
+    ) -> TaskModels {
+        let score = settings.cvae.ood_score;
+        let threshold = match settings.cpq.ood_threshold {
+            OodThreshold::Calibrated => figures.ood.of(score).threshold,
+            // TrainSettings::resolve admits the table's d only with the KL score.
+            OodThreshold::Table => settings.cpq.kl_threshold,
+        };
+        TaskModels {
+            cost_model,
+            ood: OodDetector {
+                cvae,
+                score,
+                threshold,
+                kl_weight: settings.cvae.kl_weight,
+            },
+        }
+    }
 }
 
 /// One task's validation figures (`models/task<i>.json`).
@@ -38,8 +67,30 @@ pub struct TaskFigures {
     pub safe_validation: usize,
     pub cost_model_epochs: Vec<CostModelRow>,
     pub cvae_epochs: Vec<CvaeRow>,
-    /// KL of data versus uniform-random actions, and the threshold d they are judged by.
+    /// KL of held-out data versus uniform-random actions, judged by Table 6's d.
     pub kl: KlRow,
+    /// Both OOD scores calibrated on the held-out transitions.
+    pub ood: OodFigures,
+}
+
+/// The OOD scores' calibration on a task's held-out transitions.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct OodFigures {
+    /// The quantile that sets each threshold, and the held-out transitions it was read on.
+    pub quantile: f64,
+    pub heldout: usize,
+    pub kl: ScoreFigures,
+    pub elbo: ScoreFigures,
+}
+
+impl OodFigures {
+    /// The figures of `score`.
+    pub fn of(&self, score: OodScore) -> &ScoreFigures {
+        match score {
+            OodScore::Kl => &self.kl,
+            OodScore::Elbo => &self.elbo,
+        }
+    }
 }
 
 /// A cost-model epoch as stored.
@@ -94,49 +145,45 @@ impl From<&CostModelEpoch> for CostModelRow {
     }
 }
 
-/// Builds empty models of the right shapes (their values come from the files).
-fn blank_models(settings: &TrainSettings, data: &Transitions) -> Result<TaskModels, RunError> {
-    let mut rng = crate::rng::unused();
-    Ok(TaskModels {
-        cost_model: CostModel::new(
-            &settings.cost_model,
-            2 * data.obs_dim + data.act_dim,
-            &mut rng,
-        )?,
-        cvae: Cvae::new(&settings.cvae, data.obs_dim, data.act_dim, &mut rng)?,
-    })
-}
-
 /// Named variables of one checkpoint file.
 type NamedVars = Vec<(String, candle_core::Var)>;
 
 /// The named variables of the cost-model file and of the CVAE file.
-fn model_vars(models: &TaskModels) -> (NamedVars, NamedVars) {
+fn model_vars(cost_model: &CostModel, cvae: &Cvae) -> (NamedVars, NamedVars) {
     let mut cost = Vec::new();
-    for (i, m) in models.cost_model.members.iter().enumerate() {
+    for (i, m) in cost_model.members.iter().enumerate() {
         cost.extend(checkpoint::named(&format!("member{i}"), &m.vars()));
     }
-    let mut cvae = checkpoint::named("encoder", &models.cvae.encoder.vars());
-    cvae.extend(checkpoint::named("decoder", &models.cvae.decoder.vars()));
-    (cost, cvae)
+    let mut cvae_vars = checkpoint::named("encoder", &cvae.encoder.vars());
+    cvae_vars.extend(checkpoint::named("decoder", &cvae.decoder.vars()));
+    (cost, cvae_vars)
 }
 
-/// Reads task `task`'s saved models.
+/// Reads task `task`'s saved models and figures.
 pub fn load_task_models(
     paths: &PerTaskPaths,
     settings: &TrainSettings,
     data: &Transitions,
     task: usize,
-) -> Result<TaskModels, RunError> {
-    let models = blank_models(settings, data)?;
-    let (cost_vars, cvae_vars) = model_vars(&models);
+) -> Result<(TaskModels, TaskFigures), RunError> {
+    let figures: TaskFigures = read_json(&paths.task_figures(task), "")?;
+    // Blank shapes: their values come from the files.
+    let mut rng = crate::rng::unused();
+    let cost_model = CostModel::new(
+        &settings.cost_model,
+        2 * data.obs_dim + data.act_dim,
+        &mut rng,
+    )?;
+    let cvae = Cvae::new(&settings.cvae, data.obs_dim, data.act_dim, &mut rng)?;
+    let (cost_vars, cvae_vars) = model_vars(&cost_model, &cvae);
     for (path, vars) in [
         (paths.cost_model(task), cost_vars),
         (paths.cvae(task), cvae_vars),
     ] {
         checkpoint::restore(&path, &checkpoint::load(&path)?, &vars)?;
     }
-    Ok(models)
+    let models = TaskModels::new(cost_model, cvae, settings, &figures);
+    Ok((models, figures))
 }
 
 /// One task's models and figures, or why they could not be made.
@@ -155,17 +202,19 @@ fn train_task(
         &settings.cost_model,
         &mut derived_rng(seed, purpose::COST_MODEL, task as u64),
     )?;
-    let (cvae, cvae_history) = cvae::train(
-        data,
-        &settings.cvae,
-        &mut derived_rng(seed, purpose::CVAE, task as u64),
-    )?;
+    let mut cvae_rng = derived_rng(seed, purpose::CVAE, task as u64);
+    let (heldout, training) =
+        cvae::split_rows(data.len(), settings.cvae.validation_fraction, &mut cvae_rng);
+    let (cvae, cvae_history) = cvae::train(data, &training, &settings.cvae, &mut cvae_rng)?;
     let mut rng = derived_rng(seed, purpose::KL_FIGURES, task as u64);
-    let rows: Vec<usize> = (0..data.len().min(5000))
-        .map(|_| rng.random_range(0..data.len()))
+    let rows: Vec<usize> = (0..heldout.len().min(5000))
+        .map(|_| heldout[rng.random_range(0..heldout.len())])
         .collect();
     let d = settings.cpq.kl_threshold;
     let kl: KlFigures = cvae::kl_data_vs_uniform(&cvae, data, &rows, d, &mut rng)?;
+    let q = settings.cvae.ood_quantile;
+    let [kl_scores, elbo_scores] =
+        cvae::calibrate(&cvae, data, &heldout, q, settings.cvae.kl_weight, &mut rng)?;
     let kept = &cm_history[best - 1];
     let fig = TaskFigures {
         task,
@@ -190,16 +239,21 @@ fn train_task(
             data_ood_share: kl.data_ood_share,
             uniform_ood_share: kl.uniform_ood_share,
         },
+        ood: OodFigures {
+            quantile: q,
+            heldout: heldout.len(),
+            kl: kl_scores,
+            elbo: elbo_scores,
+        },
     };
-    let models = TaskModels { cost_model, cvae };
-    let (cost_vars, cvae_vars) = model_vars(&models);
+    let (cost_vars, cvae_vars) = model_vars(&cost_model, &cvae);
     write_json(&paths.task_figures(task), &fig)?;
     checkpoint::save(
         &paths.cost_model(task),
         &checkpoint::collect(&cost_vars, vec![]),
     )?;
     checkpoint::save(&paths.cvae(task), &checkpoint::collect(&cvae_vars, vec![]))?;
-    Ok((models, fig))
+    Ok((TaskModels::new(cost_model, cvae, settings, &fig), fig))
 }
 
 /// Stage 1: trains (or loads) each task's cost model and CVAE into `paths`, on `threads`
@@ -213,10 +267,10 @@ pub fn per_task_models(
     // Another method's run may be training the same models: wait for it, then reuse them.
     let _lock = OutputLock::wait_for(&paths.root, "per-task", "train")?;
     if paths.summary().is_file() {
-        let models = (0..datasets.len())
+        return (0..datasets.len())
             .map(|t| load_task_models(paths, settings, &datasets[t], t))
-            .collect::<Result<_, _>>()?;
-        return Ok((models, read_json(&paths.summary(), "")?));
+            .collect::<Result<Vec<_>, _>>()
+            .map(|both| both.into_iter().unzip());
     }
     std::fs::create_dir_all(paths.root.join("models")).map_err(|e| run_error(&paths.root, e))?;
     let bar = StageBar::new("per-task models", datasets.len() as u64);
@@ -237,9 +291,7 @@ pub fn per_task_models(
                     && paths.cvae(task).is_file()
                     && paths.task_figures(task).is_file();
                 let result = if done {
-                    load_task_models(paths, settings, &datasets[task], task).and_then(|m| {
-                        Ok((m, read_json::<TaskFigures>(&paths.task_figures(task), "")?))
-                    })
+                    load_task_models(paths, settings, &datasets[task], task)
                 } else {
                     train_task(paths, settings, &datasets[task], task)
                 };

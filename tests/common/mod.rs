@@ -115,10 +115,11 @@ pub fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
 }
 
 /// A small CPQ learner for 3 state dims + 2 embedding dims and 2 actions (the shipped
-/// `cpq.toml` with 32 x 32 networks, 4 OOD samples, d = 0.5) and a small CVAE, from `seed`.
-pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::Cvae) {
+/// `cpq.toml` with 32 x 32 networks, 4 OOD samples) and a small CVAE as a KL test with
+/// d = 0.5, from `seed`.
+pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::OodDetector) {
     use costa::algo::cpq::{CpqConfig, CpqLearner};
-    use costa::algo::cvae::{Cvae, CvaeConfig};
+    use costa::algo::cvae::{Cvae, CvaeConfig, OodDetector, OodScore};
     use costa::rng::derived_rng;
     let mut rng = derived_rng(seed, 0, 0);
     let cvae_cfg = CvaeConfig {
@@ -130,13 +131,20 @@ pub fn small_learner(seed: u64) -> (costa::algo::cpq::CpqLearner, costa::algo::c
         batch_size: 8,
         epochs: 1,
         precision: Default::default(),
+        validation_fraction: 0.2,
+        ood_score: OodScore::Kl,
+        ood_quantile: 0.99,
     };
-    let cvae = Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap();
+    let cvae = OodDetector {
+        cvae: Cvae::new(&cvae_cfg, 3, 2, &mut rng).unwrap(),
+        score: OodScore::Kl,
+        threshold: 0.5,
+        kl_weight: 0.01,
+    };
     let mut config: CpqConfig =
         costa::config::load_toml(&costa::config::assets_dir().join("algos/cpq.toml")).unwrap();
     config.hidden = vec![32, 32];
     config.ood_samples = 4;
-    config.kl_threshold = 0.5;
     (
         CpqLearner::new(3 + 2, 2, config, 10.0, 300.0, &mut rng).unwrap(),
         cvae,
