@@ -390,6 +390,33 @@ encoder = { alpha_cc = 1.0 }
         assert_eq!(err.trim().lines().count(), 1, "{err}");
         assert!(err.contains(expected), "{body}: {err}");
     }
+
+    // A name that would leave the root (a method file written outside it) is refused before
+    // anything is written.
+    let victim = dir.join("victim.toml");
+    std::fs::write(&victim, "untouched").unwrap();
+    let escape = "../../../victim";
+    for (methods, variant) in [
+        (
+            format!("[\"{escape}\"]"),
+            format!("[variants.\"{escape}\"]\nbase = \"costa\"\n"),
+        ),
+        (
+            "[\"costa\"]".to_string(),
+            "[variants.\".hidden\"]\nbase = \"costa\"\n".to_string(),
+        ),
+    ] {
+        let file = grid_file(
+            &dir,
+            &root,
+            &format!("profile = \"smoke\"\nenvs = [\"cheetah-walk\"]\nmethods = {methods}\nseeds = [0]\n{variant}"),
+        );
+        let out = grid(&["plan"], &file);
+        let err = text(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("is not a name"), "{err}");
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "untouched");
+    }
 }
 
 #[test]

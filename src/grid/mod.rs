@@ -64,6 +64,16 @@ pub enum GridError {
     Io { path: PathBuf, message: String },
 }
 
+/// Whether `name` can be one path component under a grid's root: letters, digits, `-`, `_`,
+/// `.`, not empty and not starting with `.` (so neither `..` nor a hidden file).
+fn safe_name(name: &str) -> bool {
+    !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
 pub(crate) fn invalid(path: &Path, key: &str, message: impl Into<String>) -> GridError {
     GridError::Invalid {
         path: path.to_path_buf(),
@@ -200,6 +210,23 @@ impl GridFile {
         ] {
             if empty {
                 return Err(invalid(path, key, "needs at least one entry"));
+            }
+        }
+        // Names become directory and file names under the root: none may leave it.
+        let names = grid
+            .envs
+            .iter()
+            .map(|n| ("envs", n))
+            .chain(grid.methods.iter().map(|n| ("methods", n)))
+            .chain(grid.variants.keys().map(|n| ("variants", n)))
+            .chain(std::iter::once(("profile", &grid.profile)));
+        for (key, name) in names {
+            if !safe_name(name) {
+                return Err(invalid(
+                    path,
+                    key,
+                    format!("`{name}` is not a name: use letters, digits, `-`, `_` and `.`, not starting with `.`"),
+                ));
             }
         }
         crate::config::Profile::load(&grid.profile)
