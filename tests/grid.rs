@@ -295,7 +295,9 @@ fn the_shipped_grid_files_plan() {
     assert_eq!(count(Stage::Adapt), 6 * 5 * 12 + 2 * 5 * 5);
     assert_eq!(count(Stage::Report), 7);
     let demo = grid::plan(&dir.join("demo-costa.toml")).unwrap();
-    assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 4 + 1);
+    // Two collections, three per-task and training jobs, five adaptations per seed (sids,
+    // sids-bank, ts, avg, sids without truncation), the report.
+    assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 5 + 1);
 }
 
 #[test]

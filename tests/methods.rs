@@ -156,11 +156,15 @@ fn largest(v: &[f64]) -> f64 {
     v.iter().fold(0.0, |m, x| m.max(x.abs()))
 }
 
-/// `a == b + c` element by element, within float rounding.
+/// `a == b + c` element by element, within float32 rounding. Rounding is relative to the
+/// magnitude of what an element was summed from, not to the element: a gradient of 0.0125
+/// in a vector whose largest entry is 2.2 came out 1.2e-6 off its parts' sum on an AVX2 CPU
+/// (another order of float32 sums than AVX-512's), so the bound scales with the vector.
 fn is_sum(a: &[f64], b: &[f64], c: &[f64]) -> bool {
+    let scale = 1.0 + largest(a);
     a.iter()
         .zip(b.iter().zip(c))
-        .all(|(a, (b, c))| (a - (b + c)).abs() <= 1e-6 * (1.0 + a.abs()))
+        .all(|(a, (b, c))| (a - (b + c)).abs() <= 1e-6 * scale)
 }
 
 #[test]
