@@ -264,11 +264,16 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     // bf16: the same rounded inputs, so equal up to float32 noise; float32: oneDNN's sgemm
     // against candle's gemm, which sum the products in other orders.
-    let precisions = [(Precision::Fp32, 1e-5), (bf16_kernel(), 1e-6)];
+    // (Where oneDNN has no bf16 product at all, as on AVX2-only CPUs, only float32 runs: the
+    // bf16 bound would be applied to float32's sums.)
+    let mut precisions = vec![(Precision::Fp32, 1e-5)];
+    if bf16_kernel() == Precision::Bf16 {
+        precisions.push((Precision::Bf16, 1e-6));
+    }
     for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
         for (activation, (precision, tolerance)) in [Fused::Identity, Fused::Relu, Fused::Tanh]
             .into_iter()
-            .flat_map(|a| precisions.map(|p| (a, p)))
+            .flat_map(|a| precisions.iter().map(move |&p| (a, p)))
         {
             let mut var = |dims: &[usize]| {
                 let len = dims.iter().product();
