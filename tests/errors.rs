@@ -74,8 +74,15 @@ fn out_of_range_value_is_named() {
         &cheetah_walk_with("budget = 10.0", "budget = -1.0"),
     );
     let err = EnvSpec::from_file(&path).unwrap_err().to_string();
+    assert!(err.contains("key `budget`") && err.contains("> 0"), "{err}");
+    // A zero budget, which would make every normalised cost NaN, is refused too.
+    let path = temp_file(
+        "zero.toml",
+        &cheetah_walk_with("budget = 10.0", "budget = 0.0"),
+    );
+    let err = EnvSpec::from_file(&path).unwrap_err().to_string();
     assert!(
-        err.contains("key `budget`") && err.contains(">= 0"),
+        err.contains("zero.toml") && err.contains("key `budget`"),
         "{err}"
     );
     let path = temp_file(

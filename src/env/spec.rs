@@ -262,8 +262,9 @@ impl EnvSpec {
 
     fn validate(&self) -> Result<(), ConfigError> {
         let bad = |key: String, msg: String| Err(ConfigError::invalid(&self.path, key, msg));
-        if !(self.budget.is_finite() && self.budget >= 0.0) {
-            return bad("budget".into(), "must be a finite number >= 0".into());
+        // The normalised cost divides by b: a zero budget would make every figure NaN.
+        if !(self.budget.is_finite() && self.budget > 0.0) {
+            return bad("budget".into(), "must be a finite number > 0".into());
         }
         if self.max_episode_steps == 0 {
             return bad("max_episode_steps".into(), "must be >= 1".into());
