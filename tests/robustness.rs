@@ -484,10 +484,13 @@ fn a_method_without_an_encoder_cannot_list_adaptation_modes() {
         .unwrap();
         let out = dir.join("run");
         let refused = train(None, &out, &["--method", method.to_str().unwrap()]);
-        one_line_error(
-            &refused,
-            &["no-encoder.toml", "method.modes", "encoder = \"none\""],
-        );
+        // A bad --method is a usage error (status 2), like an unknown method name.
+        let err = common::without_progress(&text(&refused.stderr));
+        assert_eq!(refused.status.code(), Some(2), "{err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        for needle in ["no-encoder.toml", "method.modes", "encoder = \"none\""] {
+            assert!(err.contains(needle), "`{needle}` not in: {err}");
+        }
         assert!(
             !out.join("config.toml").exists(),
             "{modes}: nothing trained"

@@ -266,28 +266,18 @@ pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
         |tmp| {
             let file = create_at(tmp, path, info)?;
             h5(path, "flush", file.flush())?;
-            close_checked(path, file, tmp, 0)
+            close_checked(path, file, tmp)
         },
         |path, e| data_error(path, format!("rename: {e}")),
     )
 }
 
-/// Closes `file` (written at `at`), then makes sure what is on disk is whole: HDF5 reports no
-/// error from a close, so the file is opened again and must hold `len` transitions; then it
-/// is synced to disk.
-fn close_checked(path: &Path, file: hdf5::File, at: &Path, len: usize) -> Result<(), DataError> {
-    drop(file);
-    match count(at) {
-        Ok(n) if n == len => sync(at),
-        Ok(n) => Err(data_error(
-            path,
-            format!("written with {n} transitions, not {len}"),
-        )),
-        Err(e) => Err(data_error(
-            path,
-            format!("incomplete after closing: {}", e.message),
-        )),
-    }
+/// Closes `file` (written at `at`, named `path` in errors), reporting what the close itself
+/// could not write (a dropped handle would swallow it: a full disk then left a file that
+/// could not be opened), then syncs it to disk.
+fn close_checked(path: &Path, file: hdf5::File, at: &Path) -> Result<(), DataError> {
+    h5(path, "close", file.close())?;
+    sync(at)
 }
 
 /// Writes the empty file of [`create`] at `tmp` and returns it open; errors name `path`.
@@ -398,7 +388,7 @@ pub fn stage_append(path: &Path, new: &Transitions, checksum: u64) -> Result<usi
         let end = append_to(&pending, &file, new)?;
         set_checksum(&pending, &file, checksum)?;
         h5(&pending, "flush", file.flush())?;
-        close_checked(&pending, file, &pending, end)?;
+        close_checked(&pending, file, &pending)?;
         Ok(end)
     })();
     if staged.is_err() {
@@ -703,7 +693,7 @@ pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), 
             append_to(path, &file, data)?;
             set_checksum(path, &file, data.checksum())?;
             h5(path, "flush", file.flush())?;
-            close_checked(path, file, tmp, data.len())
+            close_checked(path, file, tmp)
         },
         |path, e| data_error(path, format!("rename: {e}")),
     )
