@@ -287,12 +287,13 @@ fn the_shipped_grid_files_plan() {
     let paper = grid::plan(&dir.join("paper.toml")).unwrap();
     let count = |stage: Stage| paper.jobs.iter().filter(|j| j.stage == stage).count();
     // 17 training tasks over the six envs; 6 envs x 7 methods x 5 seeds runs; per env and
-    // seed 12 adaptations, 17 on the two envs with unseen tasks (Figure 3a's five); a report
+    // seed 13 adaptations (COSTA's 5 with COSTA-bank, 1 + 2 of the ablations, FOCAL's 3,
+    // CORRO's and PEARL's), 18 on the two envs with unseen tasks (Figure 3a's five); a report
     // per env and one over all.
     assert_eq!(count(Stage::Collect), 17);
     assert_eq!(count(Stage::PerTask), 30);
     assert_eq!(count(Stage::Train), 210);
-    assert_eq!(count(Stage::Adapt), 6 * 5 * 12 + 2 * 5 * 5);
+    assert_eq!(count(Stage::Adapt), 6 * 5 * 13 + 2 * 5 * 5);
     assert_eq!(count(Stage::Report), 7);
     let demo = grid::plan(&dir.join("demo-costa.toml")).unwrap();
     // Two collections, three per-task and training jobs, five adaptations per seed (sids,
