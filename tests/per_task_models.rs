@@ -29,11 +29,10 @@ fn cvae_kl_by_hand() {
     assert!((kl[0] as f64 - want).abs() < 1e-6, "{} vs {want}", kl[0]);
 }
 
-/// The loss with every weight zero and the encoder's output bias set: the decoder outputs
-/// tanh(0) = 0, the posterior is the bias. The reconstruction is summed over the 3 action
-/// dims (a mean would be a third of it), then averaged over the 2 rows.
-#[test]
-fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
+/// A CVAE for 2 state and 3 action dims, latent 2, with every weight zero and the encoder's
+/// output bias set to mu = (1, 0), log-std = (0, ln 2): the decoder outputs tanh(0) = 0 and
+/// every row's posterior is the bias. Its states (2 rows) and actions beside it.
+fn zeroed_cvae() -> (CvaeConfig, Cvae, Tensor, Tensor) {
     let cfg = CvaeConfig {
         hidden: vec![4],
         latent: 2,
@@ -51,12 +50,19 @@ fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
     for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
         v.set(&v.zeros_like().unwrap()).unwrap();
     }
-    // mu = (1, 0), log-std = (0, ln 2) for every row.
     let out = &model.encoder.layers.last().unwrap().bias;
     out.set(&Tensor::new(&[1.0f32, 0.0, 0.0, 2f32.ln()], &Device::Cpu).unwrap())
         .unwrap();
     let state = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.0]], &Device::Cpu).unwrap();
     let action = Tensor::new(&[[0.5f32, -0.5, 0.25], [1.0, 0.0, -1.0]], &Device::Cpu).unwrap();
+    (cfg, model, state, action)
+}
+
+/// The loss of [`zeroed_cvae`]: the reconstruction is summed over the 3 action dims (a mean
+/// would be a third of it), then averaged over the 2 rows.
+#[test]
+fn cvae_loss_by_hand_sums_the_reconstruction_over_action_dims() {
+    let (cfg, model, state, action) = zeroed_cvae();
     let state_action = Tensor::cat(&[&state, &action], 1).unwrap();
     let noise = Tensor::new(&[[0.3f32, -0.7], [1.2, 0.4]], &Device::Cpu).unwrap();
     let (total, reconstruction, kl, _) = model
@@ -239,32 +245,11 @@ fn quantiles_interpolate_and_the_auroc_counts_ties_half() {
     assert_eq!(cvae::auroc(&[2.0, 0.0], &[1.0, 2.0]), 0.375);
 }
 
-/// With every weight zero the decoder outputs tanh(0) = 0 and the posterior is the output
-/// bias: the ELBO score is the summed squared action plus kl_weight times the KL.
+/// The OOD scores of [`zeroed_cvae`]: the ELBO score is the summed squared action plus
+/// kl_weight times the KL.
 #[test]
 fn the_elbo_score_by_hand() {
-    let cfg = CvaeConfig {
-        hidden: vec![4],
-        latent: 2,
-        log_std_range: [-4.0, 15.0],
-        kl_weight: 0.01,
-        lr: 1e-3,
-        batch_size: 2,
-        epochs: 1,
-        precision: Default::default(),
-        validation_fraction: 0.2,
-        ood_score: OodScore::Elbo,
-        ood_quantile: 0.99,
-    };
-    let model = Cvae::new(&cfg, 2, 3, &mut derived_rng(1, 0, 0)).unwrap();
-    for v in model.encoder.vars().iter().chain(&model.decoder.vars()) {
-        v.set(&v.zeros_like().unwrap()).unwrap();
-    }
-    let out = &model.encoder.layers.last().unwrap().bias;
-    out.set(&Tensor::new(&[1.0f32, 0.0, 0.0, 2f32.ln()], &Device::Cpu).unwrap())
-        .unwrap();
-    let state = Tensor::new(&[[0.5f32, -1.0], [2.0, 0.0]], &Device::Cpu).unwrap();
-    let action = Tensor::new(&[[0.5f32, -0.5, 0.25], [1.0, 0.0, -1.0]], &Device::Cpu).unwrap();
+    let (_, model, state, action) = zeroed_cvae();
     let kl = 0.5 * (1.0 + 1.0 - 1.0) + 0.5 * (4.0 - 1.0) - 2f64.ln();
     let want = [0.5625 + 0.01 * kl, 2.0 + 0.01 * kl];
     let elbo: Vec<f32> = model
