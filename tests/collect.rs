@@ -387,6 +387,7 @@ fn a_collection_killed_at_every_phase_or_out_of_disk_resumes_to_the_uninterrupte
             }
         }
     }
+    eprintln!("{kills} kills, all resumed");
     assert!(kills >= 20, "only {kills} kills");
     assert!(
         costa::data::read(&file).unwrap().0 == reference,
@@ -413,6 +414,7 @@ fn a_collection_killed_at_every_phase_or_out_of_disk_resumes_to_the_uninterrupte
             .env("COSTA_HOME", &home);
         let stopped = run(&mut limited);
         let err = text(&stopped.stderr);
+        eprintln!("{limit_kb} KB: {}", err.lines().last().unwrap_or_default());
         assert_eq!(stopped.status.code(), Some(1), "{limit_kb} KB: {err}");
         let last = err.lines().last().unwrap_or_default();
         assert!(
