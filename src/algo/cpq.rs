@@ -112,10 +112,7 @@ pub fn cost_target(
         .detach())
 }
 
-/// 1 where an action's OOD score is >= the threshold d (out of distribution), else 0.
-pub fn ood_mask(scores: &Tensor, threshold: f64) -> Result<Tensor> {
-    scores.ge(threshold)?.to_dtype(DType::F32)
-}
+pub use crate::algo::cvae::ood_mask;
 
 /// Whether Eq. 10's OOD penalty trains the cost critic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]

@@ -84,8 +84,13 @@ impl OodDetector {
             .scores(self.score, state, action, self.kl_weight)?
             .detach()
             .unsqueeze(D::Minus1)?;
-        scores.ge(self.threshold)?.to_dtype(DType::F32)
+        ood_mask(&scores, self.threshold)
     }
+}
+
+/// 1 where an action's OOD score is >= the threshold d (out of distribution), else 0.
+pub fn ood_mask(scores: &Tensor, threshold: f64) -> Result<Tensor> {
+    scores.ge(threshold)?.to_dtype(DType::F32)
 }
 
 /// A conditional VAE over actions given states.
