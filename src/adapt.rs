@@ -15,7 +15,7 @@
 //! * `idaq` (IDAQ): the Thompson-sampling episodes ranked by SIDS_trunc, the top l -> z*.
 
 use crate::algo::cpq::TanhGaussianActor;
-use crate::algo::encoder::ContextEncoder;
+use crate::algo::encoder::{euclidean, ContextEncoder};
 use crate::algo::sids::{self, AdaptConfig};
 use crate::data::context::{self, transition_width};
 use crate::env::region::Kinematics;
@@ -266,18 +266,8 @@ impl EmbeddingDistances {
                 mean_of(&members)
             })
             .collect();
-        let distances = |e: &[f32]| -> Vec<f64> {
-            centres
-                .iter()
-                .map(|c| {
-                    c.iter()
-                        .zip(e)
-                        .map(|(&a, &b)| (f64::from(a) - f64::from(b)).powi(2))
-                        .sum::<f64>()
-                        .sqrt()
-                })
-                .collect()
-        };
+        let distances =
+            |e: &[f32]| -> Vec<f64> { centres.iter().map(|c| euclidean(c, e)).collect() };
         let nearest = |d: &[f64]| -> usize {
             let best = (0..d.len()).min_by(|&a, &b| d[a].total_cmp(&d[b]));
             best.map_or(0, |i| tasks[i])

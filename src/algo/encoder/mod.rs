@@ -144,18 +144,21 @@ pub fn between_within_ratio(z: &Tensor, labels: &[usize]) -> Result<f64> {
     Ok(between_within_ratio_of_points(&rows, labels))
 }
 
+/// The Euclidean distance of two embeddings (any float type), summed in float64.
+pub fn euclidean<T: Copy + Into<f64>>(a: &[T], b: &[T]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| (x.into() - y.into()).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
 /// [`between_within_ratio`] of points given as rows (any float type).
 pub fn between_within_ratio_of_points<T: Copy + Into<f64>>(
     points: &[Vec<T>],
     labels: &[usize],
 ) -> f64 {
-    let distance = |a: &[T], b: &[T]| {
-        a.iter()
-            .zip(b)
-            .map(|(&x, &y)| (x.into() - y.into()).powi(2))
-            .sum::<f64>()
-            .sqrt()
-    };
+    let distance = euclidean::<T>;
     let (mut between, mut nb, mut within, mut nw) = (0.0, 0usize, 0.0, 0usize);
     for i in 0..points.len() {
         for j in i + 1..points.len() {
