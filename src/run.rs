@@ -127,6 +127,18 @@ impl TrainSettings {
                 (method.path.as_path(), method.section(name)),
             ]
         };
+        /// The file that sets `key` of section `name`: the last layer that has it, else the
+        /// algorithm file.
+        fn source(name: &str, layers: &[config::OverrideLayer<'_>], key: &str) -> PathBuf {
+            layers
+                .iter()
+                .rev()
+                .find(|(_, table)| table.is_some_and(|t| t.contains_key(key)))
+                .map_or_else(
+                    || config::assets_dir().join(format!("algos/{name}.toml")),
+                    |(path, _)| path.to_path_buf(),
+                )
+        }
         fn value<T: serde::de::DeserializeOwned>(
             name: &str,
             layers: [config::OverrideLayer<'_>; 3],
@@ -134,14 +146,7 @@ impl TrainSettings {
         ) -> Result<T, ConfigError> {
             let (value, _): (T, _) = config::layered(name, &layers)?;
             validate(&value).map_err(|(key, message)| {
-                let path = layers
-                    .iter()
-                    .rev()
-                    .find(|(_, table)| table.is_some_and(|t| t.contains_key(&key)))
-                    .map_or_else(
-                        || config::assets_dir().join(format!("algos/{name}.toml")),
-                        |(path, _)| path.to_path_buf(),
-                    );
+                let path = source(name, &layers, &key);
                 ConfigError::invalid(&path, format!("{name}.{key}"), message)
             })?;
             Ok(value)
@@ -172,14 +177,7 @@ impl TrainSettings {
             && settings.cvae.ood_score != crate::algo::cvae::OodScore::Kl
         {
             // The layer that set the threshold's source is the one to correct.
-            let path = layers("cpq")
-                .iter()
-                .rev()
-                .find(|(_, table)| table.is_some_and(|t| t.contains_key("ood_threshold")))
-                .map_or_else(
-                    || config::assets_dir().join("algos/cpq.toml"),
-                    |(path, _)| path.to_path_buf(),
-                );
+            let path = source("cpq", &layers("cpq"), "ood_threshold");
             return Err(ConfigError::invalid(
                 &path,
                 "cpq.ood_threshold",

@@ -185,3 +185,20 @@ fn mju_error_becomes_a_value_on_every_thread() {
     let model = costa::env::MetaEnv::load("cheetah-vel").unwrap().model;
     assert!(Data::new(model).is_ok());
 }
+
+#[test]
+fn the_table_threshold_with_the_elbo_score_is_refused_naming_the_file_that_set_it() {
+    let method = temp_file(
+        "table-elbo.toml",
+        "[method]\nencoder = \"costa\"\nmodes = [\"sids\"]\n[cpq]\nood_threshold = \"table\"\n[cvae]\nood_score = \"elbo\"\n",
+    );
+    let meta = costa::env::MetaEnv::load("cheetah-walk").unwrap();
+    let err = costa::run::TrainSettings::resolve(&meta, "smoke", method.to_str().unwrap(), 0)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("table-elbo.toml") && err.contains("cpq.ood_threshold"),
+        "{err}"
+    );
+}
