@@ -264,23 +264,32 @@ pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
     crate::run::write_atomic_with(
         path,
         |tmp| {
-            let file = create_at(tmp, path, info)?;
-            h5(path, "flush", file.flush())?;
-            close_checked(path, file, tmp)
+            seal(
+                path,
+                create_at(tmp, path, info)?,
+                tmp,
+                Transitions::default().checksum(),
+            )
         },
         |path, e| data_error(path, format!("rename: {e}")),
     )
 }
 
-/// Closes `file` (written at `at`, named `path` in errors), reporting what the close itself
-/// could not write (a dropped handle would swallow it: a full disk then left a file that
-/// could not be opened), then syncs it to disk.
-fn close_checked(path: &Path, file: hdf5::File, at: &Path) -> Result<(), DataError> {
+/// Finishes `file`, written at `at` (named `path` in errors): its `checksum` attribute set to
+/// `checksum` (that of its whole content), flushed, closed with the close's own errors
+/// reported (a dropped handle would swallow them: a full disk then left a file that could not
+/// be opened), and synced to disk.
+fn seal(path: &Path, file: hdf5::File, at: &Path, checksum: u64) -> Result<(), DataError> {
+    let attr = h5(path, CHECKSUM, file.attr(CHECKSUM))?;
+    h5(path, CHECKSUM, attr.write_scalar(&checksum))?;
+    drop(attr);
+    h5(path, "flush", file.flush())?;
     h5(path, "close", file.close())?;
     sync(at)
 }
 
-/// Writes the empty file of [`create`] at `tmp` and returns it open; errors name `path`.
+/// Writes the empty file of [`create`] at `tmp` (its `checksum` attribute made, for [`seal`]
+/// to set) and returns it open; errors name `path`.
 fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, DataError> {
     // The 1.10 file format: checksums on the superblock and on every metadata object, so a
     // damaged header is an HDF5 error rather than a misread; each chunk carries Fletcher-32.
@@ -347,24 +356,13 @@ fn create_at(tmp: &Path, path: &Path, info: &DatasetInfo) -> Result<hdf5::File, 
         }
         let attr = h5(path, "budget", file.new_attr::<f64>().create("budget"))?;
         h5(path, "budget", attr.write_scalar(&info.budget))?;
-        let attr = h5(path, CHECKSUM, file.new_attr::<u64>().create(CHECKSUM))?;
-        h5(
-            path,
-            CHECKSUM,
-            attr.write_scalar(&Transitions::default().checksum()),
-        )?;
+        h5(path, CHECKSUM, file.new_attr::<u64>().create(CHECKSUM))?;
     }
     Ok(file)
 }
 
 /// The attribute holding [`Transitions::checksum`] of a file's whole content.
 const CHECKSUM: &str = "checksum";
-
-/// Sets the `checksum` attribute of the open `file` (named `path` in errors).
-fn set_checksum(path: &Path, file: &hdf5::File, checksum: u64) -> Result<(), DataError> {
-    let attr = h5(path, CHECKSUM, file.attr(CHECKSUM))?;
-    h5(path, CHECKSUM, attr.write_scalar(&checksum))
-}
 
 /// Where the next state of the dataset `path` is written before it replaces it:
 /// `.<name>.pending` beside it.
@@ -386,9 +384,7 @@ pub fn stage_append(path: &Path, new: &Transitions, checksum: u64) -> Result<usi
             .map_err(|e| data_error(&pending, format!("copy of {}: {e}", path.display())))?;
         let file = h5(&pending, "open for append", hdf5::File::open_rw(&pending))?;
         let end = append_to(&pending, &file, new)?;
-        set_checksum(&pending, &file, checksum)?;
-        h5(&pending, "flush", file.flush())?;
-        close_checked(&pending, file, &pending)?;
+        seal(&pending, file, &pending, checksum)?;
         Ok(end)
     })();
     if staged.is_err() {
@@ -414,7 +410,8 @@ fn sync(path: &Path) -> Result<(), DataError> {
         .map_err(|e| data_error(path, format!("sync: {e}")))
 }
 
-/// Appends transitions at the end of the open `file` (named `path` in errors) and flushes it.
+/// Appends transitions at the end of the open `file` (named `path` in errors); [`seal`]
+/// finishes the file.
 fn append_to(path: &Path, file: &hdf5::File, data: &Transitions) -> Result<usize, DataError> {
     let start = h5(path, "rewards", file.dataset("rewards"))?.shape()[0];
     let end = start + data.len();
@@ -434,7 +431,6 @@ fn append_to(path: &Path, file: &hdf5::File, data: &Transitions) -> Result<usize
     for (key, values) in [("terminals", &data.terminals), ("timeouts", &data.timeouts)] {
         append_column(path, file, key, values, start)?;
     }
-    h5(path, "flush", file.flush())?;
     Ok(end)
 }
 
@@ -691,9 +687,7 @@ pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), 
         |tmp| {
             let file = create_at(tmp, path, info)?;
             append_to(path, &file, data)?;
-            set_checksum(path, &file, data.checksum())?;
-            h5(path, "flush", file.flush())?;
-            close_checked(path, file, tmp)
+            seal(path, file, tmp, data.checksum())
         },
         |path, e| data_error(path, format!("rename: {e}")),
     )
