@@ -49,13 +49,16 @@ pub fn emit_error(args: std::fmt::Arguments) {
 pub fn emit(args: std::fmt::Arguments) {
     static CLOSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     if *CLOSED.get_or_init(stdout_was_closed) {
-        exit_on(std::io::Error::from_raw_os_error(9))
+        exit_on(std::io::Error::from_raw_os_error(EBADF))
     }
     let mut stdout = std::io::stdout().lock();
     if let Err(e) = stdout.write_fmt(args) {
         exit_on(e)
     }
 }
+
+/// Linux's "bad file descriptor": what writing to a closed standard output would have given.
+const EBADF: i32 = 9;
 
 /// Whether the process started with standard output closed (`>&-`). Rust's runtime then
 /// opens /dev/null read-write in its place, so every write would succeed into nothing; a
