@@ -222,24 +222,22 @@ fn a_reader_that_has_gone_ends_the_output_quietly_and_a_full_disk_is_an_error() 
 fn a_closed_standard_output_is_status_1_not_a_silent_success() {
     // `>&-`: the descriptor is closed (Rust's runtime puts /dev/null there, so the writes
     // would vanish); `>/dev/null` is a wish to discard, and succeeds.
-    let discarded = Command::new("bash")
-        .arg("-c")
-        .arg("exec \"$0\" list >/dev/null")
-        .arg(env!("CARGO_BIN_EXE_envs"))
-        .output()
-        .unwrap();
+    let list_with = |redirect: &str| {
+        Command::new("bash")
+            .arg("-c")
+            .arg(format!("exec \"$0\" list {redirect}"))
+            .arg(env!("CARGO_BIN_EXE_envs"))
+            .output()
+            .unwrap()
+    };
+    let discarded = list_with(">/dev/null");
     assert_eq!(
         discarded.status.code(),
         Some(0),
         "{}",
         text(&discarded.stderr)
     );
-    let out = Command::new("bash")
-        .arg("-c")
-        .arg("exec \"$0\" list >&-")
-        .arg(env!("CARGO_BIN_EXE_envs"))
-        .output()
-        .unwrap();
+    let out = list_with(">&-");
     assert_eq!(out.status.code(), Some(1));
     assert_eq!(
         text(&out.stderr).trim(),

@@ -8,17 +8,27 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-/// A project root with the real assets and models plus a longer smoke profile.
-fn home_with_long_smoke() -> PathBuf {
-    let home = project_copy("home");
+/// A project root (copy `copy`) with the real assets and models plus the profile `profile`:
+/// the smoke profile with the checkpoint schedule `schedule`.
+fn home_with_smoke_schedule(copy: &str, profile: &str, schedule: &str) -> PathBuf {
+    let home = project_copy(copy);
     let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();
-    let long = smoke.replace(
+    let changed = smoke.replace(
         "schedule = \"600:3000:600\"",
-        "schedule = \"600:12600:600\"",
+        &format!("schedule = \"{schedule}\""),
     );
-    assert_ne!(smoke, long);
-    std::fs::write(home.join("assets/profiles/smoke-long.toml"), long).unwrap();
+    assert_ne!(smoke, changed);
+    std::fs::write(
+        home.join(format!("assets/profiles/{profile}.toml")),
+        changed,
+    )
+    .unwrap();
     home
+}
+
+/// A project root with a longer smoke profile, `smoke-long`.
+fn home_with_long_smoke() -> PathBuf {
+    home_with_smoke_schedule("home", "smoke-long", "600:12600:600")
 }
 
 fn collect(home: Option<&Path>, args: &[&str]) -> Command {
@@ -285,15 +295,7 @@ fn the_paper_schedule_follows_the_authors_collector() {
 
 /// A project root whose `smoke-many` profile runs 40 short CPO epochs, each a checkpoint.
 fn home_with_many_checkpoints() -> PathBuf {
-    let home = project_copy("home-many");
-    let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();
-    let many = smoke.replace(
-        "schedule = \"600:3000:600\"",
-        "schedule = \"600:24600:600\"",
-    );
-    assert_ne!(smoke, many);
-    std::fs::write(home.join("assets/profiles/smoke-many.toml"), many).unwrap();
-    home
+    home_with_smoke_schedule("home-many", "smoke-many", "600:24600:600")
 }
 
 fn many_args(dir: &Path, resume: bool) -> Vec<String> {
