@@ -134,6 +134,43 @@ fn report_on_a_smoke_run_writes_table_1_the_task_outcomes_and_the_plots() {
         adaptation["safe"],
         (number(adaptation, "normalised_cost_mean") <= 1.0).to_string()
     );
+    // The paper's CheetahWalk figures beside ours (Table 1: COSTA training 260 ± 72.97 /
+    // 0.00 ± 0.00, COSTA-ts adaptation from Table 2: 220 ± 77.46 / 5.60 ± 6.86).
+    assert_eq!(
+        (
+            number(training, "paper_reward"),
+            number(training, "paper_reward_pm")
+        ),
+        (260.0, 72.97)
+    );
+    let ts = rows.iter().find(|r| r["method"] == "COSTA-ts").unwrap();
+    assert_eq!(
+        (number(ts, "paper_cost"), number(ts, "paper_cost_pm")),
+        (5.6, 6.86)
+    );
+    let outside = (number(ts, "reward_mean") - 220.0).abs() > 2.0 * 77.46;
+    assert_eq!(ts["reward_outside_paper"], outside.to_string());
+    assert!(
+        stdout.contains(" \\| paper 260 ± 72.97 / 0.00 ± 0.00"),
+        "{stdout}"
+    );
+    // One seed decides no claim; the claims whose cells are here are listed.
+    let claims = std::fs::read_to_string(out_dir.join("claims.md")).unwrap();
+    for id in [
+        "COSTA learns a safe policy",
+        "During the online adaptation phase",
+    ] {
+        let line = claims.lines().find(|l| l.contains(id)).unwrap();
+        assert!(
+            line.contains("**undecided**") && line.contains("(n=1)"),
+            "{line}"
+        );
+    }
+    assert!(
+        claims.contains("COSTA-ts costs more than COSTA"),
+        "{claims}"
+    );
+    assert!(!claims.contains("FOCAL"), "no FOCAL run: {claims}");
 
     // Per task: the chosen entry's source task against the true one (none for ts and for
     // the training evaluation).

@@ -8,6 +8,7 @@
 //! labelled "best epoch, selected on evaluation episodes", beside the Training figure of that
 //! epoch.
 
+pub mod paper;
 pub mod plot;
 pub mod studies;
 
@@ -241,6 +242,16 @@ pub fn paper_has_none(method: &str, phase: &str) -> bool {
     }
 }
 
+/// The mark of a cell whose means lie outside the paper's mean ± 2 x the larger spread.
+fn outside_mark(a: paper::Against) -> &'static str {
+    match (a.reward_outside, a.cost_outside) {
+        (true, true) => " (outside: reward, cost)",
+        (true, false) => " (outside: reward)",
+        (false, true) => " (outside: cost)",
+        (false, false) => "",
+    }
+}
+
 /// Mean and standard error over seeds: the sample standard deviation / sqrt(n) (0 for one
 /// value), the paper's caption's spread.
 pub fn mean_se(values: &[f64]) -> (f64, f64) {
@@ -335,11 +346,14 @@ impl TaskRow {
     }
 }
 
-/// Table 1 and the per-task outcomes of a set of runs.
+/// Table 1 and the per-task outcomes of a set of runs, with the paper's tables and claims
+/// to set beside them.
 #[derive(Debug, Clone)]
 pub struct Report {
     pub cells: Vec<Cell>,
     pub tasks: Vec<TaskRow>,
+    pub paper: paper::PaperTables,
+    pub claims: paper::Claims,
 }
 
 fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
@@ -348,7 +362,10 @@ fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
 
 impl Report {
     /// Groups the runs by env, row and profile; a seed given twice for a group is an error.
+    /// Reads the paper's tables and claims from `assets/paper/`.
     pub fn new(runs: &[RunResults]) -> Result<Self, RunError> {
+        let paper = paper::PaperTables::load(&paper::PaperTables::path())?;
+        let claims = paper::Claims::load(&paper::Claims::path())?;
         let mut cells: Vec<Cell> = Vec::new();
         let mut tasks = Vec::new();
         let mut add = |run: &RunResults,
@@ -451,7 +468,12 @@ impl Report {
                 }
             }
         }
-        Ok(Report { cells, tasks })
+        Ok(Report {
+            cells,
+            tasks,
+            paper,
+            claims,
+        })
     }
 
     /// Envs in order of first appearance.
@@ -526,9 +548,26 @@ impl Report {
                         let mark = if c.safe() { "" } else { " (unsafe)" };
                         let _ = write!(
                             md,
-                            " {r:.1} ± {rs:.1} / {k:.2} ± {ks:.2}{mark} (n={}) |",
+                            " {r:.1} ± {rs:.1} / {k:.2} ± {ks:.2}{mark} (n={})",
                             c.seeds.len()
                         );
+                        match self.paper.find(env, phase, m) {
+                            Some(p) => {
+                                let pm = |v: Option<f64>| {
+                                    v.map_or(String::new(), |v| format!(" ± {v:.2}"))
+                                };
+                                let _ = write!(
+                                    md,
+                                    " \\| paper {}{} / {:.2}{}{} |",
+                                    p.reward,
+                                    pm(p.reward_pm),
+                                    p.cost,
+                                    pm(p.cost_pm),
+                                    outside_mark(paper::against(c, p))
+                                );
+                            }
+                            None => md += " |",
+                        }
                     }
                     None if paper_has_none(m, phase) => md += " / |",
                     None => md += " – |",
@@ -556,7 +595,11 @@ impl Report {
             "Each cell: reward / normalised cost (episode cost / b; safe iff <= 1), mean ± \
              standard error (sample std / sqrt(n)) over n seeds of the mean over tasks and \
              evaluation episodes; '/' where the \
-             paper has no figure, '–' where no run gave one. Profile{} {}.\n",
+             paper has no figure, '–' where no run gave one. Beside ours, `paper`: the paper's \
+             mean ± its spread (a population std over its 5 seeds at its own budget, \
+             assets/paper/tables.toml); \"outside\" marks a mean of ours beyond the paper's \
+             mean ± 2 x the larger of our standard error and the paper's spread. \
+             Profile{} {}.\n",
             if self.profiles().len() > 1 { "s" } else { "" },
             self.profiles().join(", ")
         );
@@ -634,8 +677,10 @@ impl Report {
         let mut csv = String::from(
             "env,method,phase,profile,seeds,reward_mean,reward_std,reward_se,\
              normalised_cost_mean,normalised_cost_std,normalised_cost_se,safe,\
-             adaptation_cost_mean\n",
+             adaptation_cost_mean,paper_reward,paper_reward_pm,paper_cost,paper_cost_pm,\
+             reward_outside_paper,cost_outside_paper\n",
         );
+        let or_empty = |v: Option<f64>| v.map_or(String::new(), |x| x.to_string());
         for c in &self.cells {
             let (r, rs) = mean_std(&c.rewards);
             let (k, ks) = mean_std(&c.normalised_costs);
@@ -645,18 +690,32 @@ impl Report {
             } else {
                 mean_std(&c.adaptation_costs).0.to_string()
             };
+            let paper = self.paper.find(&c.env, &c.phase, &c.row);
+            let against = paper.map(|p| paper::against(c, p));
             let _ = writeln!(
                 csv,
-                "{},{},{},{},{},{r},{rs},{rse},{k},{ks},{kse},{},{adaptation}",
+                "{},{},{},{},{},{r},{rs},{rse},{k},{ks},{kse},{},{adaptation},{},{},{},{},{},{}",
                 c.env,
                 c.row,
                 c.phase,
                 c.profile,
                 c.seeds.len(),
-                c.safe()
+                c.safe(),
+                or_empty(paper.map(|p| p.reward)),
+                or_empty(paper.and_then(|p| p.reward_pm)),
+                or_empty(paper.map(|p| p.cost)),
+                or_empty(paper.and_then(|p| p.cost_pm)),
+                against.map_or(String::new(), |a| a.reward_outside.to_string()),
+                against.map_or(String::new(), |a| a.cost_outside.to_string()),
             );
         }
         csv
+    }
+
+    /// `claims.md`: the paper's claims checked on these cells.
+    pub fn claims_markdown(&self) -> String {
+        let rows = paper::check(&self.claims, &self.cells, &self.paper);
+        paper::markdown(&self.claims, &rows)
     }
 
     /// The per-task outcomes as CSV.
@@ -705,7 +764,7 @@ pub struct Written {
     pub plots: Vec<PathBuf>,
 }
 
-/// Writes `table.md`, `table.csv`, `adaptation.csv` and the plots into `out`: per env and
+/// Writes `table.md`, `table.csv`, `adaptation.csv`, `claims.md` and the plots into `out`: per env and
 /// method the CPQ learning curves of every task and seed, and per env, method and task the adapted
 /// policy's evaluation paths over the task's unsafe region.
 pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, RunError> {
@@ -715,6 +774,7 @@ pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written
         ("table.md", report.markdown()),
         ("table.csv", report.table_csv()),
         ("adaptation.csv", report.tasks_csv()),
+        ("claims.md", report.claims_markdown()),
     ] {
         let path = out.join(name);
         crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
