@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The main job on the built-in default: CheetahWalk end to end on the `demo` budget (CPO dataset
 # collection, offline training, online adaptation with the sids-bank, ts and no-trunc
-# ablations beside COSTA, report), about 26 minutes on 2 cores. Every stage resumes where it stopped and a
-# finished stage is skipped, so a second run takes seconds.
+# ablations beside COSTA, report), about 25 minutes on 2 cores after an 11-minute build.
+# Every stage resumes where it stopped and a finished stage is skipped, so a second run takes
+# seconds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

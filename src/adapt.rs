@@ -100,7 +100,23 @@ impl TrainedRun {
         crate::train::cpq::restore_context(&paths.policy(checkpoint), encoder.as_ref())?;
         let bank = match settings.method.encoder {
             EncoderKind::None => None,
-            _ => Some(train::load_bank(&paths)?),
+            _ => {
+                let bank = train::load_bank(&paths)?;
+                let tasks = settings.run.env_tasks(meta.spec.num_train_tasks());
+                if !train::bank::bank_fits(&bank, &settings, &tasks, encoder.latent()) {
+                    return Err(run_error(
+                        &paths.bank(),
+                        format!(
+                            "does not fit the run: it needs {} finite embeddings of {} values, \
+                             {} per env task of {tasks:?} in task order",
+                            tasks.len() * settings.adapt.bank_per_task,
+                            encoder.latent(),
+                            settings.adapt.bank_per_task
+                        ),
+                    ));
+                }
+                Some(bank)
+            }
         };
         Ok(TrainedRun {
             paths,
@@ -686,14 +702,10 @@ fn idaq(run: &TrainedRun, env: &mut Env, task: usize, threads: usize) -> Result<
 
 /// FOCAL_oracle: z* of a fresh offline context of the test task, from its dataset.
 fn oracle(run: &TrainedRun, task: usize, data_dir: &Path) -> Result<Found, RunError> {
-    let path = data_dir.join(format!("task{task}.hdf5"));
-    let (data, _) = crate::data::read(&path)?;
-    if data.obs_dim != run.meta.obs_dim() || data.act_dim != run.meta.act_dim() || data.is_empty() {
-        return Err(run_error(
-            &path,
-            format!("not a dataset of env {}", run.meta.spec.name),
-        ));
-    }
+    // The checks `train` makes: the env's dims, the task its name says (a swapped file is
+    // refused by its `task` attribute), a finished collection, valid values.
+    let (mut datasets, _) = crate::train::load_datasets(&run.meta, data_dir, &[task])?;
+    let data = datasets.remove(0);
     let mut rng = derived_rng(run.settings.run.seed, purpose::ADAPT_ORACLE, task as u64);
     let rows = context::sample_context(&data, run.settings.encoder.context_size, &mut rng);
     Ok(Found {

@@ -185,6 +185,27 @@ impl TrainSettings {
             )
             .into());
         }
+        let input = meta.obs_dim() + settings.encoder.latent;
+        let needed = settings.cpq.update_bytes_at_least(input, meta.act_dim());
+        if let Some(available) = available_memory().filter(|&a| needed > a) {
+            let path = source("cpq", &layers("cpq"), "batch_size");
+            return Err(ConfigError::invalid(
+                &path,
+                "cpq.batch_size",
+                format!(
+                    "{} with ood_samples = {} needs at least {:.1} GB per update ({} rows \
+                     through 5 networks of {} units, forward and backward), and this machine \
+                     has {:.1} GB available: lower it",
+                    settings.cpq.batch_size,
+                    settings.cpq.ood_samples,
+                    needed / 1e9,
+                    settings.cpq.batch_size * (settings.cpq.ood_samples + 2),
+                    input + meta.act_dim() + settings.cpq.hidden.iter().sum::<usize>() + 1,
+                    available / 1e9
+                ),
+            )
+            .into());
+        }
         Ok(settings)
     }
 
@@ -206,6 +227,14 @@ impl TrainSettings {
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("settings serialise")
     }
+}
+
+/// The bytes of memory this machine has available (`MemAvailable` of /proc/meminfo), if known.
+fn available_memory() -> Option<f64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024.0)
 }
 
 /// The files of a run directory.
@@ -436,8 +465,9 @@ impl Checkpoint {
 /// The version of how per-task models are trained and stored: raised whenever a change in
 /// the code (not in the settings) would give different models, so that models made by an
 /// older build are not reused. 2: the CVAE's reconstruction summed over action dims. 3: the
-/// CVAE trained without its held-out split, and the OOD scores' calibration figures.
-pub const PER_TASK_FORMAT: u32 = 3;
+/// CVAE trained without its held-out split, and the OOD scores' calibration figures. 4: the
+/// model files carry a content checksum (older ones cannot be read).
+pub const PER_TASK_FORMAT: u32 = 4;
 
 /// The key of the per-task models of a run: a hash of their settings (cost model, CVAE, the
 /// KL threshold d their figures use), the seed and every dataset's contents (their

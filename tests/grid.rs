@@ -240,6 +240,95 @@ fn a_local_run_does_every_job_once_in_order_and_then_nothing() {
     );
 }
 
+/// The pid a log's `grid: child` line names, once it has one.
+fn child_pid(log: &Path) -> Option<u32> {
+    std::fs::read_to_string(log)
+        .ok()?
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix(grid::CHILD_MARK))
+        .and_then(|p| p.trim().parse().ok())
+}
+
+fn alive(pid: u32) -> bool {
+    // A zombie (exited, not yet reaped) has ended: only a live state counts.
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        !stat
+            .rsplit(')')
+            .next()
+            .unwrap_or("")
+            .trim_start()
+            .starts_with('Z')
+    })
+}
+
+#[test]
+fn a_killed_grid_run_takes_its_jobs_with_it_and_status_tells_a_live_job_as_running() {
+    let dir = temp_dir("grid-kill");
+    let root = dir.join("out");
+    let file = grid_file(&dir, &root, SMOKE);
+    let mut runner = Command::new(env!("CARGO_BIN_EXE_grid"))
+        .args(["run", "--jobs", "1"])
+        .arg(&file)
+        .env("HDF5_USE_FILE_LOCKING", "FALSE")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // The first job (task 0's collection) starts at once and runs for seconds.
+    let log = root.join("logs/collect-cheetah-walk-task0.log");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let child = loop {
+        if let Some(pid) = child_pid(&log) {
+            break pid;
+        }
+        assert!(std::time::Instant::now() < deadline, "no job started");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(alive(child));
+    runner.kill().unwrap();
+    runner.wait().unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while alive(child) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "job {child} outlived its runner"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let text_of_log = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        text_of_log.contains("the `grid run` that started this job has ended"),
+        "{text_of_log}"
+    );
+    let status = text(&grid(&["status"], &file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains("collect-cheetah-walk-task0"))
+        .unwrap();
+    assert!(line.contains("interrupted"), "{status}");
+
+    // A job whose own process still lives (its runner gone) is running: here the log names
+    // this test's process as the job's.
+    std::fs::write(
+        &log,
+        format!(
+            "{}collect ...\n{}4294967\n{}{}\n",
+            grid::RUN_MARK,
+            grid::PID_MARK,
+            grid::CHILD_MARK,
+            std::process::id()
+        ),
+    )
+    .unwrap();
+    let status = text(&grid(&["status"], &file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains("collect-cheetah-walk-task0"))
+        .unwrap();
+    assert!(line.contains("running"), "{status}");
+}
+
 #[test]
 fn a_failed_job_stops_its_dependants_and_not_the_rest() {
     let dir = temp_dir("grid-fail");
@@ -580,7 +669,9 @@ fn comparable(root: &Path, name: &Path) -> Vec<String> {
 fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
     let dir = temp_dir("grid-slurm");
     let cluster = LocalCluster::start(&dir.join("cluster"));
-    let root = dir.join("out");
+    // A root with a blank and a command substitution in its name: every line that names it
+    // quotes it (the scripts' commands, their #SBATCH paths, the dry run's lines).
+    let root = dir.join("out dir $(touch pwned)");
     let file = grid_file(&dir, &root, SMOKE);
     let cpus = threads_of_two_jobs().to_string();
     let slurm = |extra: &[&str]| {
@@ -606,7 +697,7 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
             .lines()
             .find_map(|l| {
                 l.trim()
-                    .strip_prefix(&format!("{job}=$(sbatch --parsable "))
+                    .strip_prefix(&format!("{job}=$(sbatch '--parsable' "))
             })
             .unwrap_or_else(|| panic!("{job} submitted in:\n{stdout}"))
             .to_string()
@@ -614,23 +705,56 @@ fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
     let script_path = |stage: &str| root.join("slurm").join(format!("{stage}.sbatch"));
     assert_eq!(
         sbatch("collect_cheetah_walk_task1"),
-        format!("--array=1 {})", script_path("collect").display())
+        format!("'--array=1' '{}')", script_path("collect").display())
     );
     assert_eq!(
         sbatch("per_task_cheetah_walk_seed1"),
         format!(
-            "--array=1 --dependency=afterok:$collect_cheetah_walk_task0:$collect_cheetah_walk_task1 \
-             --kill-on-invalid-dep=yes {})",
+            "'--array=1' \"--dependency=afterok:$collect_cheetah_walk_task0:$collect_cheetah_walk_task1\" \
+             '--kill-on-invalid-dep=yes' '{}')",
             script_path("per-task").display()
         )
     );
     assert_eq!(
         sbatch("train_cheetah_walk_costa_seed1"),
         format!(
-            "--array=1 --dependency=afterok:$per_task_cheetah_walk_seed1 --kill-on-invalid-dep=yes {})",
+            "'--array=1' \"--dependency=afterok:$per_task_cheetah_walk_seed1\" '--kill-on-invalid-dep=yes' '{}')",
             script_path("train").display()
         )
     );
+    // Pasted into a shell (sbatch stood in for by a function that records its words), the
+    // lines give sbatch each path whole and run nothing of the root's name.
+    let record = dir.join("recorded");
+    let paste = format!(
+        "cd {:?} && sbatch() {{ printf '%s\\n' \"$@\" -- >> {:?}; echo 1; }}\n{}",
+        dir.display().to_string(),
+        record.display().to_string(),
+        stdout
+            .lines()
+            .filter(|l| l.contains("=$(sbatch "))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    let shell = Command::new("bash").arg("-c").arg(&paste).output().unwrap();
+    assert!(shell.status.success(), "{}", text(&shell.stderr));
+    let recorded = std::fs::read_to_string(&record).unwrap();
+    let calls: Vec<&str> = recorded.split("--\n").filter(|c| !c.is_empty()).collect();
+    assert_eq!(calls.len(), 9, "{recorded}");
+    assert_eq!(
+        calls[0],
+        format!(
+            "--parsable\n--array=0\n{}\n",
+            script_path("collect").display()
+        )
+    );
+    assert_eq!(
+        calls[8],
+        format!(
+            "--parsable\n--array=0\n--dependency=afterok:1:1:1:1\n--kill-on-invalid-dep=yes\n{}\n",
+            script_path("report").display()
+        )
+    );
+    assert!(!dir.join("pwned").exists());
     assert_eq!(
         stdout.matches("=$(sbatch ").count(),
         9,

@@ -448,6 +448,28 @@ fn methods_share_per_task_models_record_their_name_and_adapt_with_their_own_mode
         assert_eq!(t["adaptation_cost"].as_f64(), Some(0.0));
         assert_eq!(t["eval"]["returns"].as_array().unwrap().len(), 10);
     }
+    // Swapped task files are refused as `train` refuses them, naming the file.
+    let swapped = common::temp_dir("methods-swapped-data");
+    for (from, to) in [("task0", "task1"), ("task1", "task0")] {
+        std::fs::copy(
+            data.join(format!("{from}.hdf5")),
+            swapped.join(format!("{to}.hdf5")),
+        )
+        .unwrap();
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_adapt"))
+        .arg("--run")
+        .arg(&focal)
+        .args(["--mode", "oracle", "--data"])
+        .arg(&swapped)
+        .output()
+        .unwrap();
+    let err = text(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("task0.hdf5") && err.contains("holds task 1"),
+        "{err}"
+    );
 
     // Vanilla: the policy sees s alone, and it has no adaptation.
     let vanilla = dir.join("vanilla");

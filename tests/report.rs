@@ -326,6 +326,68 @@ fn missing_or_malformed_result_files_are_one_line_errors_naming_the_file() {
 
     let empty = common::temp_dir("report-not-a-run");
     one_line_error(&empty, &["config.toml", "not a run directory"]);
+
+    // Results that do not add up with their run: a task missing from an adaptation, a task
+    // the run has not in its training evaluation, a learning curve cut short.
+    let run = run_copy("report-missing-task");
+    let mut adapt = json(&run.join("adapt.json"));
+    adapt["tasks"].as_array_mut().unwrap().pop();
+    write_json(&run.join("adapt.json"), &adapt);
+    one_line_error(
+        &run,
+        &["adapt.json", "`tasks` holds tasks [0], the run has [0, 1]"],
+    );
+    let run = run_copy("report-extra-task");
+    let mut eval = json(&run.join("eval.json"));
+    let extra = {
+        let mut t = eval["latest"]["tasks"][1].clone();
+        t["task"] = 2.into();
+        t
+    };
+    eval["latest"]["tasks"].as_array_mut().unwrap().push(extra);
+    write_json(&run.join("eval.json"), &eval);
+    one_line_error(
+        &run,
+        &[
+            "eval.json",
+            "`latest` holds tasks [0, 1, 2], the run has [0, 1]",
+        ],
+    );
+    let run = run_copy("report-short-curve");
+    let curve = std::fs::read_to_string(run.join("cpq.progress.csv")).unwrap();
+    let kept: Vec<&str> = curve.lines().collect();
+    std::fs::write(
+        run.join("cpq.progress.csv"),
+        kept[..kept.len() - 1].join("\n") + "\n",
+    )
+    .unwrap();
+    one_line_error(&run, &["cpq.progress.csv", "truncated"]);
+}
+
+#[test]
+fn a_report_replaces_its_directory_whole_and_refuses_one_that_is_not_a_report() {
+    let run = adapted_run();
+    let out_dir = common::temp_dir("report-whole").join("report");
+    let first = report(&[run, Path::new("--out"), &out_dir]);
+    assert!(first.status.success(), "{}", text(&first.stderr));
+    // A file an earlier report wrote and this one does not (a method no longer reported).
+    std::fs::write(out_dir.join("paths-cheetah-walk-pearl-task0.png"), b"stale").unwrap();
+    let again = report(&[run, Path::new("--out"), &out_dir]);
+    assert!(again.status.success(), "{}", text(&again.stderr));
+    assert!(!out_dir.join("paths-cheetah-walk-pearl-task0.png").exists());
+    assert!(out_dir.join("table.md").is_file());
+    let siblings: Vec<String> = std::fs::read_dir(out_dir.parent().unwrap())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(siblings, vec!["report".to_string()], "no staging left");
+    // A directory with other files is not replaced.
+    let elsewhere = common::temp_dir("report-not-a-report");
+    std::fs::write(elsewhere.join("notes.txt"), b"mine").unwrap();
+    let out = report(&[run, Path::new("--out"), &elsewhere]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(text(&out.stderr).contains("is not a report directory"));
+    assert_eq!(std::fs::read(elsewhere.join("notes.txt")).unwrap(), b"mine");
 }
 
 #[test]

@@ -204,14 +204,14 @@ fn datasets_are_checked_against_their_names_each_other_and_their_collection() {
     // An unfinished collection (its learner state says so).
     let unfinished = copy("unfinished");
     let learner = unfinished.join("task1.learner.safetensors");
-    let mut tensors = candle_core::safetensors::load(&learner, &candle_core::Device::Cpu).unwrap();
+    let mut tensors = costa::nn::checkpoint::load(&learner).unwrap();
     let mut counters = tensors["counters"].to_vec1::<f64>().unwrap();
     counters[4] = 0.0;
     tensors.insert(
         "counters".into(),
         candle_core::Tensor::from_vec(counters, 5, &candle_core::Device::Cpu).unwrap(),
     );
-    candle_core::safetensors::save(&tensors, &learner).unwrap();
+    costa::nn::checkpoint::save(&learner, &tensors).unwrap();
     let out = train_on(&unfinished, &root.join("r3"));
     one_line_error(&out, &["task1.hdf5", "unfinished collection"]);
     let info = collect_info(&unfinished.join("task1.hdf5"));
@@ -236,6 +236,50 @@ fn datasets_are_checked_against_their_names_each_other_and_their_collection() {
         "{}",
         text(&out.stdout)
     );
+}
+
+#[test]
+fn a_batch_beyond_the_memory_or_the_data_is_refused_with_the_figures() {
+    let home = project_copy("robust-batch");
+    let profile = home.join("assets/profiles/smoke.toml");
+    let smoke = std::fs::read_to_string(&profile).unwrap();
+    let with = |from: &str, to: &str| {
+        let changed = smoke.replace(from, to);
+        assert_ne!(changed, smoke);
+        std::fs::write(&profile, changed).unwrap();
+    };
+    let run = temp_dir("robust-batch-run").join("run");
+    // 10^8 rows x (2 + 2) samples through networks of 32 + 32 units: refused before anything
+    // is allocated, naming the file that sets it and the estimate.
+    with(
+        "batch_size = 64\nood_samples = 2",
+        "batch_size = 100000000\nood_samples = 2",
+    );
+    let err = one_line_error(
+        &train(Some(&home), &run, &[]),
+        &["smoke.toml", "cpq.batch_size", "GB per update", "available"],
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // A batch larger than a task's dataset.
+    with(
+        "batch_size = 64\nood_samples = 2",
+        "batch_size = 1000000\nood_samples = 1",
+    );
+    std::fs::write(
+        &profile,
+        std::fs::read_to_string(&profile)
+            .unwrap()
+            .replace("hidden = [32, 32]\nbatch_size", "hidden = [1]\nbatch_size"),
+    )
+    .unwrap();
+    let out = train(Some(&home), &run, &[]);
+    let err = common::without_progress(&text(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("task0.hdf5") && err.contains("fewer than `cpq.batch_size` = 1000000"),
+        "{err}"
+    );
+    assert!(!run.join("policy.latest.safetensors").exists());
 }
 
 #[test]
@@ -295,7 +339,7 @@ fn a_rerun_checks_what_it_skips() {
     // An empty bank is computed again, to the same bytes.
     let bank = std::fs::read(dir.join("bank.safetensors")).unwrap();
     let empty: std::collections::HashMap<String, candle_core::Tensor> = Default::default();
-    candle_core::safetensors::save(&empty, dir.join("bank.safetensors")).unwrap();
+    costa::nn::checkpoint::save(&dir.join("bank.safetensors"), &empty).unwrap();
     let out = train(None, &dir, &[]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert!(std::fs::read(dir.join("bank.safetensors")).unwrap() == bank);

@@ -224,6 +224,17 @@ pub struct CpqConfig {
 }
 
 impl CpqConfig {
+    /// A lower bound of the memory (bytes) one update's activations take for inputs of
+    /// `input` values per row (state and embedding) and `act` action values: each of the
+    /// batch's rows and its `ood_samples` sampled actions (plus the next state's) passes
+    /// forward and backward through the actor, the two reward critics, the cost critic and
+    /// the CVAE, each holding at least one float per unit of every layer.
+    pub fn update_bytes_at_least(&self, input: usize, act: usize) -> f64 {
+        let units: usize = input + act + self.hidden.iter().sum::<usize>() + 1;
+        let rows = self.batch_size as f64 * (self.ood_samples + 2) as f64;
+        rows * units as f64 * 5.0 * 2.0 * 4.0
+    }
+
     /// Checks ranges; the error names the key.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let bad = |k: &str, m: &str| Err((k.to_string(), m.to_string()));

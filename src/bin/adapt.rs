@@ -47,6 +47,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
+    costa::grid::local::exit_when_the_runner_ends();
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let cli = Cli::parse();
     match run(cli) {

@@ -110,6 +110,7 @@ impl From<EnvError> for CliError {
 }
 
 fn main() -> ExitCode {
+    costa::grid::local::exit_when_the_runner_ends();
     // candle's matmuls at these sizes run best on one thread; the cores go to the envs and to
     // the two value networks, which train in parallel.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {

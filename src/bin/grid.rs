@@ -227,18 +227,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
             if dry_run {
                 // Each job's Slurm id stands as a shell variable named after the job.
                 for sub in &submissions {
-                    let after: Vec<String> = sub
-                        .after
-                        .iter()
-                        .map(|&d| format!("${}", slurm::variable(&plan, d)))
-                        .collect();
-                    let args =
-                        slurm::sbatch_args(&scripts[sub.script].path, sub.task, &after).join(" ");
-                    let _ = writeln!(
-                        text,
-                        "  {}=$(sbatch {args})",
-                        slurm::variable(&plan, sub.job)
-                    );
+                    let _ = writeln!(text, "  {}", slurm::dry_run_line(&plan, &scripts, sub));
                 }
                 text.push_str("dry run: nothing submitted\n");
                 out!("{text}");

@@ -58,6 +58,7 @@ enum Study {
 }
 
 fn main() -> ExitCode {
+    costa::grid::local::exit_when_the_runner_ends();
     std::env::set_var("RAYON_NUM_THREADS", "1");
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,

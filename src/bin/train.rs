@@ -87,6 +87,7 @@ impl From<EnvError> for CliError {
 }
 
 fn main() -> ExitCode {
+    costa::grid::local::exit_when_the_runner_ends();
     let cli = Cli::parse();
     let threads = cli
         .threads

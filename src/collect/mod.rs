@@ -11,6 +11,7 @@ use crate::config::{self, ConfigError};
 use crate::data::{self, DatasetInfo};
 use crate::env::rollout::{RolloutClock, VecEnv};
 use crate::env::MetaEnv;
+use crate::nn::checkpoint;
 use crate::rng::{self, derived_rng};
 use candle_core::{DType, Device, Tensor};
 use rollout::{rollout_epoch, rollout_trajectories, seed_rollout};
@@ -176,6 +177,9 @@ pub enum CollectError {
     /// The output is in use by another collection.
     #[error(transparent)]
     Lock(#[from] crate::run::RunError),
+    /// A learner state that cannot be written or read.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
 }
 
 /// The files of one task's collection.
@@ -203,7 +207,7 @@ impl TaskFiles {
 pub fn unfinished(dataset: &Path) -> Option<String> {
     let stem = dataset.file_stem()?.to_string_lossy().into_owned();
     let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
-    let tensors = candle_core::safetensors::load(&learner, &Device::Cpu).ok()?;
+    let tensors = checkpoint::load(&learner).ok()?;
     let counters = Counters::read(&tensors).filter(|c| !c.finished)?;
     Some(format!(
         "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
@@ -217,7 +221,7 @@ pub fn finished(dataset: &Path) -> bool {
         return false;
     };
     let learner = dataset.with_file_name(format!("{}.learner.safetensors", stem.to_string_lossy()));
-    candle_core::safetensors::load(&learner, &Device::Cpu)
+    checkpoint::load(&learner)
         .ok()
         .and_then(|t| Counters::read(&t))
         .is_some_and(|c| c.finished)
@@ -329,11 +333,7 @@ impl Learner {
             "settings".into(),
             Tensor::from_vec(key.clone(), key.len(), &Device::Cpu)?,
         );
-        crate::run::write_atomic_with(
-            path,
-            |tmp| candle_core::safetensors::save(&tensors, tmp).map_err(CollectError::from),
-            state_io,
-        )
+        Ok(checkpoint::save(path, &tensors)?)
     }
 
     /// Restores a state saved by [`Learner::save`] with the same settings.
@@ -342,8 +342,7 @@ impl Learner {
             path: path.to_path_buf(),
             message,
         };
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| bad(format!("unreadable learner state: {e}")))?;
+        let tensors = checkpoint::load(path)?;
         let saved_key = tensors
             .get("settings")
             .and_then(|t| t.to_vec1::<u8>().ok())
@@ -389,7 +388,7 @@ pub fn load_policy(
     obs_dim: usize,
     act_dim: usize,
 ) -> Result<GaussianPolicy, crate::nn::checkpoint::CheckpointError> {
-    use crate::nn::checkpoint::{self, CheckpointError};
+    use crate::nn::checkpoint::CheckpointError;
     let tensors = checkpoint::load(path)?;
     let bad = |message: String| CheckpointError {
         path: path.to_path_buf(),

@@ -157,6 +157,20 @@ pub fn run_episodes_each(
                         let mut rng = ChaCha8Rng::seed_from_u64(seed);
                         rng.set_stream(2 * k as u64 + 1);
                         let episode = run_episode(&mut env, policies[k], &mut rng);
+                        for (what, value) in [
+                            ("return", episode.total_return()),
+                            ("cost", episode.total_cost()),
+                        ] {
+                            if !value.is_finite() {
+                                return Err(EnvError::NonFinite {
+                                    env: meta.spec.name.clone(),
+                                    task,
+                                    episode: k,
+                                    what,
+                                    value,
+                                });
+                            }
+                        }
                         results.lock().unwrap_or_else(|e| e.into_inner())[k] = Some(episode);
                     }
                 })

@@ -384,4 +384,17 @@ pub enum EnvError {
     /// The model does not fit the configuration (dimension or name mismatch).
     #[error("{}: {message}", path.display())]
     Model { path: PathBuf, message: String },
+    /// An episode whose return or cost is not a finite number (a policy that acts with NaN or
+    /// a simulation that diverged): it cannot be scored.
+    #[error(
+        "env {env} task {task}, episode {episode}: {what} is {value}, not a finite number \
+         (the policy's actions or the simulation diverged); the episode cannot be scored"
+    )]
+    NonFinite {
+        env: String,
+        task: usize,
+        episode: usize,
+        what: &'static str,
+        value: f64,
+    },
 }

@@ -2,7 +2,7 @@
 //! cores, in dependency order. A job whose outputs are complete is skipped; a failed job stops
 //! its dependants, not the rest.
 
-use super::{GridError, Plan, EXIT_MARK, PID_MARK, RUN_MARK};
+use super::{GridError, Plan, CHILD_MARK, EXIT_MARK, PID_MARK, RUN_MARK};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -139,8 +139,38 @@ fn append(path: &Path, line: &str) -> Result<(), GridError> {
     writeln!(file, "{line}").map_err(|e| io(path, e))
 }
 
+/// The environment variable that tells a job's binary to end when its standard input closes:
+/// the runner holds the write end of that pipe, so when the runner dies, however it dies, the
+/// OS closes it and the job ends too (see [`exit_when_the_runner_ends`]).
+pub const EXIT_WITH_RUNNER: &str = "COSTA_EXIT_WITH_RUNNER";
+
+/// Exit status of a job that ended because its runner had ended (128 + SIGTERM's 15, as if
+/// the runner had terminated it).
+pub const RUNNER_GONE_STATUS: i32 = 143;
+
+/// Called first by every binary a grid runs: when started by `grid run` (the variable
+/// [`EXIT_WITH_RUNNER`] set), a thread waits for the end of standard input, which comes when
+/// the runner ends, and then ends the process. Every output is written whole or not at all
+/// (atomic renames, the datasets' pending copies), so this loses at most the work since the
+/// last checkpoint, like a `kill -9`.
+pub fn exit_when_the_runner_ends() {
+    if std::env::var_os(EXIT_WITH_RUNNER).is_none() {
+        return;
+    }
+    std::thread::spawn(|| {
+        use std::io::Read;
+        let mut sink = [0u8; 64];
+        let mut stdin = std::io::stdin();
+        while matches!(stdin.read(&mut sink), Ok(n) if n > 0) {}
+        crate::errln!("error: the `grid run` that started this job has ended; stopping it too");
+        std::process::exit(RUNNER_GONE_STATUS);
+    });
+}
+
 /// Starts job `i` with its output appended to its log, after a line naming the command and
-/// one naming the runner's process (so `grid status` can tell running from interrupted).
+/// one naming the runner's process, then one naming the job's own (so `grid status` can tell
+/// running from interrupted). The job's standard input is a pipe the runner holds open: the
+/// job ends when the runner does.
 fn start(plan: &Plan, i: usize, threads: usize, bin_dir: &Path) -> Result<Child, GridError> {
     let log = plan.log(i);
     let line = plan.command(i, bin_dir, Some(threads));
@@ -151,14 +181,17 @@ fn start(plan: &Plan, i: usize, threads: usize, bin_dir: &Path) -> Result<Child,
         .open(&log)
         .map_err(|e| io(&log, e))?;
     let err = out.try_clone().map_err(|e| io(&log, e))?;
-    Command::new(&line[0])
+    let child = Command::new(&line[0])
         .args(&line[1..])
-        .stdin(Stdio::null())
+        .env(EXIT_WITH_RUNNER, "1")
+        .stdin(Stdio::piped())
         .stdout(out)
         .stderr(err)
         .spawn()
         .map_err(|e| GridError::Io {
             path: PathBuf::from(&line[0]),
             message: format!("cannot start: {e}"),
-        })
+        })?;
+    append(&log, &format!("{CHILD_MARK}{}", child.id()))?;
+    Ok(child)
 }

@@ -596,7 +596,11 @@ impl Plan {
     /// Whether job `i`'s outputs are complete, `deps_done` answering for its dependencies.
     fn complete(&self, i: usize, deps_done: &dyn Fn(usize) -> bool) -> bool {
         match &self.jobs[i].done {
-            Done::Dataset(file) => file.is_file() && crate::collect::finished(file),
+            // Done means verified: the dataset reads back whole (its checksum) and the
+            // collection that wrote it says it finished.
+            Done::Dataset(file) => {
+                file.is_file() && crate::collect::finished(file) && crate::data::read(file).is_ok()
+            }
             Done::PerTask { env, data, seed } => {
                 let datasets_done = self.jobs[i].deps.iter().all(|&d| deps_done(d));
                 datasets_done && self.per_task_done(env, data, *seed)
@@ -606,8 +610,9 @@ impl Plan {
                 !paths.failed().exists()
                     && crate::run::read_json::<EvalFile>(&paths.eval(), "")
                         .is_ok_and(|e| e.latest.epoch >= *epochs)
+                    && crate::nn::checkpoint::load(&paths.policy(Checkpoint::Final)).is_ok()
             }
-            Done::File(file) => file.is_file(),
+            Done::File(file) => crate::run::read_json::<AdaptFile>(file, "").is_ok(),
             Done::Report { out, inputs } => {
                 let Some(table) = modified(&out.join("table.md")) else {
                     return false;
@@ -689,9 +694,13 @@ impl Plan {
                 let alive = match marked(SLURM_MARK) {
                     // On a cluster the process may be on another node: ask Slurm.
                     Some(job) => slurm_job_alive(job.trim()),
-                    None => marked(PID_MARK)
-                        .and_then(|p| p.trim().parse::<u32>().ok())
-                        .is_some_and(|pid| Path::new(&format!("/proc/{pid}")).exists()),
+                    // The runner, or the job's own process (it may outlive a runner killed
+                    // before it could stop it, and holds the job's output locks).
+                    None => [PID_MARK, CHILD_MARK].iter().any(|&mark| {
+                        marked(mark)
+                            .and_then(|p| p.trim().parse::<u32>().ok())
+                            .is_some_and(process_alive)
+                    }),
                 };
                 if alive {
                     JobState::Running
@@ -718,12 +727,24 @@ impl Plan {
 pub const LOG_MARK: &str = "grid: ";
 /// The line that names the process running a job: `grid: pid <pid>`.
 pub const PID_MARK: &str = "grid: pid ";
+/// The line that names a job's own process, started by `grid run`: `grid: child <pid>`.
+pub const CHILD_MARK: &str = "grid: child ";
 /// The line written when a job ends: `grid: exit <status>`.
 pub const EXIT_MARK: &str = "grid: exit ";
 /// The line that names the Slurm job running a job: `grid: slurm <array job>_<task>`.
 pub const SLURM_MARK: &str = "grid: slurm ";
 /// The line that starts each run of a job: `grid: run <command line>`.
 pub const RUN_MARK: &str = "grid: run ";
+
+/// Whether process `pid` exists and has not ended: a zombie (ended, not yet reaped by its
+/// parent, which for an orphan may never happen in a container) counts as ended.
+fn process_alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
+        // The state follows the command name, which is in parentheses and may hold blanks.
+        let state = stat.rsplit(')').next().unwrap_or("").trim_start();
+        !state.starts_with('Z') && !state.starts_with('X')
+    })
+}
 
 /// Whether Slurm still knows the job `id` as pending or running (`squeue` prints its state);
 /// without `squeue`, or when it has forgotten the job, it is not alive.

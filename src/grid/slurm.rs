@@ -39,6 +39,34 @@ fn quoted(text: &str) -> String {
     format!("'{}'", text.replace('\'', r"'\''"))
 }
 
+/// A path for an `#SBATCH` directive: in double quotes (sbatch's own quoting; a path holding
+/// a double quote or a newline cannot be written there: [`write_scripts`] refuses it).
+fn directive_quoted(text: &str) -> String {
+    format!("\"{text}\"")
+}
+
+/// A dry run's line for one submission, ready to paste into a shell: `<variable>=$(sbatch
+/// ...)`, every word shell-quoted but the dependency, whose `$<variable>`s must expand (they
+/// are letters, digits and `_` only).
+pub fn dry_run_line(plan: &Plan, scripts: &[StageScript], sub: &Submission) -> String {
+    let after: Vec<String> = sub
+        .after
+        .iter()
+        .map(|&d| format!("${}", variable(plan, d)))
+        .collect();
+    let words: Vec<String> = sbatch_args(&scripts[sub.script].path, sub.task, &after)
+        .iter()
+        .map(|w| {
+            if w.starts_with("--dependency=") {
+                format!("\"{w}\"")
+            } else {
+                quoted(w)
+            }
+        })
+        .collect();
+    format!("{}=$(sbatch {})", variable(plan, sub.job), words.join(" "))
+}
+
 fn io(path: &Path, e: std::io::Error) -> GridError {
     GridError::Io {
         path: path.to_path_buf(),
@@ -58,6 +86,16 @@ pub fn write_scripts(
 ) -> Result<Vec<StageScript>, GridError> {
     let dir = script_dir(plan);
     let slurm_logs = work_dir.join(plan.grid.log_dir()).join("slurm");
+    // An #SBATCH value is quoted in double quotes, which cannot hold these.
+    if let Some(bad) = [work_dir, slurm_logs.as_path()]
+        .into_iter()
+        .find(|p| p.to_string_lossy().contains(['"', '\n']))
+    {
+        return Err(GridError::Io {
+            path: bad.to_path_buf(),
+            message: "holds a double quote or a newline, which an #SBATCH line cannot quote".into(),
+        });
+    }
     for d in [&dir, &slurm_logs] {
         std::fs::create_dir_all(d).map_err(|e| io(d, e))?;
     }
@@ -99,10 +137,19 @@ fn script(
     directive(format!("--array=0-{}", jobs.len() - 1));
     directive("--ntasks=1".into());
     directive(format!("--cpus-per-task={}", options.cpus_per_job));
-    directive(format!("--chdir={}", work_dir.display()));
+    // sbatch splits a directive's value at blanks unless it is in double quotes.
+    directive(format!(
+        "--chdir={}",
+        directive_quoted(&work_dir.display().to_string())
+    ));
     directive(format!(
         "--output={}",
-        slurm_logs.join(format!("{name}-%A_%a.out")).display()
+        directive_quoted(
+            &slurm_logs
+                .join(format!("{name}-%A_%a.out"))
+                .display()
+                .to_string()
+        )
     ));
     if let Some(p) = &options.partition {
         directive(format!("--partition={p}"));

@@ -1,9 +1,15 @@
 //! Safetensors checkpoints of named variables: written to a temporary name and renamed into
-//! place, read back with every name and shape checked.
+//! place with a content checksum in their metadata, read back with the checksum verified, every
+//! value checked finite, and every name and shape checked.
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
+use safetensors::{SafeTensors, View};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use xxhash_rust::xxh3::Xxh3;
+
+/// The metadata key under which a checkpoint records its content checksum.
+const CHECKSUM_KEY: &str = "checksum";
 
 /// A checkpoint file that could not be written or used.
 #[derive(Debug, thiserror::Error)]
@@ -28,11 +34,34 @@ pub fn named(prefix: &str, vars: &[Var]) -> Vec<(String, Var)> {
         .collect()
 }
 
-/// Writes `tensors` to `path` atomically.
+/// The xxh3 of every tensor's name, dtype, shape and bytes, in the given (name) order, as 16
+/// hex digits: what a checkpoint's `checksum` metadata records.
+fn content_checksum<'a, V: View>(tensors: impl Iterator<Item = (&'a str, V)>) -> String {
+    let mut hasher = Xxh3::new();
+    for (name, view) in tensors {
+        hasher.update(&(name.len() as u64).to_le_bytes());
+        hasher.update(name.as_bytes());
+        hasher.update(format!("{:?}", view.dtype()).as_bytes());
+        hasher.update(&(view.shape().len() as u64).to_le_bytes());
+        for &d in view.shape() {
+            hasher.update(&(d as u64).to_le_bytes());
+        }
+        hasher.update(&view.data());
+    }
+    format!("{:016x}", hasher.digest())
+}
+
+/// Writes `tensors` to `path` atomically, its content checksum in the metadata.
 pub fn save(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), CheckpointError> {
+    let mut sorted: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
+    sorted.sort_by_key(|(name, _)| *name);
+    let checksum = content_checksum(sorted.iter().copied());
+    let metadata = HashMap::from([(CHECKSUM_KEY.to_string(), checksum)]);
     crate::run::write_atomic_with(
         path,
-        |tmp| candle_core::safetensors::save(tensors, tmp).map_err(|e| error(path, e)),
+        |tmp| {
+            safetensors::serialize_to_file(sorted, Some(metadata), tmp).map_err(|e| error(path, e))
+        },
         |path, e| error(path, format!("rename: {e}")),
     )
 }
@@ -45,10 +74,52 @@ pub fn collect(vars: &[(String, Var)], extra: Vec<(String, Tensor)>) -> HashMap<
         .collect()
 }
 
-/// Reads every tensor of a checkpoint.
+/// Reads every tensor of a checkpoint written by [`save`]: a file without its checksum, whose
+/// content disagrees with it, or holding a NaN or an infinity is an error naming the file (and
+/// the tensor).
 pub fn load(path: &Path) -> Result<HashMap<String, Tensor>, CheckpointError> {
-    candle_core::safetensors::load(path, &Device::Cpu)
-        .map_err(|e| error(path, format!("unreadable checkpoint: {e}")))
+    let bytes = std::fs::read(path).map_err(|e| error(path, format!("cannot read: {e}")))?;
+    let unreadable =
+        |e: safetensors::SafeTensorError| error(path, format!("unreadable checkpoint: {e}"));
+    let file = SafeTensors::deserialize(&bytes).map_err(unreadable)?;
+    let (_, metadata) = SafeTensors::read_metadata(&bytes).map_err(unreadable)?;
+    let recorded = metadata
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(CHECKSUM_KEY))
+        .ok_or_else(|| {
+            error(
+                path,
+                "records no content checksum (not written by this version): make it again",
+            )
+        })?;
+    let mut views = file.tensors();
+    views.sort_by(|a, b| a.0.cmp(&b.0));
+    let computed = content_checksum(views.iter().map(|(name, view)| (name.as_str(), view)));
+    if &computed != recorded {
+        return Err(error(
+            path,
+            format!("corrupt: its content checksum is {computed}, the file records {recorded}"),
+        ));
+    }
+    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| error(path, format!("unreadable checkpoint: {e}")))?;
+    for (name, t) in &tensors {
+        if !t.dtype().is_float() {
+            continue;
+        }
+        let values = t
+            .to_dtype(DType::F64)
+            .and_then(|t| t.flatten_all()?.to_vec1::<f64>())
+            .map_err(|e| error(path, e))?;
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(error(
+                path,
+                format!("tensor `{name}` holds {} at flat index {i}", values[i]),
+            ));
+        }
+    }
+    Ok(tensors)
 }
 
 /// Sets each named var from the tensor of the same name; a missing tensor or another shape

@@ -117,7 +117,53 @@ impl RunResults {
             adaptations.push(adapt);
         }
         check_run(&eval_path, &eval.env, eval.seed, &settings)?;
-        let curve = read_curve(&paths.progress("cpq"))?;
+        let spec = crate::env::spec::EnvSpec::load(&settings.run.env)?;
+        let env_tasks = settings.run.env_tasks(spec.num_train_tasks());
+        // The training evaluation numbers the run's datasets; an adaptation names env tasks.
+        let datasets: Vec<usize> = (0..env_tasks.len()).collect();
+        for (what, epoch) in [("latest", &eval.latest), ("best", &eval.best)] {
+            let found: Vec<usize> = epoch.tasks.iter().map(|t| t.task).collect();
+            check_tasks(&eval_path, what, &found, &datasets)?;
+        }
+        for (path, adapt) in files.iter().zip(&adaptations) {
+            let expected: Vec<usize> = match adapt.tasks_kind.as_str() {
+                "train" => env_tasks.clone(),
+                "unseen" => spec.unseen_tasks().collect(),
+                other => {
+                    return Err(run_error(
+                        path,
+                        format!("`tasks_kind` is `{other}`, not `train` or `unseen`"),
+                    ))
+                }
+            };
+            let found: Vec<usize> = adapt.tasks.iter().map(|t| t.task).collect();
+            check_tasks(path, "tasks", &found, &expected)?;
+        }
+        let curve_path = paths.progress("cpq");
+        let curve = read_curve(&curve_path)?;
+        let epochs: Vec<usize> = curve.iter().map(|p| p.epoch).collect();
+        if epochs != (1..=eval.epochs).collect::<Vec<_>>() {
+            return Err(run_error(
+                &curve_path,
+                format!(
+                    "holds epochs {} where eval.json was written after {} epochs (1..={0}): \
+                     a truncated or foreign learning curve",
+                    span(&epochs),
+                    eval.epochs
+                ),
+            ));
+        }
+        if let Some(p) = curve.iter().find(|p| p.rewards.len() != env_tasks.len()) {
+            return Err(run_error(
+                &curve_path,
+                format!(
+                    "epoch {} has {} tasks' figures, the run trains on {}",
+                    p.epoch,
+                    p.rewards.len(),
+                    env_tasks.len()
+                ),
+            ));
+        }
         Ok(RunResults {
             paths,
             settings,
@@ -126,6 +172,31 @@ impl RunResults {
             curve,
         })
     }
+}
+
+/// `1, 2, 3` as "1..=3" when consecutive, else the list ("none" for no epoch).
+fn span(values: &[usize]) -> String {
+    match (values.first(), values.last()) {
+        (Some(&a), Some(&b)) if values.windows(2).all(|w| w[1] == w[0] + 1) => format!("{a}..={b}"),
+        (Some(_), Some(_)) => format!("{values:?}"),
+        _ => "none".into(),
+    }
+}
+
+/// A result file's tasks (`what`: its record) must be exactly the run's, in order.
+fn check_tasks(
+    path: &Path,
+    what: &str,
+    found: &[usize],
+    expected: &[usize],
+) -> Result<(), RunError> {
+    if found == expected {
+        return Ok(());
+    }
+    Err(run_error(
+        path,
+        format!("`{what}` holds tasks {found:?}, the run has {expected:?}"),
+    ))
 }
 
 /// A result file must belong to the run its directory's `config.toml` describes.
@@ -764,10 +835,54 @@ pub struct Written {
     pub plots: Vec<PathBuf>,
 }
 
-/// Writes `table.md`, `table.csv`, `adaptation.csv`, `claims.md` and the plots into `out`: per env and
-/// method the CPQ learning curves of every task and seed, and per env, method and task the adapted
-/// policy's evaluation paths over the task's unsafe region.
+/// Writes the report into `out` whole: everything goes to a sibling staging directory, which
+/// then replaces `out`, so no file of an earlier report stays beside the new one and a failed
+/// report leaves the earlier one as it was. An existing `out` that is not a report (it has
+/// files but no `table.md`) is refused rather than replaced. See [`write_into`] for the files.
 pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, RunError> {
+    let occupied = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some());
+    if occupied && !out.join("table.md").is_file() {
+        return Err(run_error(
+            out,
+            "exists and is not a report directory (it has no table.md): choose another --out",
+        ));
+    }
+    let name = out
+        .file_name()
+        .ok_or_else(|| run_error(out, "is not a directory name"))?
+        .to_string_lossy();
+    let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&staging);
+    let result = write_into(runs, report, &staging);
+    let replaced = result.and_then(|written| {
+        let previous = out.with_file_name(format!(".{name}.previous-{}", std::process::id()));
+        if out.exists() {
+            std::fs::rename(out, &previous).map_err(|e| run_error(out, e))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| run_error(out, e))?;
+        let _ = std::fs::remove_dir_all(&previous);
+        Ok(written)
+    });
+    let _ = std::fs::remove_dir_all(&staging);
+    let moved = |paths: Vec<PathBuf>| -> Vec<PathBuf> {
+        paths
+            .into_iter()
+            .map(|p| {
+                p.strip_prefix(&staging)
+                    .map_or(p.clone(), |rest| out.join(rest))
+            })
+            .collect()
+    };
+    replaced.map(|w| Written {
+        tables: moved(w.tables),
+        plots: moved(w.plots),
+    })
+}
+
+/// Writes `table.md`, `table.csv`, `adaptation.csv`, `claims.md` and the plots into `out`:
+/// per env and method the CPQ learning curves of every task and seed, and per env, method and
+/// task the adapted policy's evaluation paths over the task's unsafe region.
+fn write_into(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, RunError> {
     std::fs::create_dir_all(out).map_err(|e| run_error(out, e))?;
     let mut written = Written::default();
     for (name, text) in [

@@ -177,6 +177,7 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     }
     let env_tasks = settings.run.env_tasks(meta.spec.num_train_tasks());
     let (datasets, checksums) = load_datasets(meta, data_dir, &env_tasks)?;
+    check_batches(&settings, &datasets, data_dir, &env_tasks)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
     settings.run.per_task_key = run::per_task_key(&settings, &checksums);
     let per_task_parent = request
@@ -188,6 +189,33 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
         datasets,
         per_task,
     })
+}
+
+/// A batch larger than a dataset is refused before training (each model samples its batches
+/// from one task's data); `TrainSettings::resolve` refuses a CPQ batch beyond the memory.
+fn check_batches(
+    settings: &TrainSettings,
+    datasets: &[Transitions],
+    dir: &Path,
+    tasks: &[usize],
+) -> Result<(), RunError> {
+    let batches = [
+        ("cost_model.batch_size", settings.cost_model.batch_size),
+        ("cvae.batch_size", settings.cvae.batch_size),
+        ("cpq.batch_size", settings.cpq.batch_size),
+    ];
+    for (data, &task) in datasets.iter().zip(tasks) {
+        if let Some((key, batch)) = batches.iter().find(|(_, b)| *b > data.len()) {
+            return Err(run_error(
+                &dir.join(format!("task{task}.hdf5")),
+                format!(
+                    "holds {} transitions, fewer than `{key}` = {batch}: lower the batch size",
+                    data.len()
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A transfer's source must be a finished run of the same env, method, profile and settings
