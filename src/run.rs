@@ -559,6 +559,51 @@ pub fn write_atomic_with<E>(
     })
 }
 
+/// Writes the output directory `out` whole: `write` fills a staging sibling
+/// (`.<name>.partial-<pid>`) and returns the files it wrote there, then the staging directory
+/// replaces `out`, so no file of an earlier output stays beside the new ones and a failed
+/// `write` leaves the earlier output as it was. An existing `out` that holds files but not
+/// `marker` (a file every such output has, e.g. `table.md`) is not one: it is refused rather
+/// than replaced. Returns the files at their final place.
+pub fn write_dir_whole(
+    out: &Path,
+    marker: &str,
+    write: impl FnOnce(&Path) -> Result<Vec<PathBuf>, RunError>,
+) -> Result<Vec<PathBuf>, RunError> {
+    let occupied = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some());
+    if occupied && !out.join(marker).is_file() {
+        return Err(run_error(
+            out,
+            format!("exists and is not such an output (it has no {marker}): choose another --out"),
+        ));
+    }
+    let name = out
+        .file_name()
+        .ok_or_else(|| run_error(out, "is not a directory name"))?
+        .to_string_lossy();
+    let pid = std::process::id();
+    let staging = out.with_file_name(format!(".{name}.partial-{pid}"));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).map_err(|e| run_error(&staging, e))?;
+    let replaced = write(&staging).and_then(|written| {
+        let previous = out.with_file_name(format!(".{name}.previous-{pid}"));
+        if out.exists() {
+            std::fs::rename(out, &previous).map_err(|e| run_error(out, e))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| run_error(out, e))?;
+        let _ = std::fs::remove_dir_all(&previous);
+        Ok(written)
+    });
+    let _ = std::fs::remove_dir_all(&staging);
+    Ok(replaced?
+        .into_iter()
+        .map(|p| {
+            p.strip_prefix(&staging)
+                .map_or(p.clone(), |rest| out.join(rest))
+        })
+        .collect())
+}
+
 /// Writes `bytes` to `path` all or nothing (see [`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomic_with(path, |tmp| std::fs::write(tmp, bytes), |_, e| e)

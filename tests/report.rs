@@ -386,7 +386,7 @@ fn a_report_replaces_its_directory_whole_and_refuses_one_that_is_not_a_report() 
     std::fs::write(elsewhere.join("notes.txt"), b"mine").unwrap();
     let out = report(&[run, Path::new("--out"), &elsewhere]);
     assert_eq!(out.status.code(), Some(1));
-    assert!(text(&out.stderr).contains("is not a report directory"));
+    assert!(text(&out.stderr).contains("it has no table.md"));
     assert_eq!(std::fs::read(elsewhere.join("notes.txt")).unwrap(), b"mine");
 }
 

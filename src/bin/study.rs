@@ -81,7 +81,8 @@ fn run(cli: Cli) -> Result<(), RunError> {
             let threads = threads.unwrap_or_else(costa::config::available_cores);
             let config = TsneConfig::load()?;
             let study = study::tsne_study(&runs, &behaviour, config, seed, threads)?;
-            let written = study.write(&out)?;
+            // The directory whole: no figure of an earlier study stays beside these.
+            let written = costa::run::write_dir_whole(&out, "tsne.csv", |dir| study.write(dir))?;
             outln!(
                 "{}: {} behaviour trajectories per task ({} in all) from {}",
                 study.env,
@@ -110,7 +111,9 @@ fn run(cli: Cli) -> Result<(), RunError> {
         }
         Study::Transfer { runs, out } => {
             let (env, tasks, curves) = study::transfer::transfer_curves(&runs)?;
-            let written = study::transfer::write_transfer(&env, &tasks, &curves, &out)?;
+            let written = costa::run::write_dir_whole(&out, "transfer.csv", |dir| {
+                study::transfer::write_transfer(&env, &tasks, &curves, dir)
+            })?;
             outln!(
                 "{env} tasks {tasks:?}: reward / normalised cost at epoch 0 and at the last epoch"
             );

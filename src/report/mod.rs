@@ -835,47 +835,20 @@ pub struct Written {
     pub plots: Vec<PathBuf>,
 }
 
-/// Writes the report into `out` whole: everything goes to a sibling staging directory, which
-/// then replaces `out`, so no file of an earlier report stays beside the new one and a failed
-/// report leaves the earlier one as it was. An existing `out` that is not a report (it has
-/// files but no `table.md`) is refused rather than replaced. See [`write_into`] for the files.
+/// Writes the report into `out` whole (see [`crate::run::write_dir_whole`]: no file of an
+/// earlier report stays beside the new one, a failed report leaves the earlier one, and a
+/// directory that is not a report is refused). See [`write_into`] for the files.
 pub fn write(runs: &[RunResults], report: &Report, out: &Path) -> Result<Written, RunError> {
-    let occupied = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some());
-    if occupied && !out.join("table.md").is_file() {
-        return Err(run_error(
-            out,
-            "exists and is not a report directory (it has no table.md): choose another --out",
-        ));
-    }
-    let name = out
-        .file_name()
-        .ok_or_else(|| run_error(out, "is not a directory name"))?
-        .to_string_lossy();
-    let staging = out.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&staging);
-    let result = write_into(runs, report, &staging);
-    let replaced = result.and_then(|written| {
-        let previous = out.with_file_name(format!(".{name}.previous-{}", std::process::id()));
-        if out.exists() {
-            std::fs::rename(out, &previous).map_err(|e| run_error(out, e))?;
-        }
-        std::fs::rename(&staging, out).map_err(|e| run_error(out, e))?;
-        let _ = std::fs::remove_dir_all(&previous);
-        Ok(written)
-    });
-    let _ = std::fs::remove_dir_all(&staging);
-    let moved = |paths: Vec<PathBuf>| -> Vec<PathBuf> {
-        paths
-            .into_iter()
-            .map(|p| {
-                p.strip_prefix(&staging)
-                    .map_or(p.clone(), |rest| out.join(rest))
-            })
-            .collect()
-    };
-    replaced.map(|w| Written {
-        tables: moved(w.tables),
-        plots: moved(w.plots),
+    let mut tables = 0;
+    let mut paths = crate::run::write_dir_whole(out, "table.md", |dir| {
+        let written = write_into(runs, report, dir)?;
+        tables = written.tables.len();
+        Ok([written.tables, written.plots].concat())
+    })?;
+    let plots = paths.split_off(tables);
+    Ok(Written {
+        tables: paths,
+        plots,
     })
 }
 
