@@ -388,6 +388,16 @@ fn the_shipped_grid_files_plan() {
     // Two collections, three per-task and training jobs, five adaptations per seed (sids,
     // sids-bank, ts, avg, sids without truncation), the report.
     assert_eq!(demo.jobs.len(), 2 + 3 + 3 + 3 * 5 + 1);
+    // The comparison: 7 methods x 3 seeds; per seed COSTA's 5 adaptations, 4 modes each of
+    // COSTA-wo-dml, COSTA-wo-cc, CORRO and PEARL, FOCAL's 3, none for Vanilla.
+    let compare = grid::plan(&dir.join("demo-compare.toml")).unwrap();
+    let count = |stage: Stage| compare.jobs.iter().filter(|j| j.stage == stage).count();
+    assert_eq!(count(Stage::Train), 21);
+    assert_eq!(count(Stage::Adapt), 3 * (5 + 4 * 4 + 3));
+    assert_eq!(compare.jobs.len(), 2 + 3 + 21 + 72 + 1);
+    // AntDir at the budget profile: 3 collections, COSTA's 7 and FOCAL's 4 adaptations.
+    let antdir = grid::plan(&dir.join("budget-antdir-compare.toml")).unwrap();
+    assert_eq!(antdir.jobs.len(), 3 + 1 + 3 + 7 + 4 + 1);
 }
 
 #[test]
