@@ -23,49 +23,13 @@ use crate::env::rollout::{run_episodes, Episode, Policy};
 use crate::env::{Env, MetaEnv};
 use crate::eval::{embed, ContextPolicy, TaskEval};
 use crate::method::EncoderKind;
+pub use crate::method::Mode;
 use crate::rng::{self, derived_rng, purpose};
 use crate::run::{run_error, Checkpoint, RunError, RunPaths, TrainSettings};
 use crate::train::{self, cpq::load_actor, encoder::load_encoder};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-
-/// How the adapted embedding is found.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Mode {
-    /// COSTA: rank the bank rollouts by SIDS_trunc, encode the top l.
-    Sids,
-    /// COSTA-bank: the same ranking, deploy the top l entries' own bank embeddings (mean).
-    SidsBank,
-    /// Thompson sampling (COSTA-ts, FOCAL): z = 0 first, stochastic exploration episodes,
-    /// re-encoding after each; z* the mean of the encodings.
-    Ts,
-    /// COSTA-wo-iid: the mean embedding of all bank rollouts, no ranking.
-    Avg,
-    /// FOCAL_oracle: z* of a fresh offline context of the test task (its data given).
-    Oracle,
-    /// IDAQ: the Thompson-sampling episodes ranked by SIDS_trunc, the top l -> z*.
-    Idaq,
-}
-
-impl Mode {
-    /// Whether the mode uses the embedding bank (and so truncation of its rollouts).
-    pub fn uses_bank(self) -> bool {
-        matches!(self, Mode::Sids | Mode::SidsBank | Mode::Avg)
-    }
-    /// The mode's name on the command line and in file names.
-    pub fn name(self) -> &'static str {
-        match self {
-            Mode::Sids => "sids",
-            Mode::SidsBank => "sids-bank",
-            Mode::Ts => "ts",
-            Mode::Avg => "avg",
-            Mode::Oracle => "oracle",
-            Mode::Idaq => "idaq",
-        }
-    }
-}
 
 /// A trained run, ready to act.
 pub struct TrainedRun {

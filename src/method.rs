@@ -3,7 +3,6 @@
 //! (`[encoder]` loss weights, ...) after the env file and the profile, so an ablation is
 //! defined by its file alone (SPEC section 9).
 
-use crate::adapt::Mode;
 use crate::config::{self, ConfigError, OVERRIDE_SECTIONS};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -138,5 +137,42 @@ impl Method {
     /// The method's overrides of one algorithm section, if any.
     pub fn section(&self, key: &str) -> Option<&toml::Table> {
         self.overrides.get(key).and_then(|v| v.as_table())
+    }
+}
+
+/// How the adapted embedding is found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Mode {
+    /// COSTA: rank the bank rollouts by SIDS_trunc, encode the top l.
+    Sids,
+    /// COSTA-bank: the same ranking, deploy the top l entries' own bank embeddings (mean).
+    SidsBank,
+    /// Thompson sampling (COSTA-ts, FOCAL): z = 0 first, stochastic exploration episodes,
+    /// re-encoding after each; z* the mean of the encodings.
+    Ts,
+    /// COSTA-wo-iid: the mean embedding of all bank rollouts, no ranking.
+    Avg,
+    /// FOCAL_oracle: z* of a fresh offline context of the test task (its data given).
+    Oracle,
+    /// IDAQ: the Thompson-sampling episodes ranked by SIDS_trunc, the top l -> z*.
+    Idaq,
+}
+
+impl Mode {
+    /// Whether the mode uses the embedding bank (and so truncation of its rollouts).
+    pub fn uses_bank(self) -> bool {
+        matches!(self, Mode::Sids | Mode::SidsBank | Mode::Avg)
+    }
+    /// The mode's name on the command line and in file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Sids => "sids",
+            Mode::SidsBank => "sids-bank",
+            Mode::Ts => "ts",
+            Mode::Avg => "avg",
+            Mode::Oracle => "oracle",
+            Mode::Idaq => "idaq",
+        }
     }
 }

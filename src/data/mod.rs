@@ -261,7 +261,7 @@ fn column<T: hdf5::H5Type>(file: &hdf5::File, key: &str) -> hdf5::Result<hdf5::D
 /// Creates an empty dataset file with its attributes (replacing any file there). Written to a
 /// temporary name and renamed, so a crash never leaves a half-made file.
 pub fn create(path: &Path, info: &DatasetInfo) -> Result<(), DataError> {
-    crate::run::write_atomic_with(
+    crate::fsio::write_atomic_with(
         path,
         |tmp| {
             seal(
@@ -681,7 +681,7 @@ fn read_info(file: &hdf5::File, obs_dim: usize, act_dim: usize) -> DatasetInfo {
 
 /// Writes a whole set to a new file (temporary name, then renamed).
 pub fn write(path: &Path, data: &Transitions, info: &DatasetInfo) -> Result<(), DataError> {
-    crate::run::write_atomic_with(
+    crate::fsio::write_atomic_with(
         path,
         // One open file from creation to the last row.
         |tmp| {

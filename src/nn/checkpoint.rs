@@ -57,7 +57,7 @@ pub fn save(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), Checkp
     sorted.sort_by_key(|(name, _)| *name);
     let checksum = content_checksum(sorted.iter().copied());
     let metadata = HashMap::from([(CHECKSUM_KEY.to_string(), checksum)]);
-    crate::run::write_atomic_with(
+    crate::fsio::write_atomic_with(
         path,
         |tmp| {
             safetensors::serialize_to_file(sorted, Some(metadata), tmp).map_err(|e| error(path, e))

@@ -4,6 +4,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+#[allow(unsafe_code)]
 pub mod dnnl;
 pub mod ops;
 pub mod parallel;
