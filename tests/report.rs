@@ -268,8 +268,9 @@ fn seeds_are_averaged_with_the_standard_error_and_the_sample_standard_deviation(
     assert!(md.contains("(n=2)"), "{md}");
     assert!(md.contains("mean ± standard error"), "{md}");
     // The cells show the standard error, 5.0 on every reward: Table 1's Training and
-    // Adaptation, Table 2's COSTA and COSTA-ts.
-    assert_eq!(md.matches(" ± 5.0 / ").count(), 4, "{md}");
+    // Adaptation, Table 2's COSTA (Training and Adaptation, as the paper repeats them) and
+    // COSTA-ts.
+    assert_eq!(md.matches(" ± 5.0 / ").count(), 5, "{md}");
     assert_eq!(
         report.tasks.len(),
         12,

@@ -303,13 +303,15 @@ pub const TABLE2: [&str; 8] = [
     "COSTA-ts-wo-cc",
 ];
 
-/// Whether the paper has no figure for a method in a phase: FOCAL_oracle and IDAQ have no
-/// Training row, Vanilla no Adaptation row.
+/// Whether the paper has no figure for a method in a phase: the adaptation variants
+/// (FOCAL_oracle, IDAQ, COSTA-ts, COSTA-wo-iid, ...) have no Training row, Vanilla no
+/// Adaptation row.
 pub fn paper_has_none(method: &str, phase: &str) -> bool {
+    let training = phase.starts_with("Training");
     match method {
-        "FOCAL_oracle" | "IDAQ" => phase.starts_with("Training"),
-        "Vanilla" => !phase.starts_with("Training"),
-        _ => false,
+        "Vanilla" => !training,
+        "COSTA" | "FOCAL" | "CORRO" | "PEARL" | "COSTA-wo-dml" | "COSTA-wo-cc" => false,
+        _ => training,
     }
 }
 
@@ -679,9 +681,9 @@ impl Report {
             md += "Table 1: methods.\n\n";
             md += &table1;
         }
-        let table2 = self.method_table(&TABLE2, &|phase| !phase.starts_with("Training"));
+        let table2 = self.method_table(&TABLE2, &|_| true);
         if !table2.is_empty() {
-            md += "\nTable 2: COSTA's ablations (adaptation).\n\n";
+            md += "\nTable 2: COSTA's ablations.\n\n";
             md += &table2;
         }
         let others: Vec<&str> = {
