@@ -4,6 +4,8 @@
 
 mod common;
 
+use common::one_line_error;
+
 use candle_core::{DType, Device, Tensor};
 use costa::env::rollout::{run_episodes, Policy};
 use costa::env::MetaEnv;
@@ -38,17 +40,6 @@ fn adapt(run: &Path) -> Output {
         .arg(run)
         .output()
         .unwrap()
-}
-
-/// `out` failed with one line of error (after the progress bars) holding every needle.
-fn one_line_error(out: &Output, needles: &[&str]) -> String {
-    let err = common::without_progress(&text(&out.stderr));
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    for n in needles {
-        assert!(err.contains(n), "`{n}` not in: {err}");
-    }
-    err
 }
 
 #[test]

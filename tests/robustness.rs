@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{project_copy, smoke_cheetah_data, temp_dir};
+use common::{one_line_error, project_copy, smoke_cheetah_data, temp_dir};
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -45,17 +45,6 @@ fn collect_info(file: &Path) -> Output {
         .env("HDF5_USE_FILE_LOCKING", "FALSE")
         .output()
         .unwrap()
-}
-
-/// Exit 1 and one line holding every needle.
-fn one_line_error(out: &Output, needles: &[&str]) -> String {
-    let err = common::without_progress(&text(&out.stderr));
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    for n in needles {
-        assert!(err.contains(n), "`{n}` not in: {err}");
-    }
-    err
 }
 
 #[test]

@@ -40,6 +40,18 @@ pub struct PaperTables {
 /// Phases the paper's tables and claims have.
 const PHASES: [&str; 2] = ["Training", "Adaptation"];
 
+/// `phase` (at `key` of `path`) must be one of [`PHASES`].
+fn check_phase(path: &Path, key: String, phase: &str) -> Result<(), ConfigError> {
+    if PHASES.contains(&phase) {
+        return Ok(());
+    }
+    Err(ConfigError::invalid(
+        path,
+        key,
+        format!("`{phase}`: not one of {}", PHASES.join(", ")),
+    ))
+}
+
 impl PaperTables {
     /// `assets/paper/tables.toml`.
     pub fn path() -> PathBuf {
@@ -55,13 +67,7 @@ impl PaperTables {
             if c.table != 1 && c.table != 2 {
                 return Err(ConfigError::invalid(path, key("table"), "must be 1 or 2"));
             }
-            if !PHASES.contains(&c.phase.as_str()) {
-                return Err(ConfigError::invalid(
-                    path,
-                    key("phase"),
-                    format!("`{}`: not one of {}", c.phase, PHASES.join(", ")),
-                ));
-            }
+            check_phase(path, key("phase"), &c.phase)?;
             let columns: &[&str] = if c.table == 1 { &TABLE1 } else { &TABLE2 };
             if !columns.contains(&c.method.as_str()) {
                 return Err(ConfigError::invalid(
@@ -171,13 +177,7 @@ impl Claims {
                 };
                 return Err(ConfigError::invalid(path, key("than"), message));
             }
-            if !PHASES.contains(&c.phase.as_str()) {
-                return Err(ConfigError::invalid(
-                    path,
-                    key("phase"),
-                    format!("`{}`: not one of {}", c.phase, PHASES.join(", ")),
-                ));
-            }
+            check_phase(path, key("phase"), &c.phase)?;
             if claims.claim[..i].iter().any(|o| o.id == c.id) {
                 return Err(ConfigError::invalid(
                     path,

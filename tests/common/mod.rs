@@ -190,3 +190,15 @@ pub fn assert_same_files(a: &Path, b: &Path, what: &str) {
         assert!(x == y, "{name}: {what}");
     }
 }
+
+/// `out` exited 1 with one line of error (after any progress lines) holding every needle;
+/// returns that line.
+pub fn one_line_error(out: &std::process::Output, needles: &[&str]) -> String {
+    let err = without_progress(&String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    for n in needles {
+        assert!(err.contains(n), "`{n}` not in: {err}");
+    }
+    err
+}
