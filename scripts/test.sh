@@ -5,4 +5,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh --slurm
-cargo test --release --all-targets
+# The tests that need Slurm are #[ignore]d, so that a plain `cargo test` passes without it;
+# this script installs Slurm and runs them too.
+cargo test --release --all-targets -- --include-ignored

@@ -676,6 +676,7 @@ fn comparable(root: &Path, name: &Path) -> Vec<String> {
 }
 
 #[test]
+#[ignore = "needs Slurm (slurm-wlm, munge): scripts/test.sh installs them and runs it"]
 fn a_slurm_run_of_the_smoke_grid_gives_the_local_runs_files() {
     let dir = temp_dir("grid-slurm");
     let cluster = LocalCluster::start(&dir.join("cluster"));

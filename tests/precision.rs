@@ -269,6 +269,8 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
     let mut precisions = vec![(Precision::Fp32, 1e-5)];
     if bf16_kernel() == Precision::Bf16 {
         precisions.push((Precision::Bf16, 1e-6));
+    } else {
+        eprintln!("this CPU has no bf16 product: the fused layer's bf16 case is not run here");
     }
     for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
         for (activation, (precision, tolerance)) in [Fused::Identity, Fused::Relu, Fused::Tanh]
