@@ -190,6 +190,7 @@ impl TrainSettings {
         let input = meta.obs_dim() + settings.encoder.latent;
         let needed = settings.cpq.update_bytes_at_least(input, meta.act_dim());
         if let Some(available) = available_memory().filter(|&a| needed > a) {
+            let (rows, units) = settings.cpq.update_rows_units(input, meta.act_dim());
             let path = source("cpq", &layers("cpq"), "batch_size");
             return Err(ConfigError::invalid(
                 &path,
@@ -201,8 +202,8 @@ impl TrainSettings {
                     settings.cpq.batch_size,
                     settings.cpq.ood_samples,
                     needed / 1e9,
-                    settings.cpq.batch_size * (settings.cpq.ood_samples + 2),
-                    input + meta.act_dim() + settings.cpq.hidden.iter().sum::<usize>() + 1,
+                    rows,
+                    units,
                     available / 1e9
                 ),
             )

@@ -250,18 +250,6 @@ fn child_pid(log: &Path) -> Option<u32> {
         .and_then(|p| p.trim().parse().ok())
 }
 
-fn alive(pid: u32) -> bool {
-    // A zombie (exited, not yet reaped) has ended: only a live state counts.
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
-        !stat
-            .rsplit(')')
-            .next()
-            .unwrap_or("")
-            .trim_start()
-            .starts_with('Z')
-    })
-}
-
 #[test]
 fn a_killed_grid_run_takes_its_jobs_with_it_and_status_tells_a_live_job_as_running() {
     let dir = temp_dir("grid-kill");
@@ -285,11 +273,11 @@ fn a_killed_grid_run_takes_its_jobs_with_it_and_status_tells_a_live_job_as_runni
         assert!(std::time::Instant::now() < deadline, "no job started");
         std::thread::sleep(std::time::Duration::from_millis(20));
     };
-    assert!(alive(child));
+    assert!(grid::process_alive(child));
     runner.kill().unwrap();
     runner.wait().unwrap();
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-    while alive(child) {
+    while grid::process_alive(child) {
         assert!(
             std::time::Instant::now() < deadline,
             "job {child} outlived its runner"

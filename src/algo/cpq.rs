@@ -230,9 +230,15 @@ impl CpqConfig {
     /// forward and backward through the actor, the two reward critics, the cost critic and
     /// the CVAE, each holding at least one float per unit of every layer.
     pub fn update_bytes_at_least(&self, input: usize, act: usize) -> f64 {
-        let units: usize = input + act + self.hidden.iter().sum::<usize>() + 1;
-        let rows = self.batch_size as f64 * (self.ood_samples + 2) as f64;
-        rows * units as f64 * 5.0 * 2.0 * 4.0
+        let (rows, units) = self.update_rows_units(input, act);
+        rows as f64 * units as f64 * 5.0 * 2.0 * 4.0
+    }
+
+    /// The rows one update passes through each network (the batch with its sampled and next
+    /// actions) and the units a row meets in one network (inputs, layers, output).
+    pub fn update_rows_units(&self, input: usize, act: usize) -> (usize, usize) {
+        let units = input + act + self.hidden.iter().sum::<usize>() + 1;
+        (self.batch_size * (self.ood_samples + 2), units)
     }
 
     /// Checks ranges; the error names the key.

@@ -201,14 +201,19 @@ impl TaskFiles {
     }
 }
 
-/// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
-/// `<stem>.learner.safetensors` beside it) has not finished; none for finished collections
-/// and for files without a learner state (imported or copied datasets).
-pub fn unfinished(dataset: &Path) -> Option<String> {
+/// The counters of the learner state `<stem>.learner.safetensors` beside `dataset`, when it
+/// has a readable one (imported or copied datasets have none).
+fn learner_counters(dataset: &Path) -> Option<Counters> {
     let stem = dataset.file_stem()?.to_string_lossy().into_owned();
     let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
-    let tensors = checkpoint::load(&learner).ok()?;
-    let counters = Counters::read(&tensors).filter(|c| !c.finished)?;
+    Counters::read(&checkpoint::load(&learner).ok()?)
+}
+
+/// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
+/// beside it) has not finished; none for finished collections and for files without a
+/// learner state (imported or copied datasets).
+pub fn unfinished(dataset: &Path) -> Option<String> {
+    let counters = learner_counters(dataset).filter(|c| !c.finished)?;
     Some(format!(
         "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
         counters.epoch
@@ -217,14 +222,7 @@ pub fn unfinished(dataset: &Path) -> Option<String> {
 
 /// Whether the collection writing `dataset` finished: its learner state beside it says so.
 pub fn finished(dataset: &Path) -> bool {
-    let Some(stem) = dataset.file_stem() else {
-        return false;
-    };
-    let learner = dataset.with_file_name(format!("{}.learner.safetensors", stem.to_string_lossy()));
-    checkpoint::load(&learner)
-        .ok()
-        .and_then(|t| Counters::read(&t))
-        .is_some_and(|c| c.finished)
+    learner_counters(dataset).is_some_and(|c| c.finished)
 }
 
 /// The learner's counters, saved with its networks (the tensor `counters`, 5 values).

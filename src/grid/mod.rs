@@ -738,7 +738,7 @@ pub const RUN_MARK: &str = "grid: run ";
 
 /// Whether process `pid` exists and has not ended: a zombie (ended, not yet reaped by its
 /// parent, which for an orphan may never happen in a container) counts as ended.
-fn process_alive(pid: u32) -> bool {
+pub fn process_alive(pid: u32) -> bool {
     std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
         // The state follows the command name, which is in parentheses and may hold blanks.
         let state = stat.rsplit(')').next().unwrap_or("").trim_start();

@@ -39,8 +39,9 @@ fn quoted(text: &str) -> String {
     format!("'{}'", text.replace('\'', r"'\''"))
 }
 
-/// A path for an `#SBATCH` directive: in double quotes (sbatch's own quoting; a path holding
-/// a double quote or a newline cannot be written there: [`write_scripts`] refuses it).
+/// `text` in double quotes: a path for an `#SBATCH` directive (sbatch's own quoting; a path
+/// holding a double quote or a newline cannot be written there: [`write_scripts`] refuses it),
+/// or a shell word whose `$variables` must expand.
 fn directive_quoted(text: &str) -> String {
     format!("\"{text}\"")
 }
@@ -58,7 +59,7 @@ pub fn dry_run_line(plan: &Plan, scripts: &[StageScript], sub: &Submission) -> S
         .iter()
         .map(|w| {
             if w.starts_with("--dependency=") {
-                format!("\"{w}\"")
+                directive_quoted(w)
             } else {
                 quoted(w)
             }

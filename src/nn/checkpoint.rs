@@ -102,7 +102,11 @@ pub fn load(path: &Path) -> Result<HashMap<String, Tensor>, CheckpointError> {
             format!("corrupt: its content checksum is {computed}, the file records {recorded}"),
         ));
     }
-    let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+    use candle_core::safetensors::Load;
+    let tensors: HashMap<String, Tensor> = views
+        .iter()
+        .map(|(name, view)| Ok((name.clone(), view.load(&Device::Cpu)?)))
+        .collect::<candle_core::Result<_>>()
         .map_err(|e| error(path, format!("unreadable checkpoint: {e}")))?;
     for (name, t) in &tensors {
         if !t.dtype().is_float() {
