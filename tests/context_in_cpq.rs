@@ -118,7 +118,7 @@ fn learner(seed: u64) -> (CpqLearner, costa::algo::cvae::OodDetector) {
         weight.set(&Tensor::new(w, &Device::Cpu).unwrap()).unwrap();
     };
     zero_rows(&learner.actor.net.layers[0].weight, 3..5);
-    for target in &learner.targets {
+    for target in learner.targets.iter() {
         zero_rows(&target.layers[0].weight, 3..5);
     }
     (learner, cvae)

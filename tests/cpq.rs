@@ -217,8 +217,8 @@ fn a_cpq_update_is_deterministic_and_moves_every_network() {
     let mb = b.update(&batch, &cvae, &mut derived_rng(7, 0, 0)).unwrap();
     assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
     assert_eq!(
-        costa::nn::flatten(&a.critics[2].vars()).unwrap(),
-        costa::nn::flatten(&b.critics[2].vars()).unwrap()
+        costa::nn::flatten(&a.critics.cost.vars()).unwrap(),
+        costa::nn::flatten(&b.critics.cost.vars()).unwrap()
     );
     assert!(
         ma.actor_loss.is_finite()
@@ -229,11 +229,11 @@ fn a_cpq_update_is_deterministic_and_moves_every_network() {
         costa::nn::flatten(&a.actor.net.vars()).unwrap(),
         before_actor
     );
-    for (i, c) in a.critics.iter().enumerate() {
+    for (i, (c, t)) in a.critics.iter().zip(a.targets.iter()).enumerate() {
         let after = costa::nn::flatten(&c.vars()).unwrap();
         assert_ne!(after, before_critics[i], "critic {i} updated");
         // Targets moved by tau = 0.005 of the way towards the updated critic.
-        let target = costa::nn::flatten(&a.targets[i].vars()).unwrap();
+        let target = costa::nn::flatten(&t.vars()).unwrap();
         for ((t, t0), c) in target.iter().zip(&before_targets[i]).zip(&after) {
             assert!((t - (0.995 * t0 + 0.005 * c)).abs() < 1e-5);
         }
@@ -297,7 +297,7 @@ fn an_inert_penalty_trains_the_critics_of_alpha_cpq_zero_bit_for_bit() {
     let weights = |l: &CpqLearner| -> Vec<Vec<f32>> {
         l.critics
             .iter()
-            .chain(&l.targets)
+            .chain(l.targets.iter())
             .chain(std::iter::once(&l.actor.net))
             .map(|net| {
                 costa::nn::flatten(&net.vars())
@@ -330,7 +330,7 @@ fn learner_state_round_trips_and_continues_identically() {
     let ma = a.update(&batch, &cvae, &mut derived_rng(2, 0, 0)).unwrap();
     let mb = b.update(&batch, &cvae, &mut derived_rng(2, 0, 0)).unwrap();
     assert_eq!(ma.cost_critic_loss, mb.cost_critic_loss);
-    for (x, y) in a.critics.iter().zip(&b.critics) {
+    for (x, y) in a.critics.iter().zip(b.critics.iter()) {
         assert_eq!(
             costa::nn::flatten(&x.vars()).unwrap(),
             costa::nn::flatten(&y.vars()).unwrap()
@@ -363,8 +363,8 @@ fn an_update_on_two_threads_equals_one_on_one_thread() {
         assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
     }
     assert_eq!(
-        costa::nn::flatten(&a.targets[2].vars()).unwrap(),
-        costa::nn::flatten(&b.targets[2].vars()).unwrap()
+        costa::nn::flatten(&a.targets.cost.vars()).unwrap(),
+        costa::nn::flatten(&b.targets.cost.vars()).unwrap()
     );
 }
 
@@ -385,4 +385,91 @@ fn the_safe_share_counts_policy_actions_within_the_budget() {
     assert_eq!((shares[0].0, shares[1].0), (1.0, 0.0));
     assert_eq!(shares[0].1, shares[1].1);
     assert!(shares[0].1.is_finite());
+}
+
+/// Largest absolute difference between two networks' weights.
+fn max_weight_difference(a: &Mlp, b: &Mlp) -> f64 {
+    let (a, b) = (
+        costa::nn::flatten(&a.vars()).unwrap(),
+        costa::nn::flatten(&b.vars()).unwrap(),
+    );
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn the_sharded_update_equals_the_reference_graph() {
+    // With and without CQL, z as a leaf (CORRO, PEARL): two threads over the row shards
+    // against one graph over the whole batch, from the same noise, for three updates.
+    for cql_weight in [0.0, 1.0] {
+        let ((mut sharded, cvae), (mut reference, _)) = (small_learner(21), small_learner(21));
+        sharded.config.cql_weight = cql_weight;
+        reference.config.cql_weight = cql_weight;
+        sharded.threads = 2;
+        let mut batch = small_batch(5);
+        let n = batch.x.dims2().unwrap().0;
+        let z = Var::from_tensor(&Tensor::new(&[[0.3f32, -0.7]], &Device::Cpu).unwrap()).unwrap();
+        let with_z = |t: &Tensor| {
+            Tensor::cat(
+                &[
+                    &t.narrow(1, 0, 3).unwrap(),
+                    &z.broadcast_as((n, 2)).unwrap(),
+                ],
+                1,
+            )
+            .unwrap()
+        };
+        batch.x = with_z(&batch.x);
+        batch.x_next = with_z(&batch.x_next);
+        batch.z = Some(z.clone());
+        for step in 0..3 {
+            let (ms, gs) = sharded
+                .update_with_z_grad(&batch, &cvae, &mut derived_rng(9, 0, step))
+                .unwrap();
+            let (mr, gr) = reference
+                .reference_update(&batch, &cvae, &mut derived_rng(9, 0, step))
+                .unwrap();
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * (1.0 + b.abs());
+            for (name, a, b) in [
+                ("actor loss", ms.actor_loss, mr.actor_loss),
+                (
+                    "reward critic loss",
+                    ms.reward_critic_loss,
+                    mr.reward_critic_loss,
+                ),
+                ("cost critic loss", ms.cost_critic_loss, mr.cost_critic_loss),
+                (
+                    "policy cost value",
+                    ms.policy_cost_value,
+                    mr.policy_cost_value,
+                ),
+            ] {
+                assert!(
+                    close(a, b),
+                    "cql {cql_weight} step {step}: {name} {a} vs {b}"
+                );
+            }
+            assert_eq!((ms.ood_share, ms.safe_share), (mr.ood_share, mr.safe_share));
+            let (gs, gr) = (
+                values(&gs.unwrap().flatten_all().unwrap()),
+                values(&gr.unwrap().flatten_all().unwrap()),
+            );
+            assert!(gs.iter().any(|&g| g != 0.0), "the critics' losses reach z");
+            for (a, b) in gs.iter().zip(&gr) {
+                assert!(close(*a as f64, *b as f64), "z gradient {gs:?} vs {gr:?}");
+            }
+        }
+        let pairs = sharded
+            .critics
+            .iter()
+            .zip(reference.critics.iter())
+            .chain(sharded.targets.iter().zip(reference.targets.iter()))
+            .chain(std::iter::once((&sharded.actor.net, &reference.actor.net)));
+        for (i, (a, b)) in pairs.enumerate() {
+            let d = max_weight_difference(a, b);
+            assert!(d < 1e-6, "cql {cql_weight}: network {i} differs by {d}");
+        }
+    }
 }
