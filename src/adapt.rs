@@ -321,6 +321,9 @@ pub struct AdaptFile {
     pub checkpoint: Checkpoint,
     pub budget: f64,
     pub config: AdaptConfig,
+    /// The `--set adapt.key=value` it ran with, as given (their values are in `config`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub set: Vec<String>,
     pub tasks: Vec<TaskAdaptation>,
 }
 
@@ -342,6 +345,18 @@ impl AdaptFile {
         tasks_kind: &str,
         checkpoint: Checkpoint,
     ) -> String {
+        Self::file_name_with(mode, truncate, tasks_kind, checkpoint, &[])
+    }
+
+    /// [`AdaptFile::file_name`], and with `--set` settings `-set-<8 hex digits>` (a hash of
+    /// them), so that an adaptation with other settings never replaces the default's.
+    pub fn file_name_with(
+        mode: Mode,
+        truncate: bool,
+        tasks_kind: &str,
+        checkpoint: Checkpoint,
+        set: &[String],
+    ) -> String {
         let mut name = String::from("adapt");
         if tasks_kind != "train" {
             name += &format!("-{tasks_kind}");
@@ -354,6 +369,10 @@ impl AdaptFile {
         }
         if checkpoint == Checkpoint::Best {
             name += "-best";
+        }
+        if !set.is_empty() {
+            let hash = xxhash_rust::xxh3::xxh3_64(set.join("\n").as_bytes());
+            name += &format!("-set-{:08x}", hash >> 32);
         }
         name + ".json"
     }

@@ -237,6 +237,133 @@ impl Profile {
     }
 }
 
+/// Settings given on the command line, `--set section.key=value` (repeatable): the last layer,
+/// over the env's, the profile's and the method's. The value is TOML (`3`, `1e-4`,
+/// `[64, 64]`, `"table"`); a bare word that is not TOML is taken as a string (`table`).
+#[derive(Debug, Clone, Default)]
+pub struct CommandLineSettings {
+    /// The assignments as given, in order (recorded with what they produced).
+    pub given: Vec<String>,
+    sections: toml::Table,
+}
+
+impl CommandLineSettings {
+    /// The name errors give as the "file" of a `--set` value.
+    pub const SOURCE: &'static str = "--set";
+
+    /// Parses `given`; each section must be one of `sections`. A later assignment of the same
+    /// key wins.
+    pub fn parse(given: &[String], sections: &[&str]) -> Result<Self, ConfigError> {
+        let source = Path::new(Self::SOURCE);
+        let mut table = toml::Table::new();
+        for item in given {
+            let Some((path, text)) = item.split_once('=') else {
+                return Err(ConfigError::invalid(
+                    source,
+                    item,
+                    "expected section.key=value",
+                ));
+            };
+            let (section, key) = match path.trim().split_once('.') {
+                Some((section, key)) if !section.is_empty() && !key.is_empty() => (section, key),
+                _ => {
+                    return Err(ConfigError::invalid(
+                        source,
+                        path.trim(),
+                        "expected section.key=value",
+                    ))
+                }
+            };
+            if !sections.contains(&section) {
+                return Err(ConfigError::invalid(
+                    source,
+                    path.trim(),
+                    format!(
+                        "unknown section `{section}`; valid here: {}",
+                        sections.join(", ")
+                    ),
+                ));
+            }
+            let text = text.trim();
+            let value = match toml::from_str::<toml::Table>(&format!("v = {text}")) {
+                Ok(mut parsed) => parsed.remove("v").expect("the key just parsed"),
+                Err(_) if !text.is_empty() && !text.contains(['"', '\'', '[', '{', '\n']) => {
+                    toml::Value::String(text.to_string())
+                }
+                Err(e) => {
+                    let why = e.message().trim().replace('\n', "; ");
+                    return Err(ConfigError::invalid(
+                        source,
+                        path.trim(),
+                        format!("`{text}` is not a TOML value: {why}"),
+                    ));
+                }
+            };
+            let entry = table
+                .entry(section.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            entry
+                .as_table_mut()
+                .expect("sections are tables")
+                .insert(key.trim().to_string(), value);
+        }
+        Ok(CommandLineSettings {
+            given: given.to_vec(),
+            sections: table,
+        })
+    }
+
+    /// The overrides of one section, if any were given.
+    pub fn section(&self, key: &str) -> Option<&toml::Table> {
+        self.sections.get(key).and_then(|v| v.as_table())
+    }
+
+    /// The path errors name for these settings.
+    pub fn path(&self) -> &Path {
+        Path::new(Self::SOURCE)
+    }
+
+    /// Whether none were given.
+    pub fn is_empty(&self) -> bool {
+        self.given.is_empty()
+    }
+
+    /// `value` (settings of `section`, e.g. a trained run's `adapt`) with this section's
+    /// overrides applied; an unknown key or a value of the wrong type names `section.key`.
+    pub fn apply<T: serde::Serialize + DeserializeOwned + Clone>(
+        &self,
+        section: &str,
+        value: &T,
+    ) -> Result<T, ConfigError> {
+        let Some(overrides) = self.section(section) else {
+            return Ok(value.clone());
+        };
+        let mut table = toml::Table::try_from(value).expect("settings serialise");
+        for (key, v) in overrides {
+            if !table.contains_key(key) {
+                return Err(ConfigError::invalid(
+                    self.path(),
+                    format!("{section}.{key}"),
+                    format!(
+                        "unknown key; valid: {}",
+                        table.keys().cloned().collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+            table.insert(key.clone(), v.clone());
+        }
+        serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(
+            |err: serde_path_to_error::Error<toml::de::Error>| {
+                ConfigError::invalid(
+                    self.path(),
+                    format!("{section}.{}", err.path()),
+                    err.into_inner().message().trim().to_string(),
+                )
+            },
+        )
+    }
+}
+
 /// The cores this process may use: its CPU affinity (as Slurm or `taskset` set it) within
 /// any cgroup quota, which `std::thread::available_parallelism` reads; 1 when unknown. The
 /// default of every `--threads`.

@@ -11,7 +11,7 @@ use crate::algo::cpq::CpqConfig;
 use crate::algo::cvae::CvaeConfig;
 use crate::algo::encoder::EncoderConfig;
 use crate::algo::sids::AdaptConfig;
-use crate::config::{self, ConfigError, Profile};
+use crate::config::{self, CommandLineSettings, ConfigError, Profile};
 use crate::env::{EnvError, MetaEnv};
 use crate::method::{Method, MethodSpec};
 use crate::nn::checkpoint::CheckpointError;
@@ -81,6 +81,10 @@ pub struct RunRecord {
     /// The run whose encoder and CPQ networks it started from (a transfer), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
+    /// The `--set section.key=value` it was trained with, as given (their values are in the
+    /// sections below).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub set: Vec<String>,
 }
 
 impl RunRecord {
@@ -112,13 +116,28 @@ impl TrainSettings {
         })
     }
 
-    /// Resolves each algorithm file < the env file's section < the profile's section < the
-    /// method file's section (an ablation is defined by its method file, whatever the profile).
+    /// The sections `train --set` may set.
+    pub const SECTIONS: [&'static str; 5] = ["cost_model", "cvae", "encoder", "cpq", "adapt"];
+
+    /// [`TrainSettings::resolve_with`] without command-line settings.
     pub fn resolve(
         meta: &MetaEnv,
         profile: &str,
         method: &str,
         seed: u64,
+    ) -> Result<Self, RunError> {
+        Self::resolve_with(meta, profile, method, seed, &CommandLineSettings::default())
+    }
+
+    /// Resolves each algorithm file < the env file's section < the profile's section < the
+    /// method file's section (an ablation is defined by its method file, whatever the profile)
+    /// < the command line's `--set` (recorded in the run, so part of its identity).
+    pub fn resolve_with(
+        meta: &MetaEnv,
+        profile: &str,
+        method: &str,
+        seed: u64,
+        command_line: &CommandLineSettings,
     ) -> Result<Self, RunError> {
         let profile = Profile::load(profile)?;
         let method = Method::load(method)?;
@@ -127,6 +146,7 @@ impl TrainSettings {
                 (meta.spec.path.as_path(), meta.spec.overrides(name)),
                 (profile.path.as_path(), profile.section(name)),
                 (method.path.as_path(), method.section(name)),
+                (command_line.path(), command_line.section(name)),
             ]
         };
         /// The file that sets `key` of section `name`: the last layer that has it, else the
@@ -143,7 +163,7 @@ impl TrainSettings {
         }
         fn value<T: serde::de::DeserializeOwned>(
             name: &str,
-            layers: [config::OverrideLayer<'_>; 3],
+            layers: [config::OverrideLayer<'_>; 4],
             validate: impl Fn(&T) -> Result<(), (String, String)>,
         ) -> Result<T, ConfigError> {
             let (value, _): (T, _) = config::layered(name, &layers)?;
@@ -163,6 +183,7 @@ impl TrainSettings {
                 per_task_key: String::new(),
                 tasks: Vec::new(),
                 init_from: None,
+                set: command_line.given.clone(),
             },
             method: method.spec.clone(),
             cost_model: value(

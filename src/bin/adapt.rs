@@ -44,6 +44,11 @@ struct Cli {
     /// Threads for the evaluation episodes (default: the cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
+    /// An adaptation setting over the run's, `adapt.key=value` with a TOML value
+    /// (repeatable), e.g. `--set adapt.top_l=3`. Recorded in the result, whose file name then
+    /// ends in `-set-<hash>`.
+    #[arg(long = "set", value_name = "adapt.KEY=VALUE")]
+    set: Vec<String>,
 }
 
 fn main() -> ExitCode {
@@ -61,7 +66,13 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<(), RunError> {
     let threads = cli.threads.unwrap_or_else(costa::config::available_cores);
-    let run = TrainedRun::load(&cli.run, cli.checkpoint)?;
+    let set = costa::config::CommandLineSettings::parse(&cli.set, &["adapt"])?;
+    let mut run = TrainedRun::load(&cli.run, cli.checkpoint)?;
+    let adapt = set.apply("adapt", &run.settings.adapt)?;
+    adapt.validate().map_err(|(key, message)| {
+        costa::config::ConfigError::invalid(set.path(), format!("adapt.{key}"), message)
+    })?;
+    run.settings.adapt = adapt;
     let spec = &run.meta.spec;
     let (kind, tasks): (&str, Vec<usize>) = match cli.tasks {
         // The tasks the run was trained on (a transfer's, e.g. [3], or the env's training tasks).
@@ -97,11 +108,16 @@ fn run(cli: Cli) -> Result<(), RunError> {
         checkpoint: cli.checkpoint,
         budget: spec.budget,
         config: run.settings.adapt.clone(),
+        set: set.given.clone(),
         tasks: results,
     };
-    let path = cli
-        .run
-        .join(AdaptFile::file_name(mode, truncate, kind, cli.checkpoint));
+    let path = cli.run.join(AdaptFile::file_name_with(
+        mode,
+        truncate,
+        kind,
+        cli.checkpoint,
+        &set.given,
+    ));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
     costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     outln!(

@@ -56,6 +56,11 @@ struct RunArgs {
     /// where the CPU has no bf16 product). Default: cpo.toml's `precision`.
     #[arg(long, value_enum)]
     precision: Option<costa::nn::Precision>,
+    /// A setting over the env's and the profile's, `section.key=value` with a TOML value
+    /// (repeatable; sections collect, cpo), e.g. `--set collect.trajectories=5`. Part of the
+    /// resume key, and recorded in each dataset's schedule.
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    set: Vec<String>,
 }
 
 #[derive(Subcommand)]
@@ -181,8 +186,11 @@ fn run(args: RunArgs) -> Result<(), CliError> {
         vec![task]
     };
     let threads = args.threads.unwrap_or_else(costa::config::available_cores);
-    let mut settings = CollectSettings::resolve(&meta, &args.profile, args.seed, threads)
-        .map_err(CollectError::from)?;
+    let set = costa::config::CommandLineSettings::parse(&args.set, &CollectSettings::SECTIONS)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
+    let mut settings =
+        CollectSettings::resolve_with(&meta, &args.profile, args.seed, threads, &set)
+            .map_err(CollectError::from)?;
     settings.cpo.precision = args.precision.unwrap_or(settings.cpo.precision).effective();
     let dir = args
         .out

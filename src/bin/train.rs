@@ -65,6 +65,11 @@ struct Cli {
     /// CPU has no bf16 product). Default: each config's `precision`.
     #[arg(long, value_enum)]
     precision: Option<costa::nn::Precision>,
+    /// A setting over the env's, the profile's and the method's, `section.key=value` with a
+    /// TOML value (repeatable; sections cost_model, cvae, encoder, cpq, adapt), e.g.
+    /// `--set cpq.ood_threshold=table`. Recorded in the run's config.toml.
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    set: Vec<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -132,6 +137,8 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
     let out = cli
         .out
         .unwrap_or_else(|| RunPaths::default_for(&cli.env, &method.name, cli.seed));
+    let set = costa::config::CommandLineSettings::parse(&cli.set, &TrainSettings::SECTIONS)
+        .map_err(|e| CliError::Usage(e.to_string()))?;
     let request = TrainRequest {
         meta: &meta,
         data: &data,
@@ -143,6 +150,7 @@ fn run(cli: Cli, threads: usize) -> Result<(), CliError> {
         precision: cli.precision,
         tasks: &cli.tasks,
         init_from: cli.init_from.as_deref(),
+        set: &set,
     };
     if cli.per_task_only {
         let (paths, settings, figures) = train::train_per_task(&request, threads)?;

@@ -7,7 +7,7 @@
 mod rollout;
 
 use crate::algo::cpo::{self, CpoConfig, GaussianPolicy, ValueNet};
-use crate::config::{self, ConfigError};
+use crate::config::{self, CommandLineSettings, ConfigError};
 use crate::data::{self, DatasetInfo};
 use crate::env::rollout::{RolloutClock, VecEnv};
 use crate::env::MetaEnv;
@@ -85,6 +85,9 @@ pub struct CollectSettings {
     pub seed: u64,
     /// Worker threads for the environments and the policy step's Fisher products.
     pub threads: usize,
+    /// The `--set section.key=value` given, as given (part of the resume key and recorded in
+    /// each dataset's schedule).
+    pub set: Vec<String>,
 }
 
 #[derive(serde::Deserialize, Default)]
@@ -95,34 +98,65 @@ struct ProfileCollect {
 }
 
 impl CollectSettings {
-    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` and `[cpo]` < the profile.
+    /// The sections `collect --set` may set.
+    pub const SECTIONS: [&'static str; 2] = ["collect", "cpo"];
+
+    /// [`CollectSettings::resolve_with`] without command-line settings.
     pub fn resolve(
         meta: &MetaEnv,
         profile: &str,
         seed: u64,
         threads: usize,
     ) -> Result<Self, ConfigError> {
+        Self::resolve_with(
+            meta,
+            profile,
+            seed,
+            threads,
+            &CommandLineSettings::default(),
+        )
+    }
+
+    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` and `[cpo]` < the profile <
+    /// the command line's `--set`.
+    pub fn resolve_with(
+        meta: &MetaEnv,
+        profile: &str,
+        seed: u64,
+        threads: usize,
+        command_line: &CommandLineSettings,
+    ) -> Result<Self, ConfigError> {
         let profile = config::Profile::load(profile)?;
         let profile_path = profile.path.clone();
-        let (cpo, _): (CpoConfig, _) = config::layered(
-            "cpo",
-            &[
-                (&meta.spec.path, meta.spec.overrides("cpo")),
-                (&profile_path, profile.section("cpo")),
-            ],
-        )?;
-        cpo.validate()
-            .map_err(|(key, msg)| ConfigError::invalid(&profile_path, format!("cpo.{key}"), msg))?;
-        let collect: ProfileCollect = match profile.section("collect") {
-            Some(t) => config::parse_toml(
-                &profile_path,
+        let cpo_layers = [
+            (meta.spec.path.as_path(), meta.spec.overrides("cpo")),
+            (profile_path.as_path(), profile.section("cpo")),
+            (command_line.path(), command_line.section("cpo")),
+        ];
+        let (cpo, _): (CpoConfig, _) = config::layered("cpo", &cpo_layers)?;
+        cpo.validate().map_err(|(key, msg)| {
+            // The last layer that sets the key is the one to correct.
+            let path = cpo_layers
+                .iter()
+                .rev()
+                .find(|(_, t)| t.is_some_and(|t| t.contains_key(&key)))
+                .map_or(profile_path.as_path(), |(p, _)| *p);
+            ConfigError::invalid(path, format!("cpo.{key}"), msg)
+        })?;
+        let section = |path: &Path, table: Option<&toml::Table>| match table {
+            Some(t) => config::parse_toml::<ProfileCollect>(
+                path,
                 &toml::to_string(t).expect("a table serialises"),
-            )?,
-            None => ProfileCollect::default(),
+            ),
+            None => Ok(ProfileCollect::default()),
         };
-        let (schedule_text, schedule_source) = match collect.schedule {
-            Some(s) => (s, profile_path.clone()),
-            None => (meta.spec.collect.schedule.clone(), meta.spec.path.clone()),
+        let from_profile = section(&profile_path, profile.section("collect"))?;
+        let given = section(command_line.path(), command_line.section("collect"))?;
+        let given_path = command_line.path().to_path_buf();
+        let (schedule_text, schedule_source) = match (given.schedule, from_profile.schedule) {
+            (Some(s), _) => (s, given_path.clone()),
+            (None, Some(s)) => (s, profile_path.clone()),
+            (None, None) => (meta.spec.collect.schedule.clone(), meta.spec.path.clone()),
         };
         let schedule = Schedule::parse(&schedule_text)
             .map_err(|m| ConfigError::invalid(&schedule_source, "collect.schedule", m))?;
@@ -134,12 +168,15 @@ impl CollectSettings {
                 format!("start and spacing of `{schedule_text}` must be multiples of steps_per_epoch {epoch}"),
             ));
         }
-        let trajectories = collect
-            .trajectories
-            .unwrap_or(meta.spec.collect.trajectories);
+        let (trajectories, trajectories_source) =
+            match (given.trajectories, from_profile.trajectories) {
+                (Some(n), _) => (n, given_path),
+                (None, Some(n)) => (n, profile_path.clone()),
+                (None, None) => (meta.spec.collect.trajectories, meta.spec.path.clone()),
+            };
         if trajectories == 0 {
             return Err(ConfigError::invalid(
-                &profile_path,
+                &trajectories_source,
                 "collect.trajectories",
                 "must be >= 1",
             ));
@@ -152,6 +189,7 @@ impl CollectSettings {
             trajectories,
             seed,
             threads: threads.max(1),
+            set: command_line.given.clone(),
         })
     }
 
@@ -513,6 +551,9 @@ pub fn collect_task(
     // never coincide; `streams=per-task` keeps states of the shared-stream version from
     // resuming into these.
     key.push_str(" streams=per-task");
+    if !settings.set.is_empty() {
+        key.push_str(&format!(" set={:?}", settings.set));
+    }
     let seed = rng::collection_seed(settings.seed, task);
     let mut learner = Learner::new(obs_dim, act_dim, cfg, seed)?;
     let state_exists = files.learner.is_file();
@@ -556,8 +597,15 @@ pub fn collect_task(
                 crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
             },
             schedule: format!(
-                "{} x {} trajectories (profile {}; random streams per task)",
-                settings.schedule_text, settings.trajectories, settings.profile
+                "{} x {} trajectories (profile {}{}; random streams per task)",
+                settings.schedule_text,
+                settings.trajectories,
+                settings.profile,
+                if settings.set.is_empty() {
+                    String::new()
+                } else {
+                    format!(", --set {}", settings.set.join(" --set "))
+                }
             ),
             seed: settings.seed,
             version: env!("CARGO_PKG_VERSION").into(),

@@ -639,6 +639,7 @@ impl Plan {
             precision: None,
             tasks: &[],
             init_from: None,
+            set: &crate::config::CommandLineSettings::default(),
         };
         crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
     }

@@ -265,6 +265,12 @@ pub fn variant_row(method: &str, adapt: &AdaptFile) -> (String, String) {
     } else {
         format!("{name}-wo-trunc")
     };
+    // Other settings than the run's: a row of its own, never one of the paper's.
+    let name = if adapt.set.is_empty() {
+        name
+    } else {
+        format!("{name} [{}]", adapt.set.join(", "))
+    };
     let phase = if adapt.tasks_kind == "train" {
         "Adaptation".to_string()
     } else {

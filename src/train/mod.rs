@@ -152,6 +152,8 @@ pub struct TrainRequest<'a> {
     /// A transfer: the trained run whose encoder and CPQ networks this run starts from (same
     /// env, method and profile).
     pub init_from: Option<&'a Path>,
+    /// `--set section.key=value` settings, the last layer over env, profile and method.
+    pub set: &'a crate::config::CommandLineSettings,
 }
 
 /// A request resolved: the settings (with the data's sizes and the per-task key), the checked
@@ -165,7 +167,13 @@ pub struct Resolved {
 /// Resolves the request's settings and reads its datasets (see [`load_datasets`]).
 pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let (meta, data_dir) = (request.meta, request.data);
-    let mut settings = TrainSettings::resolve(meta, request.profile, request.method, request.seed)?;
+    let mut settings = TrainSettings::resolve_with(
+        meta,
+        request.profile,
+        request.method,
+        request.seed,
+        request.set,
+    )?;
     settings.resolve_precision(request.precision);
     for &task in request.tasks {
         meta.spec.check_task(task)?;

@@ -1,0 +1,184 @@
+//! `--set section.key=value`: parsed as TOML, applied after env, profile and method, checked
+//! like every other setting, recorded in what it produced and part of its identity.
+
+mod common;
+
+use costa::config::CommandLineSettings;
+use costa::env::MetaEnv;
+use costa::run::TrainSettings;
+use std::process::Command;
+
+fn given(items: &[&str]) -> Vec<String> {
+    items.iter().map(|s| s.to_string()).collect()
+}
+
+#[test]
+fn set_values_are_toml_and_a_bare_word_is_a_string() {
+    let set = CommandLineSettings::parse(
+        &given(&[
+            "cpq.hidden=[64, 64]",
+            "cpq.ood_threshold=table",
+            "cpq.alpha_cpq = 0.5",
+            "cpq.epochs=3",
+            "cpq.epochs=4",
+        ]),
+        &TrainSettings::SECTIONS,
+    )
+    .unwrap();
+    let cpq = set.section("cpq").unwrap();
+    assert_eq!(
+        cpq["hidden"],
+        toml::Value::Array(vec![64.into(), 64.into()])
+    );
+    assert_eq!(cpq["ood_threshold"], toml::Value::String("table".into()));
+    assert_eq!(cpq["alpha_cpq"], toml::Value::Float(0.5));
+    assert_eq!(cpq["epochs"], toml::Value::Integer(4), "the later one wins");
+    assert!(set.section("cvae").is_none());
+
+    for (item, needle) in [
+        ("cpq", "`cpq`: expected section.key=value"),
+        (".epochs=3", "expected section.key=value"),
+        ("cpo.hidden=[3]", "unknown section `cpo`"),
+        ("cpq.hidden=[64,", "`[64,` is not a TOML value"),
+    ] {
+        let err = CommandLineSettings::parse(&given(&[item]), &TrainSettings::SECTIONS)
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("--set: key `"), "{err}");
+        assert!(err.contains(needle) && !err.contains('\n'), "{item}: {err}");
+    }
+}
+
+#[test]
+fn train_set_comes_after_the_method_file_and_is_recorded() {
+    let meta = MetaEnv::load("cheetah-walk").unwrap();
+    let set = CommandLineSettings::parse(
+        &given(&["encoder.alpha_cc=0.5", "cpq.epochs=1"]),
+        &TrainSettings::SECTIONS,
+    )
+    .unwrap();
+    // costa-wo-cc's method file sets alpha_cc = 0; the command line comes after it.
+    let plain = TrainSettings::resolve(&meta, "smoke", "costa-wo-cc", 0).unwrap();
+    let with = TrainSettings::resolve_with(&meta, "smoke", "costa-wo-cc", 0, &set).unwrap();
+    assert_eq!((plain.encoder.alpha_cc, with.encoder.alpha_cc), (0.0, 0.5));
+    assert_eq!((plain.cpq.epochs, with.cpq.epochs), (2, 1));
+    assert_eq!(with.run.set, set.given);
+    assert!(!plain.to_toml().contains("set ="), "no --set, no record");
+    assert!(with
+        .to_toml()
+        .contains(r#"set = ["encoder.alpha_cc=0.5", "cpq.epochs=1"]"#));
+
+    for (item, key) in [
+        ("cpq.epochs=0", "cpq.epochs"),
+        ("cpq.nope=1", "cpq.nope"),
+        ("cvae.ood_quantile=many", "cvae.ood_quantile"),
+    ] {
+        let set = CommandLineSettings::parse(&given(&[item]), &TrainSettings::SECTIONS).unwrap();
+        let err = TrainSettings::resolve_with(&meta, "smoke", "costa", 0, &set)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with(&format!("--set: key `{key}`")),
+            "{item}: {err}"
+        );
+    }
+}
+
+#[test]
+fn collect_set_overrides_the_profile_and_names_itself_in_errors() {
+    use costa::collect::CollectSettings;
+    let meta = MetaEnv::load("cheetah-walk").unwrap();
+    let parse = |items: &[&str]| {
+        CommandLineSettings::parse(&given(items), &CollectSettings::SECTIONS).unwrap()
+    };
+    let set = parse(&["collect.trajectories=1", "cpo.value_iters=3"]);
+    let plain = CollectSettings::resolve(&meta, "smoke", 0, 1).unwrap();
+    let with = CollectSettings::resolve_with(&meta, "smoke", 0, 1, &set).unwrap();
+    assert_eq!((plain.trajectories, with.trajectories), (2, 1));
+    assert_eq!((plain.cpo.value_iters, with.cpo.value_iters), (5, 3));
+    assert_eq!(with.set, set.given);
+    assert_eq!(plain.schedule_text, with.schedule_text);
+    for (items, key) in [
+        (&["collect.trajectories=0"][..], "collect.trajectories"),
+        (&["collect.schedule=600:3000:700"][..], "collect.schedule"),
+        (&["cpo.gamma=2.0"][..], "cpo.gamma"),
+    ] {
+        let err = CollectSettings::resolve_with(&meta, "smoke", 0, 1, &parse(items))
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with(&format!("--set: key `{key}`")), "{err}");
+    }
+}
+
+#[test]
+fn train_and_adapt_with_set_keep_their_results_apart() {
+    let dir = common::temp_dir("settings-set");
+    let run = dir.join("run");
+    let train = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_train"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+            .arg(common::smoke_cheetah_data())
+            .arg("--out")
+            .arg(&run)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = train(&["--set", "cpq.epochs=1"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let settings = TrainSettings::read(&costa::run::RunPaths { root: run.clone() }).unwrap();
+    assert_eq!((settings.cpq.epochs, settings.run.set.len()), (1, 1));
+    // The same directory without the --set is another run: refused.
+    common::one_line_error(&train(&[]), &["other settings"]);
+
+    let adapt = |extra: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_adapt"))
+            .arg("--run")
+            .arg(&run)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = adapt(&["--set", "adapt.top_l=2"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        !run.join("adapt.json").exists(),
+        "the default's file is not written"
+    );
+    let written: Vec<_> = std::fs::read_dir(&run)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("adapt-set-") && n.ends_with(".json"))
+        .collect();
+    assert_eq!(written.len(), 1, "{written:?}");
+    let file: costa::adapt::AdaptFile =
+        serde_json::from_str(&std::fs::read_to_string(run.join(&written[0])).unwrap()).unwrap();
+    assert_eq!(
+        (file.config.top_l, file.set.clone()),
+        (2, given(&["adapt.top_l=2"]))
+    );
+    assert!(
+        file.tasks.iter().all(|t| t.chosen.len() == 2),
+        "top l = 2 chosen"
+    );
+    let (name, _) = costa::report::variant_row("costa", &file);
+    assert_eq!(name, "COSTA [adapt.top_l=2]");
+
+    common::one_line_error(&adapt(&["--set", "adapt.nope=1"]), &["--set", "adapt.nope"]);
+    common::one_line_error(
+        &adapt(&["--set", "adapt.top_l=0"]),
+        &["--set", "adapt.top_l"],
+    );
+    common::one_line_error(
+        &adapt(&["--set", "cpq.epochs=1"]),
+        &["unknown section `cpq`"],
+    );
+}
