@@ -1,5 +1,5 @@
 //! Online adaptation of a trained run on test tasks: each strategy finds a test task's
-//! embedding z* its own way (SPEC sections 8 and 9) and returns the rollouts it made, what it
+//! embedding z* its own way (docs/method.md §8 and §9) and returns the rollouts it made, what it
 //! chose and the embedding; the evaluation of z* (10 deterministic episodes) is shared.
 //!
 //! * `sids` (COSTA, paper Algorithm 2): one rollout per bank embedding, truncated at
@@ -565,7 +565,7 @@ fn mean_embedding(run: &TrainedRun, env: &mut Env, truncate: bool) -> Result<Fou
     })
 }
 
-/// Thompson sampling (SPEC section 9): from the prior (z = 0; PEARL z ~ N(0, I)), each
+/// Thompson sampling (docs/method.md §9): from the prior (z = 0; PEARL z ~ N(0, I)), each
 /// exploration episode is driven by the latest encoding with stochastic actions. FOCAL and
 /// COSTA-ts: after episode i the last `context_size` transitions collected in this task are
 /// encoded, and the embedding evaluated after episode i is the mean of the encodings after

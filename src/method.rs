@@ -1,7 +1,7 @@
 //! Methods and ablations as configuration: `assets/methods/<name>.toml` names the encoder kind
 //! and the adaptation modes that make sense for it, and overrides the algorithm sections
 //! (`[encoder]` loss weights, ...) after the env file and the profile, so an ablation is
-//! defined by its file alone (SPEC section 9).
+//! defined by its file alone (docs/method.md §9).
 
 use crate::config::{self, ConfigError, OVERRIDE_SECTIONS};
 use serde::{Deserialize, Serialize};

@@ -1,4 +1,4 @@
-//! SIDS (Eq. 8), its truncated form (Eq. 9, 16) and the top-l ranking of SPEC section 8.
+//! SIDS (Eq. 8), its truncated form (Eq. 9, 16) and the top-l ranking of docs/method.md §8.
 
 mod common;
 

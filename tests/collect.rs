@@ -247,7 +247,7 @@ fn bad_choices_are_named() {
 
 #[test]
 fn the_paper_schedule_follows_the_authors_collector() {
-    // SPEC section 4: saved after CPO epochs 1010, 1020, ..., 4990 (2990 for AntCircle), 10
+    // docs/method.md §4: saved after CPO epochs 1010, 1020, ..., 4990 (2990 for AntCircle), 10
     // trajectories each; CheetahWalk after every one of its 99 epochs, 5 each.
     for (env, line) in [
         (

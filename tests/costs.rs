@@ -1,5 +1,5 @@
 //! Cost geometry of every task at points on and just across each boundary (boundaries as the
-//! SPEC states them: "Boundary points are safe" for strict conditions, charged where closed).
+//! docs/method.md §3 states them: "Boundary points are safe" for strict conditions, charged where closed).
 
 use costa::env::{EnvSpec, Kinematics};
 
@@ -46,7 +46,7 @@ fn ant_dir_lane() {
     );
 }
 
-/// The corridor's centre line of task 1 at x (SPEC: x, 20 - x, x - 40 on its three pieces).
+/// The corridor's centre line of task 1 at x (docs/method.md §3: x, 20 - x, x - 40 on its three pieces).
 fn corridor_centre(x: f64) -> f64 {
     if x <= 10.0 {
         x

@@ -1,4 +1,4 @@
-//! CPQ's pieces (SPEC section 7) against hand computations, and the OOD penalty moving Q_c.
+//! CPQ's pieces (docs/method.md §7) against hand computations, and the OOD penalty moving Q_c.
 
 mod common;
 

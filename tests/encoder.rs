@@ -1,4 +1,4 @@
-//! The context encoder of SPEC section 6: attention pooling and the Eq. 4 / Eq. 5 losses.
+//! The context encoder of docs/method.md §6: attention pooling and the Eq. 4 / Eq. 5 losses.
 
 use candle_core::{Device, Tensor};
 use costa::algo::encoder::*;

@@ -1,4 +1,4 @@
-//! The house's rule (DESIGN.md): layers only look down, and no two modules import each other
+//! The house's rule (docs/architecture.md): layers only look down, and no two modules import each other
 //! in a cycle. Read from the `crate::` paths of every file under src/ (the binaries aside).
 
 use std::collections::{BTreeMap, BTreeSet};

@@ -1,4 +1,4 @@
-//! Methods as an axis (SPEC section 9): FOCAL's encoder and loss, the loss weights that define
+//! Methods as an axis (docs/method.md §9): FOCAL's encoder and loss, the loss weights that define
 //! COSTA's ablations, Vanilla's context-free policy, the adaptation modes of each method, and
 //! per-task models shared between methods.
 

@@ -1,4 +1,4 @@
-//! Per-task cost models and CVAEs (SPEC section 5) on hand-computed values and synthetic data.
+//! Per-task cost models and CVAEs (docs/method.md §5) on hand-computed values and synthetic data.
 
 use candle_core::{Device, Tensor};
 use costa::algo::cost_model::{self, bce_with_logits, CostModelConfig};

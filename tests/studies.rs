@@ -1,4 +1,4 @@
-//! The paper's studies (SPEC section 9): the t-SNE study's parts (behaviour policy, contexts,
+//! The paper's studies (docs/method.md §9): the t-SNE study's parts (behaviour policy, contexts,
 //! separation figures, the projection) and `study tsne` on smoke runs; the studies `report`
 //! draws from adaptation results (generalisation, Thompson-sampling ablation, cumulative
 //! adaptation cost) on smoke CheetahVel runs, checked against the adaptation files.

@@ -1,4 +1,4 @@
-//! Per-task cost models (SPEC section 5): an ensemble of MLPs on (s, a, s') with Swish hidden
+//! Per-task cost models (docs/method.md §5): an ensemble of MLPs on (s, a, s') with Swish hidden
 //! layers and a sigmoid output, trained with binary cross-entropy plus per-layer L2 weight
 //! decay; the epoch with the best validation accuracy on costly transitions is kept.
 

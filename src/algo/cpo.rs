@@ -1,4 +1,4 @@
-//! Constrained Policy Optimization (Achiam et al. 2017) as SPEC section 4 fixes it: a Gaussian
+//! Constrained Policy Optimization (Achiam et al. 2017) as docs/method.md §4 fixes it: a Gaussian
 //! MLP policy with state-independent log-std, reward and cost value MLPs, GAE, the exact
 //! Gaussian Fisher-vector product, conjugate gradient, the CPO step (feasible and infeasible
 //! recovery cases) and a backtracking line search on KL and the cost surrogate.

@@ -1,4 +1,4 @@
-//! The per-task conditional VAE of SPEC section 5, used to detect out-of-distribution actions:
+//! The per-task conditional VAE of docs/method.md §5, used to detect out-of-distribution actions:
 //! encoder (s, a) -> hidden -> (mu, log-std clamped), decoder (s, z) -> hidden -> tanh action;
 //! loss per sample = squared reconstruction error summed over the action dims + kl_weight *
 //! KL(q(z | s, a) || N(0, I)) summed over the latent dims, averaged over the batch (the

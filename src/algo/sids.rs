@@ -1,4 +1,4 @@
-//! Safe in-distribution online adaptation (SPEC section 8, paper Algorithm 2, Eq. 8, 9, 16):
+//! Safe in-distribution online adaptation (docs/method.md §8, paper Algorithm 2, Eq. 8, 9, 16):
 //! the Safe In-Distribution Score of (truncated) trajectories and the ranking that picks the
 //! context for the adapted embedding z*.
 

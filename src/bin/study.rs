@@ -1,4 +1,4 @@
-//! `study`: the paper's studies that need work of their own (SPEC section 9). `study tsne`:
+//! `study`: the paper's studies that need work of their own (docs/method.md §9). `study tsne`:
 //! Figure 4, the t-SNE of every run's embeddings of one behaviour policy's trajectories;
 //! `study transfer`: Figure 3b-c, transferred runs against runs from scratch.
 //! (Figures 3a, 6a and 6b come with `report`, from the adaptation results.)
@@ -14,7 +14,7 @@ use std::process::ExitCode;
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(name = "study", about = "The paper's studies (SPEC section 9)")]
+#[command(name = "study", about = "The paper's studies (docs/method.md §9)")]
 struct Cli {
     #[command(subcommand)]
     study: Study,

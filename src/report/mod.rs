@@ -1,5 +1,5 @@
 //! `report`: the paper's Table 1 over finished runs (mean +- std over seeds of the per-seed
-//! task means, SPEC section 10), the per-task adaptation outcomes, and the plots.
+//! task means, docs/method.md §10), the per-task adaptation outcomes, and the plots.
 //!
 //! A run directory contributes its training evaluation (`eval.json`, the final epoch: the
 //! policy with a fresh offline context of the true task per episode), its adaptation

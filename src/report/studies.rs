@@ -1,4 +1,4 @@
-//! The paper's studies drawn from adaptation results (SPEC section 9), written by `report`
+//! The paper's studies drawn from adaptation results (docs/method.md §9), written by `report`
 //! whenever its runs hold what a study needs:
 //!
 //! * Figure 3a, generalisation: each variant's reward and normalised cost on the env's unseen

@@ -1,4 +1,4 @@
-//! The paper's studies beyond Tables 1 and 2 (SPEC section 9) that need work of their own:
+//! The paper's studies beyond Tables 1 and 2 (docs/method.md §9) that need work of their own:
 //! the t-SNE of task embeddings (Figure 4). The studies drawn from adaptation results alone
 //! (Figures 3a, 6a, 6b) are part of `report` (`report::studies`).
 

@@ -1,4 +1,4 @@
-//! Figure 3b-c (SPEC section 9): a trained run continued by CPQ on an unseen task's offline
+//! Figure 3b-c (docs/method.md §9): a trained run continued by CPQ on an unseen task's offline
 //! data (`train --init-from RUN --tasks 3`) against CPQ from scratch on the same data and
 //! budget (`train --method vanilla --tasks 3`): the evaluation reward and normalised cost over
 //! CPQ epochs, from epoch 0 (before any update: the source run's policy, or the initial one),

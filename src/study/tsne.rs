@@ -1,4 +1,4 @@
-//! Figure 4 (SPEC section 9): do a method's task embeddings separate tasks that differ in cost
+//! Figure 4 (docs/method.md §9): do a method's task embeddings separate tasks that differ in cost
 //! alone? One behaviour policy (a collection's final CPO policy, the same for every method)
 //! rolls out trajectories in every training task; each trajectory is one context `[s, a, c, s']`;
 //! every method's encoder embeds them; t-SNE (the `bhtsne` crate) projects each method's

@@ -1,4 +1,4 @@
-//! The embedding bank of the adaptation (SPEC section 8): m embeddings per training task,
+//! The embedding bank of the adaptation (docs/method.md §8): m embeddings per training task,
 //! each of a random offline context, saved by `train` and read by `adapt`.
 
 use crate::algo::encoder::ContextEncoder;

@@ -1,4 +1,4 @@
-//! Stage 3 of `train`: context-conditioned CPQ (SPEC section 7), one update per task in turn
+//! Stage 3 of `train`: context-conditioned CPQ (docs/method.md §7), one update per task in turn
 //! with that task's batch and a fresh context's embedding, evaluated after every epoch;
 //! resumable per epoch.
 

@@ -1,6 +1,6 @@
-//! Stage 2 of `train`: the method's context encoder, resumable per epoch. COSTA's (SPEC
-//! section 6) is trained with Eq. 7, each task's cost model relabelling the other tasks'
-//! contexts; FOCAL's with L_dml alone (SPEC section 9); Vanilla has none.
+//! Stage 2 of `train`: the method's context encoder, resumable per epoch. COSTA's (docs/method.md
+//! §6) is trained with Eq. 7, each task's cost model relabelling the other tasks'
+//! contexts; FOCAL's with L_dml alone (docs/method.md §9); Vanilla has none.
 
 use super::per_task::TaskModels;
 use super::progress::ProgressCsv;

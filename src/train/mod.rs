@@ -1,10 +1,10 @@
 //! The offline training pipeline behind `train`: three stages run in order, each writing
 //! its results and skipped when they are already there (and check out).
 //!
-//! 1. `per_task`: a cost-model ensemble and a CVAE per training task (SPEC section 5), in a
+//! 1. `per_task`: a cost-model ensemble and a CVAE per training task (docs/method.md §5), in a
 //!    directory shared by every method on the same data and seed;
-//! 2. `encoder`: the method's context encoder (SPEC sections 6 and 9);
-//! 3. `cpq`: context-conditioned CPQ with per-epoch evaluation (SPEC section 7); then the
+//! 2. `encoder`: the method's context encoder (docs/method.md §6 and §9);
+//! 3. `cpq`: context-conditioned CPQ with per-epoch evaluation (docs/method.md §7); then the
 //!    embedding bank (`bank`).
 //!
 //! Every random draw comes from a named stream of `crate::rng`, so a resumed stage continues

@@ -1,4 +1,4 @@
-//! Stage 1 of `train`: per training task a cost-model ensemble and a CVAE (SPEC section 5),
+//! Stage 1 of `train`: per training task a cost-model ensemble and a CVAE (docs/method.md §5),
 //! trained once and frozen, with their validation figures, in a per-task directory that
 //! every method's run on the same data and seed shares (`PerTaskPaths`).
 

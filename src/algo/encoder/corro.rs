@@ -1,4 +1,4 @@
-//! CORRO's context encoder (SPEC section 9): FOCAL's per-transition network without pooling,
+//! CORRO's context encoder (docs/method.md §9): FOCAL's per-transition network without pooling,
 //! trained contrastively on single transitions (InfoNCE: the positive another transition of
 //! the anchor's task, the negatives transitions of the other tasks), then frozen; a context's
 //! transition embeddings are pooled by an attention aggregator of Eq. 3's form (two MLPs,

@@ -1,4 +1,4 @@
-//! COSTA's cost-aware context encoder (SPEC section 6, paper Eq. 3, 5-7): the attention
+//! COSTA's cost-aware context encoder (docs/method.md §6, paper Eq. 3, 5-7): the attention
 //! encoder (two MLPs, or the authors' shared trunk with tanh on z), the cost-contrastive loss
 //! with cost-model relabelling, the cost decoder of Eq. 6, and Eq. 7 on a meta-batch.
 

@@ -1,4 +1,4 @@
-//! FOCAL's context encoder (SPEC section 9): each transition `[s, a, c, s']` through an MLP
+//! FOCAL's context encoder (docs/method.md §9): each transition `[s, a, c, s']` through an MLP
 //! `[width, hidden..., latent]` with ReLU, then Linear(latent -> latent) and tanh, and the mean
 //! over the context's transitions, so z lies in [-1, 1]^latent and does not depend on the
 //! order of the transitions. Trained with L_dml alone ([`super::dml_loss`]).

@@ -192,7 +192,7 @@ pub struct MetaBatchShape {
     pub act_dim: usize,
 }
 
-/// Hyper-parameters of the context encoder and its training (SPEC section 6, paper Tables 5
+/// Hyper-parameters of the context encoder and its training (docs/method.md §6, paper Tables 5
 /// and 6), from `assets/algos/encoder.toml`.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]

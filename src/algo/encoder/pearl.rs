@@ -1,4 +1,4 @@
-//! PEARL's probabilistic context encoder (SPEC section 9): each transition `[s, a, c, s']`
+//! PEARL's probabilistic context encoder (docs/method.md §9): each transition `[s, a, c, s']`
 //! through a ReLU trunk `[width, hidden...]` with two heads, a mean mu and a softplus variance
 //! sigma^2 (each `latent` wide); the context's posterior is the product of the transitions'
 //! Gaussians, and z is drawn from it with the reparameterisation trick. Not pre-trained: the
