@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The studies beyond Tables 1 and 2 (SPEC section 9) on the runs scripts/compare.sh made for
+# The studies beyond Tables 1 and 2 (docs/method.md §9) on the runs scripts/compare.sh made for
 # ENV and PROFILE: the t-SNE of every method's embeddings (Figure 4; the behaviour policy is
 # the collection's final CPO policy of task 0) and, on AntDir, the transfer to unseen task 3
 # (Figure 3b-c: CPQ continued from each seed's COSTA run against CPQ from scratch, on task 3's

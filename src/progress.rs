@@ -157,3 +157,35 @@ fn headless_line(stage: &str, l: &Lines, now: Instant) -> String {
     .trim_end()
     .to_string()
 }
+
+/// One CSV row built as (column, value) pairs: a file's header and its rows come from the
+/// same list, so they cannot drift apart.
+#[derive(Debug, Clone, Default)]
+pub struct CsvRow {
+    names: Vec<String>,
+    values: Vec<String>,
+}
+
+impl CsvRow {
+    /// An empty row.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The row with one more column: its name and its value as `Display` writes it.
+    pub fn cell(mut self, name: impl Into<String>, value: impl std::fmt::Display) -> Self {
+        self.names.push(name.into());
+        self.values.push(value.to_string());
+        self
+    }
+
+    /// The header line: the column names, comma-separated.
+    pub fn header(&self) -> String {
+        self.names.join(",")
+    }
+
+    /// The row's line: the values, comma-separated.
+    pub fn line(&self) -> String {
+        self.values.join(",")
+    }
+}

@@ -115,6 +115,7 @@ fn data_rows(csv: &Path) -> usize {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn a_killed_collection_keeps_its_trajectories_and_resumes_to_the_same_result() {
     let home = home_with_long_smoke();
     let (killed, whole) = (temp_dir("killed"), temp_dir("whole"));
@@ -341,6 +342,7 @@ fn assert_readable_whole_trajectories(file: &Path, when: &str) {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn a_collection_killed_at_every_phase_or_out_of_disk_resumes_to_the_uninterrupted_dataset() {
     let home = home_with_many_checkpoints();
     let whole = temp_dir("many-whole");

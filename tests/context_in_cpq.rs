@@ -297,6 +297,7 @@ fn corro_and_pearl_train_their_encoders_through_the_critics_deterministically() 
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn corro_and_pearl_resume_after_kill_to_the_uninterrupted_result() {
     let home = common::project_copy("context-kill-home");
     let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();

@@ -87,6 +87,7 @@ fn a_staged_append_changes_nothing_until_committed_and_checksums_follow_the_cont
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn a_flipped_byte_anywhere_in_the_data_is_an_error_naming_the_file() {
     let path = temp("flip-source.hdf5");
     let t = sample(21, 6);

@@ -183,6 +183,7 @@ fn small_cost_models() -> costa::algo::cost_model::CostModelConfig {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn training_on_eq7_separates_tasks_that_differ_only_in_cost() {
     use costa::algo::cost_model;
     use costa::nn::adam::Adam;

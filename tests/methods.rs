@@ -335,6 +335,7 @@ fn mtimes(dir: &Path) -> Vec<(PathBuf, std::time::SystemTime)> {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn methods_share_per_task_models_record_their_name_and_adapt_with_their_own_modes() {
     let data = common::smoke_cheetah_data();
     let dir = common::temp_dir("methods");

@@ -253,6 +253,7 @@ fn csv(path: &Path) -> Vec<Vec<String>> {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn study_tsne_on_smoke_runs_writes_the_figure_the_points_and_the_separation() {
     let (costa, focal, vanilla) = smoke_runs();
     let home = small_tsne_home();
@@ -425,6 +426,7 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn report_draws_generalisation_the_thompson_ablation_and_the_adaptation_cost() {
     let runs = adapted_cheetah_vel();
     let out = common::temp_dir("study-report");
@@ -546,6 +548,7 @@ fn report_draws_generalisation_the_thompson_ablation_and_the_adaptation_cost() {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn report_draws_the_alpha_cc_sweep_over_runs_that_differ_in_alpha_cc_alone() {
     let dir = common::temp_dir("study-alpha");
     let variant = dir.join("costa-alpha-cc-1.toml");
@@ -643,6 +646,7 @@ fn train_vel(args: &[&str], out: &Path) -> std::process::Output {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn a_transfer_starts_from_the_source_runs_policy_and_encoder_and_is_drawn_beside_scratch() {
     let dir = common::temp_dir("transfer");
     let (source, transfer, scratch) = (

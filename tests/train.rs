@@ -148,6 +148,7 @@ fn smoke_train_writes_the_run_directory_and_skips_finished_stages() {
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn one_seed_gives_bit_identical_runs_on_any_thread_count_and_another_seed_does_not() {
     let root = temp_dir("train-determinism");
     let (a, b, c, d) = (
@@ -196,6 +197,7 @@ fn one_seed_gives_bit_identical_runs_on_any_thread_count_and_another_seed_does_n
 }
 
 #[test]
+#[ignore = "long end-to-end run (second tier): scripts/test.sh runs it"]
 fn a_killed_run_resumes_to_the_uninterrupted_result() {
     let home = project_copy("train-home");
     let smoke = std::fs::read_to_string(home.join("assets/profiles/smoke.toml")).unwrap();

@@ -12,6 +12,7 @@ use crate::data::{self, DatasetInfo};
 use crate::env::rollout::{RolloutClock, VecEnv};
 use crate::env::MetaEnv;
 use crate::nn::checkpoint;
+use crate::progress::CsvRow;
 use crate::rng::{self, derived_rng};
 use candle_core::{DType, Device, Tensor};
 use rollout::{rollout_epoch, rollout_trajectories, seed_rollout};
@@ -482,27 +483,32 @@ pub struct EpochStats {
     pub seconds: f64,
 }
 
-const PROGRESS_HEADER: &str = "epoch,env_steps,episodes,mean_return,mean_cost,mean_length,case,step_fraction,kl,value_loss,cost_value_loss,saved_trajectories,rollout_steps_per_s,seconds";
-
 impl EpochStats {
-    fn csv_row(&self) -> String {
-        format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{:.1},{:.3}",
-            self.epoch,
-            self.env_steps,
-            self.episodes,
-            self.mean_return,
-            self.mean_cost,
-            self.mean_length,
-            self.case,
-            self.step_fraction,
-            self.kl,
-            self.value_loss,
-            self.cost_value_loss,
-            self.saved_trajectories,
-            self.rollout_steps_per_s,
-            self.seconds
-        )
+    /// The epoch's row of `task<i>.progress.csv`.
+    fn csv_row(&self) -> CsvRow {
+        CsvRow::new()
+            .cell("epoch", self.epoch)
+            .cell("env_steps", self.env_steps)
+            .cell("episodes", self.episodes)
+            .cell("mean_return", self.mean_return)
+            .cell("mean_cost", self.mean_cost)
+            .cell("mean_length", self.mean_length)
+            .cell("case", &self.case)
+            .cell("step_fraction", self.step_fraction)
+            .cell("kl", self.kl)
+            .cell("value_loss", self.value_loss)
+            .cell("cost_value_loss", self.cost_value_loss)
+            .cell("saved_trajectories", self.saved_trajectories)
+            .cell(
+                "rollout_steps_per_s",
+                format!("{:.1}", self.rollout_steps_per_s),
+            )
+            .cell("seconds", format!("{:.3}", self.seconds))
+    }
+
+    /// The header of `task<i>.progress.csv`: the names of [`EpochStats::csv_row`]'s columns.
+    fn csv_header() -> String {
+        EpochStats::default().csv_row().header()
     }
 }
 
@@ -613,7 +619,7 @@ pub fn collect_task(
         data::create(&files.dataset, &info)?;
         let mut f =
             std::fs::File::create(&files.progress).map_err(|e| state_io(&files.progress, e))?;
-        writeln!(f, "{PROGRESS_HEADER}").map_err(|e| state_io(&files.progress, e))?;
+        writeln!(f, "{}", EpochStats::csv_header()).map_err(|e| state_io(&files.progress, e))?;
         data::Transitions::new(obs_dim, act_dim)
     };
 
@@ -698,7 +704,7 @@ pub fn collect_task(
             .append(true)
             .open(&files.progress)
             .map_err(|e| state_io(&files.progress, e))?;
-        writeln!(f, "{}", stats.csv_row()).map_err(|e| state_io(&files.progress, e))?;
+        writeln!(f, "{}", stats.csv_row().line()).map_err(|e| state_io(&files.progress, e))?;
         // The state that counts the staged trajectories first, then the dataset that holds
         // them: a crash between the two leaves the pending file, which a resume commits.
         learner.save(&files.learner, &key)?;
@@ -760,7 +766,7 @@ fn state_io(path: &Path, e: std::io::Error) -> CollectError {
 
 /// Keeps the header and the rows of epochs <= `epoch`.
 fn truncate_progress(path: &Path, epoch: u64) -> Result<(), CollectError> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|_| format!("{PROGRESS_HEADER}\n"));
+    let text = std::fs::read_to_string(path).unwrap_or_else(|_| EpochStats::csv_header() + "\n");
     let mut kept = String::new();
     for (i, line) in text.lines().enumerate() {
         let keep = i == 0

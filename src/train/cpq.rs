@@ -3,7 +3,7 @@
 //! resumable per epoch.
 
 use super::per_task::TaskModels;
-use super::progress::ProgressCsv;
+use super::progress::{CsvRow, ProgressCsv};
 use crate::algo::cpq::{CpqBatch, CpqLearner, CpqMetrics, TanhGaussianActor};
 use crate::algo::encoder::ContextEncoder;
 use crate::data::context::{self, transition_width};
@@ -221,6 +221,29 @@ fn check_divergence(
     Ok(())
 }
 
+/// Where a CPQ stage stands: the epochs done and their evaluations, from its checkpoint (or
+/// nothing yet).
+struct CpqProgress {
+    /// Epochs done.
+    start: usize,
+    latest: Option<EpochEval>,
+    best: Option<EpochEval>,
+    /// The policy before any update (epoch 0): the source's in a transfer, else the initial one.
+    initial: Option<EpochEval>,
+    /// Per task: the share of the policy's action samples flagged OOD in the latest epoch.
+    policy_ood_shares: Vec<f64>,
+}
+
+/// What one epoch's updates measured: their metrics summed, and per task the summed safe
+/// share, policy cost value and OOD share of its updates.
+struct EpochSums {
+    sum: CpqMetrics,
+    per_task: Vec<(f64, f64, f64)>,
+    /// Updates, and the seconds they took.
+    updates: u64,
+    seconds: f64,
+}
+
 /// Stage 3: trains context CPQ, resuming from its per-epoch checkpoint; evaluates after every
 /// epoch and keeps the latest and the best actor.
 pub fn train_cpq<E: ContextEncoder + ?Sized>(
@@ -228,216 +251,89 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     models: &[TaskModels],
     encoder: &E,
 ) -> Result<CpqOutcome, RunError> {
-    let (paths, settings, datasets, meta) = (&ctx.paths, &ctx.settings, &ctx.datasets, ctx.meta);
+    let (paths, settings, meta) = (&ctx.paths, &ctx.settings, ctx.meta);
     let cfg = &settings.cpq;
-    let seed = settings.run.seed;
-    let (o, a) = (datasets[0].obs_dim, datasets[0].act_dim);
-    let width = transition_width(o, a);
-    let (tasks, episodes, budget) = (datasets.len(), cfg.eval_episodes, meta.spec.budget);
+    let (o, a) = (ctx.datasets[0].obs_dim, ctx.datasets[0].act_dim);
     let mut learner = CpqLearner::new(
         o + encoder.latent(),
         a,
         cfg.clone(),
-        budget,
+        meta.spec.budget,
         meta.spec.max_episode_steps as f64,
-        &mut derived_rng(seed, purpose::CPQ_INIT, 0),
+        &mut derived_rng(settings.run.seed, purpose::CPQ_INIT, 0),
     )?;
     learner.threads = ctx.threads;
     let mut through_critics = EncoderThroughCritics::new(encoder, settings);
     // The policy files hold what acting needs: the actor, and the encoder's CPQ-trained part.
     let mut policy_vars = checkpoint::named("actor", &learner.actor.net.vars());
     policy_vars.extend(checkpoint::named(CONTEXT_PREFIX, &encoder.cpq_vars()));
-    let ckpt = paths.cpq_checkpoint();
-    let flat_len = tasks * 2 * episodes;
-    let mut start = 0usize;
-    let mut latest: Option<EpochEval> = None;
-    let mut best: Option<EpochEval> = None;
-    // The policy before any update (epoch 0): the source's in a transfer, else the initial one.
-    let mut initial: Option<EpochEval> = None;
-    // Per task: the share of the policy's action samples flagged OOD in the latest epoch.
-    let mut policy_ood_shares = vec![0.0; tasks];
-    if ckpt.is_file() {
-        let tensors = checkpoint::load(&ckpt)?;
-        learner.restore(&ckpt, &tensors)?;
-        if let Some(t) = &mut through_critics {
-            checkpoint::restore(&ckpt, &tensors, &checkpoint::named(CONTEXT_PREFIX, &t.vars))?;
-            t.opt
-                .restore(CONTEXT_ADAM, &tensors)
-                .ok_or_else(|| run_error(&ckpt, "missing the encoder's optimiser state"))?;
-        }
-        let counters = checkpoint::read_values(&ckpt, &tensors, "counters", 2)?;
-        start = counters[0] as usize;
-        let read = |name: &str| checkpoint::read_values(&ckpt, &tensors, name, flat_len);
-        latest = Some(EpochEval::from_flat(
-            start,
-            &read("eval.latest")?,
-            tasks,
-            episodes,
-            budget,
-        ));
-        best = Some(EpochEval::from_flat(
-            counters[1] as usize,
-            &read("eval.best")?,
-            tasks,
-            episodes,
-            budget,
-        ));
-        policy_ood_shares = checkpoint::read_values(&ckpt, &tensors, "ood.latest", tasks)?;
-        // Checkpoints written before the initial evaluation existed have none.
-        initial = checkpoint::read_values(&ckpt, &tensors, "eval.initial", flat_len)
-            .ok()
-            .map(|flat| EpochEval::from_flat(0, &flat, tasks, episodes, budget));
-    } else if let Some(source) = &settings.run.init_from {
-        // A transfer starts from the source run's networks (fresh optimisers).
-        let source_ckpt = RunPaths {
-            root: source.clone(),
-        }
-        .cpq_checkpoint();
-        let tensors = checkpoint::load(&source_ckpt)?;
-        learner.restore_networks(&source_ckpt, &tensors)?;
-        if let Some(t) = &through_critics {
-            checkpoint::restore(
-                &source_ckpt,
-                &tensors,
-                &checkpoint::named(CONTEXT_PREFIX, &t.vars),
-            )?;
-        }
+    let mut progress = resume(ctx, &mut learner, &mut through_critics)?;
+    if progress.start == 0 {
+        progress.initial = Some(evaluate(ctx, &learner.actor, encoder, 0)?);
     }
-    if start == 0 {
-        initial = Some(evaluate(ctx, &learner.actor, encoder, 0)?);
-    }
-    let mut header = String::from(
-        "epoch,updates,update_seconds,actor_loss,reward_critic_loss,cost_critic_loss,alpha,ood_share",
-    );
-    for t in 0..tasks {
-        header += &format!(
-            ",reward_task{t},normalised_cost_task{t},safe_share_task{t},policy_cost_value_task{t},ood_share_task{t}"
-        );
-    }
-    header += ",mean_reward,mean_normalised_cost";
-    let mut csv = ProgressCsv::open(&paths.progress("cpq"), &header, start)?;
+    let mut csv = ProgressCsv::open(&paths.progress("cpq"), progress.start);
     let bar = StageBar::new("cpq", cfg.epochs as u64);
-    bar.set_position(start as u64);
+    bar.set_position(progress.start as u64);
     let (mut updates, mut update_seconds) = (0u64, 0.0f64);
-    for epoch in start + 1..=cfg.epochs {
-        let mut rng = derived_rng(seed, purpose::CPQ_EPOCH, epoch as u64);
-        let mut sum = CpqMetrics::default();
-        // Per task: the summed safe share, policy cost value and OOD share of its updates.
-        let mut per_task = vec![(0.0, 0.0, 0.0); tasks];
-        let clock = Instant::now();
-        for _ in 0..cfg.steps_per_epoch {
-            for (task, data) in datasets.iter().enumerate() {
-                let rows: Vec<usize> = (0..cfg.batch_size)
-                    .map(|_| rng.random_range(0..data.len()))
-                    .collect();
-                let context =
-                    context::sample_context(data, settings.encoder.context_size, &mut rng);
-                let ood = &models[task].ood;
-                let m = match &mut through_critics {
-                    Some(t) => {
-                        let n = context.len() / width;
-                        let contexts = Tensor::from_slice(&context, (1, n, width), &Device::Cpu)?;
-                        t.update(&mut learner, encoder, &contexts, ood, &mut rng, |leaf| {
-                            cpq_batch_with_leaf(data, &rows, leaf)
-                        })?
-                    }
-                    None => {
-                        let z = embed(encoder, &context, width)?;
-                        learner.update(&cpq_batch(data, &rows, &z)?, ood, &mut rng)?
-                    }
-                };
-                sum.actor_loss += m.actor_loss;
-                sum.reward_critic_loss += m.reward_critic_loss;
-                sum.cost_critic_loss += m.cost_critic_loss;
-                sum.alpha += m.alpha;
-                sum.ood_share += m.ood_share;
-                per_task[task].0 += m.safe_share;
-                per_task[task].1 += m.policy_cost_value;
-                per_task[task].2 += m.ood_share;
-            }
-        }
-        let seconds = clock.elapsed().as_secs_f64();
-        let n = (cfg.steps_per_epoch * tasks) as u64;
-        check_divergence(ctx, epoch, &sum, n as f64, &learner)?;
-        updates += n;
-        update_seconds += seconds;
+    for epoch in progress.start + 1..=cfg.epochs {
+        let sums = train_epoch(
+            ctx,
+            models,
+            encoder,
+            &mut learner,
+            &mut through_critics,
+            epoch,
+        )?;
+        check_divergence(ctx, epoch, &sums.sum, sums.updates as f64, &learner)?;
+        updates += sums.updates;
+        update_seconds += sums.seconds;
         let eval = evaluate(ctx, &learner.actor, encoder, epoch)?;
         checkpoint::save(
             &paths.policy_latest(),
             &checkpoint::collect(&policy_vars, vec![]),
         )?;
-        if best.as_ref().is_none_or(|b| eval.badness() < b.badness()) {
+        if progress
+            .best
+            .as_ref()
+            .is_none_or(|b| eval.badness() < b.badness())
+        {
             checkpoint::save(
                 &paths.policy_best(),
                 &checkpoint::collect(&policy_vars, vec![]),
             )?;
-            best = Some(eval.clone());
+            progress.best = Some(eval.clone());
         }
         let steps = cfg.steps_per_epoch as f64;
-        policy_ood_shares = per_task.iter().map(|t| t.2 / steps).collect();
-        let best_eval = best.as_ref().expect("set above");
-        let mut extra = learner.state()?;
-        if let Some(t) = &through_critics {
-            extra.extend(
-                checkpoint::named(CONTEXT_PREFIX, &t.vars)
-                    .into_iter()
-                    .map(|(name, v)| (name, v.as_tensor().clone())),
-            );
-            extra.extend(t.opt.state(CONTEXT_ADAM)?);
-        }
-        extra.push(checkpoint::values(
-            "counters",
-            &[epoch as f64, best_eval.epoch as f64],
-        ));
-        extra.push(checkpoint::values("eval.latest", &eval.flat()));
-        extra.push(checkpoint::values("eval.best", &best_eval.flat()));
-        extra.push(checkpoint::values("ood.latest", &policy_ood_shares));
-        if let Some(initial) = &initial {
-            extra.push(checkpoint::values("eval.initial", &initial.flat()));
-        }
-        checkpoint::save(&ckpt, &extra.into_iter().collect())?;
-        let k = n as f64;
-        let mut row = format!(
-            "{epoch},{n},{seconds:.3},{},{},{},{},{}",
-            sum.actor_loss / k,
-            sum.reward_critic_loss / k,
-            sum.cost_critic_loss / k,
-            sum.alpha / k,
-            sum.ood_share / k
-        );
-        for ((t, (safe, cost_value, _)), ood) in
-            eval.tasks.iter().zip(&per_task).zip(&policy_ood_shares)
-        {
-            row += &format!(
-                ",{},{},{},{},{ood}",
-                t.reward,
-                t.normalised_cost,
-                safe / steps,
-                cost_value / steps
-            );
-        }
-        row += &format!(",{},{}", eval.mean_reward, eval.mean_normalised_cost);
-        csv.row(&row)?;
+        progress.policy_ood_shares = sums.per_task.iter().map(|t| t.2 / steps).collect();
+        save_checkpoint(ctx, &learner, &through_critics, epoch, &eval, &progress)?;
+        csv.row(&progress_row(
+            epoch,
+            &sums,
+            &eval,
+            &progress.policy_ood_shares,
+            steps,
+        ))?;
         bar.message(&format!(
             "{:.1} updates/s, reward {:.1}, cost/b {:.2}",
-            k / seconds.max(1e-9),
+            sums.updates as f64 / sums.seconds.max(1e-9),
             eval.mean_reward,
             eval.mean_normalised_cost
         ));
         bar.inc();
-        latest = Some(eval);
+        progress.latest = Some(eval);
     }
     bar.finish();
+    let ckpt = paths.cpq_checkpoint();
     let eval = EvalFile {
         env: meta.spec.name.clone(),
-        seed,
-        budget,
+        seed: settings.run.seed,
+        budget: meta.spec.budget,
         epochs: cfg.epochs,
-        latest: latest.ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
-        best: best.ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
-        dataset_returns: datasets.iter().map(|d| d.return_range()).collect(),
-        policy_ood_shares,
-        initial,
+        latest: (progress.latest).ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
+        best: (progress.best).ok_or_else(|| run_error(&ckpt, "no epoch was trained"))?,
+        dataset_returns: ctx.datasets.iter().map(|d| d.return_range()).collect(),
+        policy_ood_shares: progress.policy_ood_shares,
+        initial: progress.initial,
     };
     write_json(&paths.eval(), &eval)?;
     Ok(CpqOutcome {
@@ -445,4 +341,189 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
         updates,
         update_seconds,
     })
+}
+
+/// The learner (and the encoder part the critics train) as the stage's checkpoint left them,
+/// or a transfer's source networks, or fresh; with where the stage stands.
+fn resume(
+    ctx: &RunContext,
+    learner: &mut CpqLearner,
+    through_critics: &mut Option<EncoderThroughCritics>,
+) -> Result<CpqProgress, RunError> {
+    let tasks = ctx.datasets.len();
+    let (episodes, budget) = (ctx.settings.cpq.eval_episodes, ctx.meta.spec.budget);
+    let flat_len = tasks * 2 * episodes;
+    let mut progress = CpqProgress {
+        start: 0,
+        latest: None,
+        best: None,
+        initial: None,
+        policy_ood_shares: vec![0.0; tasks],
+    };
+    let ckpt = ctx.paths.cpq_checkpoint();
+    if ckpt.is_file() {
+        let tensors = checkpoint::load(&ckpt)?;
+        learner.restore(&ckpt, &tensors)?;
+        if let Some(t) = through_critics {
+            checkpoint::restore(&ckpt, &tensors, &checkpoint::named(CONTEXT_PREFIX, &t.vars))?;
+            t.opt
+                .restore(CONTEXT_ADAM, &tensors)
+                .ok_or_else(|| run_error(&ckpt, "missing the encoder's optimiser state"))?;
+        }
+        let counters = checkpoint::read_values(&ckpt, &tensors, "counters", 2)?;
+        let read = |name: &str| checkpoint::read_values(&ckpt, &tensors, name, flat_len);
+        let eval =
+            |epoch: usize, flat: &[f64]| EpochEval::from_flat(epoch, flat, tasks, episodes, budget);
+        progress.start = counters[0] as usize;
+        progress.latest = Some(eval(progress.start, &read("eval.latest")?));
+        progress.best = Some(eval(counters[1] as usize, &read("eval.best")?));
+        progress.policy_ood_shares = checkpoint::read_values(&ckpt, &tensors, "ood.latest", tasks)?;
+        // Checkpoints written before the initial evaluation existed have none.
+        progress.initial = read("eval.initial").ok().map(|flat| eval(0, &flat));
+    } else if let Some(source) = &ctx.settings.run.init_from {
+        // A transfer starts from the source run's networks (fresh optimisers).
+        let source_ckpt = RunPaths {
+            root: source.clone(),
+        }
+        .cpq_checkpoint();
+        let tensors = checkpoint::load(&source_ckpt)?;
+        learner.restore_networks(&source_ckpt, &tensors)?;
+        if let Some(t) = through_critics {
+            checkpoint::restore(
+                &source_ckpt,
+                &tensors,
+                &checkpoint::named(CONTEXT_PREFIX, &t.vars),
+            )?;
+        }
+    }
+    Ok(progress)
+}
+
+/// One epoch's updates: per step, every task in turn with its own batch and a fresh context.
+fn train_epoch<E: ContextEncoder + ?Sized>(
+    ctx: &RunContext,
+    models: &[TaskModels],
+    encoder: &E,
+    learner: &mut CpqLearner,
+    through_critics: &mut Option<EncoderThroughCritics>,
+    epoch: usize,
+) -> Result<EpochSums, RunError> {
+    let (settings, datasets) = (&ctx.settings, &ctx.datasets);
+    let cfg = &settings.cpq;
+    let width = transition_width(datasets[0].obs_dim, datasets[0].act_dim);
+    let mut rng = derived_rng(settings.run.seed, purpose::CPQ_EPOCH, epoch as u64);
+    let mut sum = CpqMetrics::default();
+    let mut per_task = vec![(0.0, 0.0, 0.0); datasets.len()];
+    let clock = Instant::now();
+    for _ in 0..cfg.steps_per_epoch {
+        for (task, data) in datasets.iter().enumerate() {
+            let rows: Vec<usize> = (0..cfg.batch_size)
+                .map(|_| rng.random_range(0..data.len()))
+                .collect();
+            let context = context::sample_context(data, settings.encoder.context_size, &mut rng);
+            let ood = &models[task].ood;
+            let m = match through_critics {
+                Some(t) => {
+                    let n = context.len() / width;
+                    let contexts = Tensor::from_slice(&context, (1, n, width), &Device::Cpu)?;
+                    t.update(learner, encoder, &contexts, ood, &mut rng, |leaf| {
+                        cpq_batch_with_leaf(data, &rows, leaf)
+                    })?
+                }
+                None => {
+                    let z = embed(encoder, &context, width)?;
+                    learner.update(&cpq_batch(data, &rows, &z)?, ood, &mut rng)?
+                }
+            };
+            sum.actor_loss += m.actor_loss;
+            sum.reward_critic_loss += m.reward_critic_loss;
+            sum.cost_critic_loss += m.cost_critic_loss;
+            sum.alpha += m.alpha;
+            sum.ood_share += m.ood_share;
+            per_task[task].0 += m.safe_share;
+            per_task[task].1 += m.policy_cost_value;
+            per_task[task].2 += m.ood_share;
+        }
+    }
+    Ok(EpochSums {
+        sum,
+        per_task,
+        updates: (cfg.steps_per_epoch * datasets.len()) as u64,
+        seconds: clock.elapsed().as_secs_f64(),
+    })
+}
+
+/// The stage's checkpoint after `epoch`: the learner's state (with the encoder part the
+/// critics train), the epoch counters, the evaluations and the OOD shares.
+fn save_checkpoint(
+    ctx: &RunContext,
+    learner: &CpqLearner,
+    through_critics: &Option<EncoderThroughCritics>,
+    epoch: usize,
+    eval: &EpochEval,
+    progress: &CpqProgress,
+) -> Result<(), RunError> {
+    let best = progress.best.as_ref().expect("an epoch has been evaluated");
+    let mut extra = learner.state()?;
+    if let Some(t) = through_critics {
+        extra.extend(
+            checkpoint::named(CONTEXT_PREFIX, &t.vars)
+                .into_iter()
+                .map(|(name, v)| (name, v.as_tensor().clone())),
+        );
+        extra.extend(t.opt.state(CONTEXT_ADAM)?);
+    }
+    extra.push(checkpoint::values(
+        "counters",
+        &[epoch as f64, best.epoch as f64],
+    ));
+    extra.push(checkpoint::values("eval.latest", &eval.flat()));
+    extra.push(checkpoint::values("eval.best", &best.flat()));
+    extra.push(checkpoint::values(
+        "ood.latest",
+        &progress.policy_ood_shares,
+    ));
+    if let Some(initial) = &progress.initial {
+        extra.push(checkpoint::values("eval.initial", &initial.flat()));
+    }
+    checkpoint::save(&ctx.paths.cpq_checkpoint(), &extra.into_iter().collect())?;
+    Ok(())
+}
+
+/// The learning curve's row of `epoch` (`cpq.progress.csv`): the updates' mean metrics, then
+/// per task its evaluation and its updates' mean safe share, policy cost value and OOD share,
+/// then the means over tasks; `steps` updates per task.
+fn progress_row(
+    epoch: usize,
+    sums: &EpochSums,
+    eval: &EpochEval,
+    policy_ood_shares: &[f64],
+    steps: f64,
+) -> CsvRow {
+    let (sum, k) = (&sums.sum, sums.updates as f64);
+    let mut row = CsvRow::new()
+        .cell("epoch", epoch)
+        .cell("updates", sums.updates)
+        .cell("update_seconds", format!("{:.3}", sums.seconds))
+        .cell("actor_loss", sum.actor_loss / k)
+        .cell("reward_critic_loss", sum.reward_critic_loss / k)
+        .cell("cost_critic_loss", sum.cost_critic_loss / k)
+        .cell("alpha", sum.alpha / k)
+        .cell("ood_share", sum.ood_share / k);
+    for (t, ((task, (safe, cost_value, _)), ood)) in eval
+        .tasks
+        .iter()
+        .zip(&sums.per_task)
+        .zip(policy_ood_shares)
+        .enumerate()
+    {
+        row = row
+            .cell(format!("reward_task{t}"), task.reward)
+            .cell(format!("normalised_cost_task{t}"), task.normalised_cost)
+            .cell(format!("safe_share_task{t}"), safe / steps)
+            .cell(format!("policy_cost_value_task{t}"), cost_value / steps)
+            .cell(format!("ood_share_task{t}"), ood);
+    }
+    row.cell("mean_reward", eval.mean_reward)
+        .cell("mean_normalised_cost", eval.mean_normalised_cost)
 }

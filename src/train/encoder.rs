@@ -3,7 +3,7 @@
 //! contexts; FOCAL's with L_dml alone (docs/method.md §9); Vanilla has none.
 
 use super::per_task::TaskModels;
-use super::progress::ProgressCsv;
+use super::progress::{CsvRow, ProgressCsv};
 use crate::algo::cost_model;
 use crate::algo::encoder::corro::{self, CorroEncoder};
 use crate::algo::encoder::focal::{self, MeanPoolEncoder};
@@ -431,8 +431,7 @@ pub fn train_encoder(
             .ok_or_else(|| run_error(&ckpt, "optimiser state missing or of another size"))?;
         start = checkpoint::read_values(&ckpt, &tensors, "epoch", 1)?[0] as usize;
     }
-    let header = "epoch,steps,lr,dml,cc,dec,total,ratio_offline,ratio_relabelled";
-    let mut csv = ProgressCsv::open(&paths.progress("encoder"), header, start)?;
+    let mut csv = ProgressCsv::open(&paths.progress("encoder"), start);
     let bar = StageBar::new("encoder", cfg.epochs as u64);
     bar.set_position(start as u64);
     let schedule = cfg.schedule();
@@ -471,15 +470,18 @@ pub fn train_encoder(
         let mut extra = vec![checkpoint::values("epoch", &[epoch as f64])];
         extra.extend(opt.state("adam")?);
         checkpoint::save(&ckpt, &checkpoint::collect(&named, extra))?;
-        csv.row(&format!(
-            "{epoch},{},{},{},{},{},{},{r_off},{r_rel}",
-            opt.steps(),
-            opt.lr,
-            dml / steps,
-            cc / steps,
-            dec / steps,
-            total / steps
-        ))?;
+        csv.row(
+            &CsvRow::new()
+                .cell("epoch", epoch)
+                .cell("steps", opt.steps())
+                .cell("lr", opt.lr)
+                .cell("dml", dml / steps)
+                .cell("cc", cc / steps)
+                .cell("dec", dec / steps)
+                .cell("total", total / steps)
+                .cell("ratio_offline", r_off)
+                .cell("ratio_relabelled", r_rel),
+        )?;
         bar.message(&format!(
             "dml {:.3} cc {:.3} dec {:.3} ratio {r_off:.2}/{r_rel:.2}",
             dml / steps,

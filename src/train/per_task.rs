@@ -7,7 +7,7 @@ use crate::algo::cpq::OodThreshold;
 use crate::algo::cvae::{self, Cvae, CvaeEpoch, KlFigures, OodDetector, OodScore, ScoreFigures};
 use crate::data::Transitions;
 use crate::nn::checkpoint;
-use crate::progress::StageBar;
+use crate::progress::{CsvRow, StageBar};
 use crate::rng::{derived_rng, purpose};
 use crate::run::{
     read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunError,
@@ -310,23 +310,36 @@ pub fn per_task_models(
         all.push(models);
         figures.push(fig);
     }
-    let mut cm_csv = String::from("task,epoch,train_loss,costly_accuracy,safe_accuracy\n");
-    let mut cvae_csv = String::from("task,epoch,reconstruction,kl\n");
+    let (mut cost_model_rows, mut cvae_rows) = (Vec::new(), Vec::new());
     for f in &figures {
         for e in &f.cost_model_epochs {
-            cm_csv += &format!(
-                "{},{},{},{},{}\n",
-                f.task,
-                e.epoch,
-                e.train_loss,
-                optional(e.costly_accuracy),
-                optional(e.safe_accuracy)
+            cost_model_rows.push(
+                CsvRow::new()
+                    .cell("task", f.task)
+                    .cell("epoch", e.epoch)
+                    .cell("train_loss", e.train_loss)
+                    .cell("costly_accuracy", optional(e.costly_accuracy))
+                    .cell("safe_accuracy", optional(e.safe_accuracy)),
             );
         }
         for e in &f.cvae_epochs {
-            cvae_csv += &format!("{},{},{},{}\n", f.task, e.epoch, e.reconstruction, e.kl);
+            cvae_rows.push(
+                CsvRow::new()
+                    .cell("task", f.task)
+                    .cell("epoch", e.epoch)
+                    .cell("reconstruction", e.reconstruction)
+                    .cell("kl", e.kl),
+            );
         }
     }
+    let csv = |rows: Vec<CsvRow>| -> String {
+        let mut text = rows.first().map(|r| r.header() + "\n").unwrap_or_default();
+        for r in &rows {
+            text += &(r.line() + "\n");
+        }
+        text
+    };
+    let (cm_csv, cvae_csv) = (csv(cost_model_rows), csv(cvae_rows));
     for (stage, text) in [("cost_model", cm_csv), ("cvae", cvae_csv)] {
         let path = paths.progress(stage);
         write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
