@@ -5,7 +5,7 @@
 
 use crate::config::{self, ConfigError, OVERRIDE_SECTIONS};
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Which context encoder a method trains, and so what the policy sees besides s.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -63,8 +63,22 @@ impl Method {
                 name.to_string(),
             ),
         };
-        let name = name.as_str();
-        let mut table: toml::Table = config::load_toml(&path)?;
+        let table: toml::Table = config::load_toml(&path)?;
+        Method::from_table(path, &name, table)
+    }
+
+    /// A method file's text as method `name` at `path` (a grid's variant before it is
+    /// written): checked as [`Method::load`] checks a file.
+    pub fn parse(path: &Path, name: &str, text: &str) -> Result<Method, ConfigError> {
+        let table: toml::Table = config::parse_toml(path, text)?;
+        Method::from_table(path.to_path_buf(), name, table)
+    }
+
+    fn from_table(
+        path: PathBuf,
+        name: &str,
+        mut table: toml::Table,
+    ) -> Result<Method, ConfigError> {
         let method = table
             .remove("method")
             .ok_or_else(|| ConfigError::invalid(&path, "method", "missing section"))?;

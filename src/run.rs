@@ -139,8 +139,18 @@ impl TrainSettings {
         seed: u64,
         command_line: &CommandLineSettings,
     ) -> Result<Self, RunError> {
+        Self::resolve_method(meta, profile, &Method::load(method)?, seed, command_line)
+    }
+
+    /// [`TrainSettings::resolve_with`] for a method already loaded (or parsed).
+    pub fn resolve_method(
+        meta: &MetaEnv,
+        profile: &str,
+        method: &Method,
+        seed: u64,
+        command_line: &CommandLineSettings,
+    ) -> Result<Self, RunError> {
         let profile = Profile::load(profile)?;
-        let method = Method::load(method)?;
         let layers = |name: &str| {
             [
                 (meta.spec.path.as_path(), meta.spec.overrides(name)),

@@ -408,6 +408,8 @@ encoder = { alpha_cc = 1.0 }
     );
     let plan = grid::plan(&file).unwrap();
     let variant = root.join("methods/costa-alpha-cc-1.toml");
+    assert!(!variant.exists(), "planning writes nothing");
+    plan.write_variants().unwrap();
     let job = plan
         .jobs
         .iter()
@@ -442,9 +444,9 @@ encoder = { alpha_cc = 1.0 }
         .filter(|j| j.id.starts_with("adapt-cheetah-walk-costa-alpha"))
         .count();
     assert_eq!(count, 2);
-    // Planning again leaves the file as it was.
+    // Writing them again leaves the file as it was.
     let before = std::fs::metadata(&variant).unwrap().modified().unwrap();
-    grid::plan(&file).unwrap();
+    grid::plan(&file).unwrap().write_variants().unwrap();
     assert_eq!(
         std::fs::metadata(&variant).unwrap().modified().unwrap(),
         before
@@ -532,6 +534,14 @@ fn the_shipped_alpha_cc_grid_plans_five_variants() {
         5 * 3
     );
     let meta = costa::env::MetaEnv::load("ant-circle").unwrap();
+    // Planning and estimating read the variants' texts: no file is written for them.
+    for job in &trains {
+        let work = costa::grid::estimate::work(&plan, job, &meta).unwrap();
+        assert!(work.cpq_updates > 0.0, "{}", job.id);
+    }
+    assert!(!dir.join("out/methods").exists(), "planning writes nothing");
+    // The jobs' method files, as a runner writes them before the jobs start.
+    plan.write_variants().unwrap();
     let mut values = Vec::new();
     for job in trains.iter().filter(|j| j.id.ends_with("seed0")) {
         let at = job.args.iter().position(|a| a == "--method").unwrap();

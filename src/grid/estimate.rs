@@ -117,7 +117,7 @@ pub fn work(plan: &Plan, job: &Job, meta: &MetaEnv) -> Result<Work, GridError> {
     let steps = spec.max_episode_steps as f64;
     let train_tasks = spec.num_train_tasks();
     let profile = &plan.grid.profile;
-    let settings = |method: &str| TrainSettings::resolve(meta, profile, method, w.seed);
+    let settings = |method: &str| plan.train_settings(meta, method, w.seed);
     Ok(match job.stage {
         Stage::Collect => {
             let c = CollectSettings::resolve(meta, profile, w.seed, 1)

@@ -37,6 +37,7 @@ pub fn run(
     bin_dir: &Path,
     on_event: &mut dyn FnMut(&str),
 ) -> Result<Vec<Outcome>, GridError> {
+    plan.write_variants()?;
     let logs = plan.grid.log_dir();
     std::fs::create_dir_all(&logs).map_err(|e| GridError::Io {
         path: logs.clone(),

@@ -180,6 +180,9 @@ pub struct Plan {
     pub grid: GridFile,
     pub path: PathBuf,
     pub jobs: Vec<Job>,
+    /// The variants' method files and their texts: written by [`Plan::write_variants`] before
+    /// any job runs (planning writes nothing).
+    pub variant_files: Vec<(PathBuf, String)>,
 }
 
 /// A job's state as `grid status` sees it.
@@ -312,24 +315,17 @@ impl GridFile {
         }
     }
 
-    /// Writes every variant's method file (unchanged files are left alone).
-    pub fn write_variants(&self, grid_path: &Path) -> Result<(), GridError> {
-        for name in self.variants.keys() {
-            let text = self
-                .variant_text(name)
-                .map_err(|m| invalid(grid_path, &format!("variants.{name}"), m))?;
-            let file = self.variant_file(name);
-            if std::fs::read_to_string(&file).is_ok_and(|t| t == text) {
-                continue;
-            }
-            let io = |e: std::io::Error| GridError::Io {
-                path: file.clone(),
-                message: e.to_string(),
-            };
-            std::fs::create_dir_all(file.parent().expect("under the root")).map_err(io)?;
-            crate::run::write_atomic(&file, text.as_bytes()).map_err(io)?;
-        }
-        Ok(())
+    /// Every variant's method file and its text.
+    fn variant_files(&self, grid_path: &Path) -> Result<Vec<(PathBuf, String)>, GridError> {
+        self.variants
+            .keys()
+            .map(|name| {
+                let text = self
+                    .variant_text(name)
+                    .map_err(|m| invalid(grid_path, &format!("variants.{name}"), m))?;
+                Ok((self.variant_file(name), text))
+            })
+            .collect()
     }
 
     /// Where an env's datasets go.
@@ -373,10 +369,43 @@ fn strings(items: &[&str]) -> Vec<String> {
     items.iter().map(|s| s.to_string()).collect()
 }
 
+/// Grid method `method`: a method file of `assets/methods`, or a variant (from its text in
+/// `variant_files`, written or not).
+fn grid_method(
+    grid: &GridFile,
+    variant_files: &[(PathBuf, String)],
+    method: &str,
+    path: &Path,
+) -> Result<Method, GridError> {
+    let file = grid.variant_file(method);
+    match variant_files.iter().find(|(f, _)| *f == file) {
+        Some((file, text)) => Method::parse(file, method, text),
+        None => Method::load(method),
+    }
+    .map_err(|e| invalid(path, "methods", e.to_string()))
+}
+
+/// The settings a train job of `method` resolves (no `--set` in a grid).
+fn train_settings(
+    meta: &MetaEnv,
+    grid: &GridFile,
+    method: &Method,
+    seed: u64,
+) -> Result<TrainSettings, GridError> {
+    let none = crate::config::CommandLineSettings::default();
+    Ok(TrainSettings::resolve_method(
+        meta,
+        &grid.profile,
+        method,
+        seed,
+        &none,
+    )?)
+}
+
 /// The jobs of `grid`, read from `path`.
 pub fn plan(path: &Path) -> Result<Plan, GridError> {
     let grid = GridFile::load(path)?;
-    grid.write_variants(path)?;
+    let variant_files = grid.variant_files(path)?;
     let mut jobs: Vec<Job> = Vec::new();
     let mut env_reports: Vec<usize> = Vec::new();
     let mut all_runs: Vec<PathBuf> = Vec::new();
@@ -441,9 +470,8 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
             });
             for method in &grid.methods {
                 let method_arg = grid.method_arg(method);
-                let m = Method::load(&method_arg)
-                    .map_err(|e| invalid(path, "methods", e.to_string()))?;
-                let settings = TrainSettings::resolve(&meta, &grid.profile, &method_arg, seed)?;
+                let m = grid_method(&grid, &variant_files, method, path)?;
+                let settings = train_settings(&meta, &grid, &m, seed)?;
                 let dir = grid.run_dir(env, method, seed);
                 let dir_arg = dir.display().to_string();
                 let train = jobs.len();
@@ -551,6 +579,7 @@ pub fn plan(path: &Path) -> Result<Plan, GridError> {
         grid,
         path: path.to_path_buf(),
         jobs,
+        variant_files,
     })
 }
 
@@ -577,6 +606,35 @@ fn modified(path: &Path) -> Option<std::time::SystemTime> {
 }
 
 impl Plan {
+    /// The settings of grid method `method`'s train job for `seed` (a variant's from its text:
+    /// planning needs no file written).
+    pub fn train_settings(
+        &self,
+        meta: &MetaEnv,
+        method: &str,
+        seed: u64,
+    ) -> Result<TrainSettings, GridError> {
+        let m = grid_method(&self.grid, &self.variant_files, method, &self.path)?;
+        train_settings(meta, &self.grid, &m, seed)
+    }
+
+    /// Writes every variant's method file (unchanged files are left alone): what the jobs of a
+    /// variant read, so the runners call it before any job starts.
+    pub fn write_variants(&self) -> Result<(), GridError> {
+        for (file, text) in &self.variant_files {
+            if std::fs::read_to_string(file).is_ok_and(|t| t == *text) {
+                continue;
+            }
+            let io = |e: std::io::Error| GridError::Io {
+                path: file.clone(),
+                message: e.to_string(),
+            };
+            std::fs::create_dir_all(file.parent().expect("under the root")).map_err(io)?;
+            crate::run::write_atomic(file, text.as_bytes()).map_err(io)?;
+        }
+        Ok(())
+    }
+
     /// Whether job `i`'s outputs are complete (then running it again changes nothing).
     pub fn is_done(&self, i: usize) -> bool {
         self.complete(i, &|d| self.is_done(d))

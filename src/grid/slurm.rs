@@ -85,6 +85,7 @@ pub fn write_scripts(
     bin_dir: &Path,
     work_dir: &Path,
 ) -> Result<Vec<StageScript>, GridError> {
+    plan.write_variants()?;
     let dir = script_dir(plan);
     let slurm_logs = work_dir.join(plan.grid.log_dir()).join("slurm");
     // An #SBATCH value is quoted in double quotes, which cannot hold these.
