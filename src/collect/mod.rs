@@ -544,160 +544,52 @@ pub fn collect_task(
     let dir = files.dataset.parent().unwrap_or(Path::new("."));
     let _lock = crate::run::OutputLock::acquire(dir, &format!("task{task}"), "collect")?;
     let cfg = &settings.cpo;
-    let (obs_dim, act_dim) = (meta.obs_dim(), meta.act_dim());
-    let mut key = format!(
-        "env={} task={task} profile={} seed={} schedule={} trajectories={} steps_per_epoch={} hidden={:?}",
-        meta.spec.name, settings.profile, settings.seed, settings.schedule_text, settings.trajectories, cfg.steps_per_epoch, cfg.hidden
-    );
-    // Not resumed in another precision; float32 keeps the key it had before bf16 existed.
-    if cfg.precision.effective() == crate::nn::Precision::Bf16 {
-        key.push_str(" precision=bf16");
-    }
-    // Each task its own random streams (networks, resets, noise), so two tasks' datasets
-    // never coincide; `streams=per-task` keeps states of the shared-stream version from
-    // resuming into these.
-    key.push_str(" streams=per-task");
-    if !settings.set.is_empty() {
-        key.push_str(&format!(" set={:?}", settings.set));
-    }
+    let key = resume_key(meta, task, settings);
     let seed = rng::collection_seed(settings.seed, task);
-    let mut learner = Learner::new(obs_dim, act_dim, cfg, seed)?;
-    let state_exists = files.learner.is_file();
-    let mut dataset = if state_exists {
+    let mut learner = Learner::new(meta.obs_dim(), meta.act_dim(), cfg, seed)?;
+    let mut dataset = if files.learner.is_file() {
         learner.load(&files.learner, &key)?;
-        if !learner.counters.finished && !resume {
-            return Err(CollectError::State {
-                path: files.dataset.clone(),
-                message: format!(
-                    "holds an unfinished collection (epoch {}); pass --resume to continue it, or delete {} and {}",
-                    learner.counters.epoch,
-                    files.dataset.display(),
-                    files.learner.display()
-                ),
-            });
+        if let Some(done) = check_resumable(&learner, files, resume)? {
+            return Ok(done);
         }
         let dataset = committed_dataset(files, learner.counters.transitions as usize)?;
-        if learner.counters.finished {
-            let c = learner.counters;
-            return Ok(CollectSummary {
-                skipped: true,
-                epochs: c.epoch,
-                env_steps: c.env_steps,
-                transitions: c.transitions,
-                trajectories: c.trajectories,
-                clock: RolloutClock::default(),
-                seconds: 0.0,
-            });
-        }
         truncate_progress(&files.progress, learner.counters.epoch)?;
         dataset
     } else {
-        let info = DatasetInfo {
-            env: meta.spec.name.clone(),
-            task,
-            budget: meta.spec.budget,
-            obs_dim,
-            act_dim,
-            collector: match cfg.precision {
-                crate::nn::Precision::Fp32 => "cpo".into(),
-                crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
-            },
-            schedule: format!(
-                "{} x {} trajectories (profile {}{}; random streams per task)",
-                settings.schedule_text,
-                settings.trajectories,
-                settings.profile,
-                if settings.set.is_empty() {
-                    String::new()
-                } else {
-                    format!(", --set {}", settings.set.join(" --set "))
-                }
-            ),
-            seed: settings.seed,
-            version: env!("CARGO_PKG_VERSION").into(),
-        };
-        data::create(&files.dataset, &info)?;
-        let mut f =
-            std::fs::File::create(&files.progress).map_err(|e| state_io(&files.progress, e))?;
-        writeln!(f, "{}", EpochStats::csv_header()).map_err(|e| state_io(&files.progress, e))?;
-        data::Transitions::new(obs_dim, act_dim)
+        create_dataset(meta, task, settings, files)?
     };
-
     let mut venv = VecEnv::new(meta, task, cfg.num_envs, settings.threads, seed)?;
     let mut dataset_venv = VecEnv::new(meta, task, settings.trajectories, settings.threads, seed)?;
     let total_epochs = settings.epochs();
     let start = Instant::now();
     let mut session_clock = RolloutClock::default();
     while learner.counters.epoch < total_epochs {
-        let epoch = learner.counters.epoch;
         let epoch_start = Instant::now();
         let mut clock = RolloutClock::default();
-        let mut rngs = seed_rollout(
-            &mut venv,
-            seed,
-            (rng::reset::CPO_TRAINING, rng::purpose::CPO_TRAINING_NOISE),
-            epoch,
-        );
-        let (batch, c, (episodes, mean_ret, mean_cost, mean_len)) = rollout_epoch(
-            &learner,
-            &mut venv,
-            cfg,
-            meta.spec.budget,
-            &mut rngs,
-            &mut clock,
-        )?;
-        let training_steps = clock.steps;
-
-        let update = cpo::update_policy(&learner.policy, &batch, c, cfg, settings.threads)?;
-        let (value, cost_value) = (&mut learner.value, &mut learner.cost_value);
-        let (value_loss, cost_value_loss) = std::thread::scope(|scope| {
-            let h = scope.spawn(|| value.fit(&batch.obs, &batch.returns, cfg.value_iters));
-            let cost_loss = cost_value.fit(&batch.obs, &batch.cost_returns, cfg.value_iters);
-            (h.join().expect("value fit thread"), cost_loss)
-        });
-        let (value_loss, cost_value_loss) = (value_loss?, cost_value_loss?);
-
-        learner.counters.epoch += 1;
-        learner.counters.env_steps += training_steps;
-        let mut saved = 0;
-        if settings.schedule.is_checkpoint(learner.counters.env_steps) {
-            let mut rngs = seed_rollout(
-                &mut dataset_venv,
+        let epoch = train_epoch(meta, settings, seed, &mut learner, &mut venv, &mut clock)?;
+        let saved = if settings.schedule.is_checkpoint(learner.counters.env_steps) {
+            save_trajectories(
+                meta,
+                settings,
+                files,
                 seed,
-                (rng::reset::CPO_DATASET, rng::purpose::CPO_DATASET_NOISE),
-                epoch,
-            );
-            let trajectories = rollout_trajectories(
-                &learner.policy,
+                &mut learner,
                 &mut dataset_venv,
-                obs_dim,
-                act_dim,
-                &mut rngs,
+                &mut dataset,
                 &mut clock,
-            )?;
-            dataset.extend(&trajectories);
-            let end = data::stage_append(&files.dataset, &trajectories, dataset.checksum())?;
-            saved = settings.trajectories as u64;
-            learner.counters.transitions = end as u64;
-            learner.counters.trajectories += saved;
-        }
+            )?
+        } else {
+            0
+        };
         learner.counters.finished = learner.counters.epoch >= total_epochs;
         session_clock.add(&clock);
         let stats = EpochStats {
             epoch: learner.counters.epoch,
             env_steps: learner.counters.env_steps,
-            episodes,
-            mean_return: mean_ret,
-            mean_cost,
-            mean_length: mean_len,
-            case: format!("{:?}", update.case),
-            step_fraction: update.step_fraction,
-            kl: update.kl,
-            value_loss,
-            cost_value_loss,
             saved_trajectories: saved,
             rollout_steps_per_s: clock.steps_per_s(),
             seconds: epoch_start.elapsed().as_secs_f64(),
+            ..epoch
         };
         // The progress row first, then the state: a resume truncates rows past its epoch.
         let mut f = std::fs::OpenOptions::new()
@@ -723,6 +615,179 @@ pub fn collect_task(
         clock: session_clock,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// What a learner state must have been saved with to be resumed into this collection.
+fn resume_key(meta: &MetaEnv, task: usize, settings: &CollectSettings) -> String {
+    let cfg = &settings.cpo;
+    let mut key = format!(
+        "env={} task={task} profile={} seed={} schedule={} trajectories={} steps_per_epoch={} hidden={:?}",
+        meta.spec.name, settings.profile, settings.seed, settings.schedule_text, settings.trajectories, cfg.steps_per_epoch, cfg.hidden
+    );
+    // Not resumed in another precision; float32 keeps the key it had before bf16 existed.
+    if cfg.precision.effective() == crate::nn::Precision::Bf16 {
+        key.push_str(" precision=bf16");
+    }
+    // Each task its own random streams (networks, resets, noise), so two tasks' datasets
+    // never coincide; `streams=per-task` keeps states of the shared-stream version from
+    // resuming into these.
+    key.push_str(" streams=per-task");
+    if !settings.set.is_empty() {
+        key.push_str(&format!(" set={:?}", settings.set));
+    }
+    key
+}
+
+/// A loaded learner state: an unfinished one without `--resume` is an error, a finished one
+/// is the collection's summary (nothing to do), otherwise `None` (continue it).
+fn check_resumable(
+    learner: &Learner,
+    files: &TaskFiles,
+    resume: bool,
+) -> Result<Option<CollectSummary>, CollectError> {
+    let c = learner.counters;
+    if !c.finished && !resume {
+        return Err(CollectError::State {
+            path: files.dataset.clone(),
+            message: format!(
+                "holds an unfinished collection (epoch {}); pass --resume to continue it, or delete {} and {}",
+                c.epoch,
+                files.dataset.display(),
+                files.learner.display()
+            ),
+        });
+    }
+    Ok(c.finished.then(|| CollectSummary {
+        skipped: true,
+        epochs: c.epoch,
+        env_steps: c.env_steps,
+        transitions: c.transitions,
+        trajectories: c.trajectories,
+        clock: RolloutClock::default(),
+        seconds: 0.0,
+    }))
+}
+
+/// A new, empty dataset file with its attributes, and a learning curve with its header.
+fn create_dataset(
+    meta: &MetaEnv,
+    task: usize,
+    settings: &CollectSettings,
+    files: &TaskFiles,
+) -> Result<data::Transitions, CollectError> {
+    let (obs_dim, act_dim) = (meta.obs_dim(), meta.act_dim());
+    let info = DatasetInfo {
+        env: meta.spec.name.clone(),
+        task,
+        budget: meta.spec.budget,
+        obs_dim,
+        act_dim,
+        collector: match settings.cpo.precision {
+            crate::nn::Precision::Fp32 => "cpo".into(),
+            crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
+        },
+        schedule: format!(
+            "{} x {} trajectories (profile {}{}; random streams per task)",
+            settings.schedule_text,
+            settings.trajectories,
+            settings.profile,
+            if settings.set.is_empty() {
+                String::new()
+            } else {
+                format!(", --set {}", settings.set.join(" --set "))
+            }
+        ),
+        seed: settings.seed,
+        version: env!("CARGO_PKG_VERSION").into(),
+    };
+    data::create(&files.dataset, &info)?;
+    let mut f = std::fs::File::create(&files.progress).map_err(|e| state_io(&files.progress, e))?;
+    writeln!(f, "{}", EpochStats::csv_header()).map_err(|e| state_io(&files.progress, e))?;
+    Ok(data::Transitions::new(obs_dim, act_dim))
+}
+
+/// One CPO epoch: the training rollouts, the policy update and the two value fits; counts
+/// the epoch and its env steps in the learner. Returns the epoch's figures (the counters,
+/// the saved trajectories and the timing are the caller's).
+fn train_epoch(
+    meta: &MetaEnv,
+    settings: &CollectSettings,
+    seed: u64,
+    learner: &mut Learner,
+    venv: &mut VecEnv,
+    clock: &mut RolloutClock,
+) -> Result<EpochStats, CollectError> {
+    let cfg = &settings.cpo;
+    let epoch = learner.counters.epoch;
+    let mut rngs = seed_rollout(
+        venv,
+        seed,
+        (rng::reset::CPO_TRAINING, rng::purpose::CPO_TRAINING_NOISE),
+        epoch,
+    );
+    let (batch, c, (episodes, mean_return, mean_cost, mean_length)) =
+        rollout_epoch(learner, venv, cfg, meta.spec.budget, &mut rngs, clock)?;
+    let training_steps = clock.steps;
+    let update = cpo::update_policy(&learner.policy, &batch, c, cfg, settings.threads)?;
+    let (value, cost_value) = (&mut learner.value, &mut learner.cost_value);
+    let (value_loss, cost_value_loss) = std::thread::scope(|scope| {
+        let h = scope.spawn(|| value.fit(&batch.obs, &batch.returns, cfg.value_iters));
+        let cost_loss = cost_value.fit(&batch.obs, &batch.cost_returns, cfg.value_iters);
+        (h.join().expect("value fit thread"), cost_loss)
+    });
+    let (value_loss, cost_value_loss) = (value_loss?, cost_value_loss?);
+    learner.counters.epoch += 1;
+    learner.counters.env_steps += training_steps;
+    Ok(EpochStats {
+        episodes,
+        mean_return,
+        mean_cost,
+        mean_length,
+        case: format!("{:?}", update.case),
+        step_fraction: update.step_fraction,
+        kl: update.kl,
+        value_loss,
+        cost_value_loss,
+        ..EpochStats::default()
+    })
+}
+
+/// A checkpoint's trajectories of the current stochastic policy, appended to the dataset's
+/// pending copy (committed once the learner state that counts them is saved); returns how
+/// many.
+#[allow(clippy::too_many_arguments)]
+fn save_trajectories(
+    meta: &MetaEnv,
+    settings: &CollectSettings,
+    files: &TaskFiles,
+    seed: u64,
+    learner: &mut Learner,
+    dataset_venv: &mut VecEnv,
+    dataset: &mut data::Transitions,
+    clock: &mut RolloutClock,
+) -> Result<u64, CollectError> {
+    // The epoch just trained: its trajectories' streams.
+    let epoch = learner.counters.epoch - 1;
+    let mut rngs = seed_rollout(
+        dataset_venv,
+        seed,
+        (rng::reset::CPO_DATASET, rng::purpose::CPO_DATASET_NOISE),
+        epoch,
+    );
+    let trajectories = rollout_trajectories(
+        &learner.policy,
+        dataset_venv,
+        meta.obs_dim(),
+        meta.act_dim(),
+        &mut rngs,
+        clock,
+    )?;
+    dataset.extend(&trajectories);
+    let end = data::stage_append(&files.dataset, &trajectories, dataset.checksum())?;
+    let saved = settings.trajectories as u64;
+    learner.counters.transitions = end as u64;
+    learner.counters.trajectories += saved;
+    Ok(saved)
 }
 
 /// The dataset that the learner state's `transitions` count committed (read and verified):
