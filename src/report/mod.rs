@@ -439,116 +439,148 @@ fn task_mean(values: impl Iterator<Item = f64>) -> f64 {
     mean(&values.collect::<Vec<_>>())
 }
 
+/// The report's cells as they are gathered, one per env, row, phase and profile.
+#[derive(Default)]
+struct Cells(Vec<Cell>);
+
+impl Cells {
+    /// Adds one seed's `(reward, normalised cost, adaptation cost)` of `run` to the cell of
+    /// `row` and `phase`; `file` is named when the seed is there already.
+    fn add(
+        &mut self,
+        run: &RunResults,
+        row: String,
+        phase: String,
+        figures: (f64, f64, Option<f64>),
+        file: PathBuf,
+    ) -> Result<(), RunError> {
+        let r = &run.settings.run;
+        let cells = &mut self.0;
+        let index = match cells.iter().position(|c| {
+            c.env == r.env && c.row == row && c.phase == phase && c.profile == r.profile
+        }) {
+            Some(i) => i,
+            None => {
+                cells.push(Cell {
+                    env: r.env.clone(),
+                    row,
+                    phase,
+                    profile: r.profile.clone(),
+                    seeds: vec![],
+                    rewards: vec![],
+                    normalised_costs: vec![],
+                    adaptation_costs: vec![],
+                });
+                cells.len() - 1
+            }
+        };
+        let cell = &mut cells[index];
+        if cell.seeds.contains(&r.seed) {
+            return Err(run_error(
+                &file,
+                format!(
+                    "seed {} of {} {} ({}) is given twice",
+                    r.seed, r.env, cell.row, r.profile
+                ),
+            ));
+        }
+        cell.seeds.push(r.seed);
+        cell.rewards.push(figures.0);
+        cell.normalised_costs.push(figures.1);
+        cell.adaptation_costs.extend(figures.2);
+        Ok(())
+    }
+}
+
+/// A run's Training cells and task rows: the final epoch's, and the best epoch's only beside
+/// adaptations from that epoch.
+fn add_training(
+    run: &RunResults,
+    cells: &mut Cells,
+    tasks: &mut Vec<TaskRow>,
+) -> Result<(), RunError> {
+    let label = method_label(&run.settings.run.method);
+    let mut checkpoints = vec![(Checkpoint::Final, &run.eval.latest)];
+    if run
+        .adaptations
+        .iter()
+        .any(|a| a.checkpoint == Checkpoint::Best)
+    {
+        checkpoints.push((Checkpoint::Best, &run.eval.best));
+    }
+    for (checkpoint, eval) in checkpoints {
+        let phase = with_checkpoint("Training".into(), checkpoint);
+        cells.add(
+            run,
+            label.clone(),
+            phase.clone(),
+            (eval.mean_reward, eval.mean_normalised_cost, None),
+            run.paths.eval(),
+        )?;
+        for t in &eval.tasks {
+            tasks.push(TaskRow::of_eval(run, &label, &phase, t, true));
+        }
+    }
+    Ok(())
+}
+
+/// A run's adaptation cells and task rows, one variant per adaptation file.
+fn add_adaptations(
+    run: &RunResults,
+    cells: &mut Cells,
+    tasks: &mut Vec<TaskRow>,
+) -> Result<(), RunError> {
+    let method = &run.settings.run.method;
+    for adapt in &run.adaptations {
+        let (row, phase) = variant_row(method, adapt);
+        let t = &adapt.tasks;
+        cells.add(
+            run,
+            row.clone(),
+            phase.clone(),
+            (
+                task_mean(t.iter().map(|t| t.eval.reward)),
+                task_mean(t.iter().map(|t| t.eval.normalised_cost)),
+                Some(task_mean(t.iter().map(|t| t.adaptation_cost))),
+            ),
+            run.paths.root.join(AdaptFile::file_name_with(
+                adapt.mode,
+                adapt.truncate,
+                &adapt.tasks_kind,
+                adapt.checkpoint,
+                &adapt.set,
+            )),
+        )?;
+        let train = adapt.tasks_kind == "train";
+        for t in &adapt.tasks {
+            tasks.push(TaskRow {
+                true_task_chosen: (train && matches!(adapt.mode, Mode::Sids | Mode::SidsBank))
+                    .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
+                chosen: t.chosen.clone(),
+                chosen_source_tasks: t.chosen_source_tasks.clone(),
+                nearest_task: t.embedding.as_ref().map(|e| e.z_nearest),
+                adaptation_cost: Some(t.adaptation_cost),
+                ..TaskRow::of_eval(run, &row, &phase, &t.eval, train)
+            });
+        }
+    }
+    Ok(())
+}
+
 impl Report {
     /// Groups the runs by env, row and profile; a seed given twice for a group is an error.
     /// Reads the paper's tables and claims from `assets/paper/`.
     pub fn new(runs: &[RunResults]) -> Result<Self, RunError> {
         let paper = paper::PaperTables::load(&paper::PaperTables::path())?;
         let claims = paper::Claims::load(&paper::Claims::path())?;
-        let mut cells: Vec<Cell> = Vec::new();
+        let mut cells = Cells::default();
         let mut tasks = Vec::new();
-        let mut add = |run: &RunResults,
-                       row: String,
-                       phase: String,
-                       figures: (f64, f64, Option<f64>),
-                       file: PathBuf|
-         -> Result<(), RunError> {
-            let r = &run.settings.run;
-            let index = match cells.iter().position(|c| {
-                c.env == r.env && c.row == row && c.phase == phase && c.profile == r.profile
-            }) {
-                Some(i) => i,
-                None => {
-                    cells.push(Cell {
-                        env: r.env.clone(),
-                        row,
-                        phase,
-                        profile: r.profile.clone(),
-                        seeds: vec![],
-                        rewards: vec![],
-                        normalised_costs: vec![],
-                        adaptation_costs: vec![],
-                    });
-                    cells.len() - 1
-                }
-            };
-            let cell = &mut cells[index];
-            if cell.seeds.contains(&r.seed) {
-                return Err(run_error(
-                    &file,
-                    format!(
-                        "seed {} of {} {} ({}) is given twice",
-                        r.seed, r.env, cell.row, r.profile
-                    ),
-                ));
-            }
-            cell.seeds.push(r.seed);
-            cell.rewards.push(figures.0);
-            cell.normalised_costs.push(figures.1);
-            cell.adaptation_costs.extend(figures.2);
-            Ok(())
-        };
         for run in runs {
-            let method = &run.settings.run.method;
-            let label = method_label(method);
-            // The best epoch's Training figure only beside adaptations from that epoch.
-            let mut checkpoints = vec![(Checkpoint::Final, &run.eval.latest)];
-            if run
-                .adaptations
-                .iter()
-                .any(|a| a.checkpoint == Checkpoint::Best)
-            {
-                checkpoints.push((Checkpoint::Best, &run.eval.best));
-            }
-            for (checkpoint, eval) in checkpoints {
-                let phase = with_checkpoint("Training".into(), checkpoint);
-                add(
-                    run,
-                    label.clone(),
-                    phase.clone(),
-                    (eval.mean_reward, eval.mean_normalised_cost, None),
-                    run.paths.eval(),
-                )?;
-                for t in &eval.tasks {
-                    tasks.push(TaskRow::of_eval(run, &label, &phase, t, true));
-                }
-            }
-            for adapt in &run.adaptations {
-                let (row, phase) = variant_row(method, adapt);
-                let t = &adapt.tasks;
-                add(
-                    run,
-                    row.clone(),
-                    phase.clone(),
-                    (
-                        task_mean(t.iter().map(|t| t.eval.reward)),
-                        task_mean(t.iter().map(|t| t.eval.normalised_cost)),
-                        Some(task_mean(t.iter().map(|t| t.adaptation_cost))),
-                    ),
-                    run.paths.root.join(AdaptFile::file_name(
-                        adapt.mode,
-                        adapt.truncate,
-                        &adapt.tasks_kind,
-                        adapt.checkpoint,
-                    )),
-                )?;
-                let train = adapt.tasks_kind == "train";
-                for t in &adapt.tasks {
-                    tasks.push(TaskRow {
-                        true_task_chosen: (train
-                            && matches!(adapt.mode, Mode::Sids | Mode::SidsBank))
-                        .then(|| t.chosen_source_tasks.iter().all(|&s| s == t.task)),
-                        chosen: t.chosen.clone(),
-                        chosen_source_tasks: t.chosen_source_tasks.clone(),
-                        nearest_task: t.embedding.as_ref().map(|e| e.z_nearest),
-                        adaptation_cost: Some(t.adaptation_cost),
-                        ..TaskRow::of_eval(run, &row, &phase, &t.eval, train)
-                    });
-                }
-            }
+            add_training(run, &mut cells, &mut tasks)?;
+            add_adaptations(run, &mut cells, &mut tasks)?;
         }
         Ok(Report {
-            cells,
+            cells: cells.0,
             tasks,
             paper,
             claims,
