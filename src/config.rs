@@ -192,6 +192,19 @@ pub fn layered<T: DeserializeOwned>(
     Ok((value, table))
 }
 
+/// The file that sets `key` of algorithm `algo`: the last of `layers` that has it, else the
+/// algorithm's own file. An out-of-range value's error names it, as the layer to correct.
+pub fn source_of(algo: &str, layers: &[OverrideLayer<'_>], key: &str) -> PathBuf {
+    layers
+        .iter()
+        .rev()
+        .find(|(_, table)| table.is_some_and(|t| t.contains_key(key)))
+        .map_or_else(
+            || assets_dir().join(format!("algos/{algo}.toml")),
+            |(path, _)| path.to_path_buf(),
+        )
+}
+
 /// The sections a profile or an env file may override.
 pub const OVERRIDE_SECTIONS: [&str; 6] = ["cpo", "cost_model", "cvae", "encoder", "cpq", "adapt"];
 

@@ -119,30 +119,20 @@ impl TrainSettings {
     /// The sections `train --set` may set.
     pub const SECTIONS: [&'static str; 5] = ["cost_model", "cvae", "encoder", "cpq", "adapt"];
 
-    /// [`TrainSettings::resolve_with`] without command-line settings.
+    /// [`TrainSettings::resolve_method`] of method file `method` without command-line settings.
     pub fn resolve(
         meta: &MetaEnv,
         profile: &str,
         method: &str,
         seed: u64,
     ) -> Result<Self, RunError> {
-        Self::resolve_with(meta, profile, method, seed, &CommandLineSettings::default())
+        let none = CommandLineSettings::default();
+        Self::resolve_method(meta, profile, &Method::load(method)?, seed, &none)
     }
 
     /// Resolves each algorithm file < the env file's section < the profile's section < the
-    /// method file's section (an ablation is defined by its method file, whatever the profile)
+    /// method's section (an ablation is defined by its method file, whatever the profile)
     /// < the command line's `--set` (recorded in the run, so part of its identity).
-    pub fn resolve_with(
-        meta: &MetaEnv,
-        profile: &str,
-        method: &str,
-        seed: u64,
-        command_line: &CommandLineSettings,
-    ) -> Result<Self, RunError> {
-        Self::resolve_method(meta, profile, &Method::load(method)?, seed, command_line)
-    }
-
-    /// [`TrainSettings::resolve_with`] for a method already loaded (or parsed).
     pub fn resolve_method(
         meta: &MetaEnv,
         profile: &str,
@@ -159,18 +149,6 @@ impl TrainSettings {
                 (command_line.path(), command_line.section(name)),
             ]
         };
-        /// The file that sets `key` of section `name`: the last layer that has it, else the
-        /// algorithm file.
-        fn source(name: &str, layers: &[config::OverrideLayer<'_>], key: &str) -> PathBuf {
-            layers
-                .iter()
-                .rev()
-                .find(|(_, table)| table.is_some_and(|t| t.contains_key(key)))
-                .map_or_else(
-                    || config::assets_dir().join(format!("algos/{name}.toml")),
-                    |(path, _)| path.to_path_buf(),
-                )
-        }
         fn value<T: serde::de::DeserializeOwned>(
             name: &str,
             layers: [config::OverrideLayer<'_>; 4],
@@ -178,7 +156,7 @@ impl TrainSettings {
         ) -> Result<T, ConfigError> {
             let (value, _): (T, _) = config::layered(name, &layers)?;
             validate(&value).map_err(|(key, message)| {
-                let path = source(name, &layers, &key);
+                let path = config::source_of(name, &layers, &key);
                 ConfigError::invalid(&path, format!("{name}.{key}"), message)
             })?;
             Ok(value)
@@ -210,7 +188,7 @@ impl TrainSettings {
             && settings.cvae.ood_score != crate::algo::cvae::OodScore::Kl
         {
             // The layer that set the threshold's source is the one to correct.
-            let path = source("cpq", &layers("cpq"), "ood_threshold");
+            let path = config::source_of("cpq", &layers("cpq"), "ood_threshold");
             return Err(ConfigError::invalid(
                 &path,
                 "cpq.ood_threshold",
@@ -222,7 +200,7 @@ impl TrainSettings {
         let needed = settings.cpq.update_bytes_at_least(input, meta.act_dim());
         if let Some(available) = available_memory().filter(|&a| needed > a) {
             let (rows, units) = settings.cpq.update_rows_units(input, meta.act_dim());
-            let path = source("cpq", &layers("cpq"), "batch_size");
+            let path = config::source_of("cpq", &layers("cpq"), "batch_size");
             return Err(ConfigError::invalid(
                 &path,
                 "cpq.batch_size",

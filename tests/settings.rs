@@ -8,6 +8,10 @@ use costa::env::MetaEnv;
 use costa::run::TrainSettings;
 use std::process::Command;
 
+fn method(name: &str) -> costa::method::Method {
+    costa::method::Method::load(name).unwrap()
+}
+
 fn given(items: &[&str]) -> Vec<String> {
     items.iter().map(|s| s.to_string()).collect()
 }
@@ -59,7 +63,8 @@ fn train_set_comes_after_the_method_file_and_is_recorded() {
     .unwrap();
     // costa-wo-cc's method file sets alpha_cc = 0; the command line comes after it.
     let plain = TrainSettings::resolve(&meta, "smoke", "costa-wo-cc", 0).unwrap();
-    let with = TrainSettings::resolve_with(&meta, "smoke", "costa-wo-cc", 0, &set).unwrap();
+    let with =
+        TrainSettings::resolve_method(&meta, "smoke", &method("costa-wo-cc"), 0, &set).unwrap();
     assert_eq!((plain.encoder.alpha_cc, with.encoder.alpha_cc), (0.0, 0.5));
     assert_eq!((plain.cpq.epochs, with.cpq.epochs), (2, 1));
     assert_eq!(with.run.set, set.given);
@@ -74,7 +79,7 @@ fn train_set_comes_after_the_method_file_and_is_recorded() {
         ("cvae.ood_quantile=many", "cvae.ood_quantile"),
     ] {
         let set = CommandLineSettings::parse(&given(&[item]), &TrainSettings::SECTIONS).unwrap();
-        let err = TrainSettings::resolve_with(&meta, "smoke", "costa", 0, &set)
+        let err = TrainSettings::resolve_method(&meta, "smoke", &method("costa"), 0, &set)
             .unwrap_err()
             .to_string();
         assert!(

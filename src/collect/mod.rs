@@ -136,13 +136,8 @@ impl CollectSettings {
         ];
         let (cpo, _): (CpoConfig, _) = config::layered("cpo", &cpo_layers)?;
         cpo.validate().map_err(|(key, msg)| {
-            // The last layer that sets the key is the one to correct.
-            let path = cpo_layers
-                .iter()
-                .rev()
-                .find(|(_, t)| t.is_some_and(|t| t.contains_key(&key)))
-                .map_or(profile_path.as_path(), |(p, _)| *p);
-            ConfigError::invalid(path, format!("cpo.{key}"), msg)
+            let path = config::source_of("cpo", &cpo_layers, &key);
+            ConfigError::invalid(&path, format!("cpo.{key}"), msg)
         })?;
         let section = |path: &Path, table: Option<&toml::Table>| match table {
             Some(t) => config::parse_toml::<ProfileCollect>(

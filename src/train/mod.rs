@@ -167,13 +167,9 @@ pub struct Resolved {
 /// Resolves the request's settings and reads its datasets (see [`load_datasets`]).
 pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let (meta, data_dir) = (request.meta, request.data);
-    let mut settings = TrainSettings::resolve_with(
-        meta,
-        request.profile,
-        request.method,
-        request.seed,
-        request.set,
-    )?;
+    let method = crate::method::Method::load(request.method)?;
+    let mut settings =
+        TrainSettings::resolve_method(meta, request.profile, &method, request.seed, request.set)?;
     settings.resolve_precision(request.precision);
     for &task in request.tasks {
         meta.spec.check_task(task)?;
