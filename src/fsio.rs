@@ -1,7 +1,26 @@
-//! File writes every layer shares, importing nothing of the crate: a file is written to a
-//! temporary sibling and renamed into place, so it is whole or absent.
+//! The file input and output every layer shares, importing nothing of the crate: a file is
+//! written to a temporary sibling and renamed into place, so it is whole or absent; an output
+//! directory is replaced whole; JSON files are read with errors that name the failing key; an
+//! output is locked against a second writer.
 
+use serde::Serialize;
 use std::path::{Path, PathBuf};
+
+/// A file or directory that cannot be read, written or locked, or does not hold what it should.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}: {message}", path.display())]
+pub struct FileError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+/// A file error naming `path`.
+pub fn file_error(path: &Path, message: impl std::fmt::Display) -> FileError {
+    FileError {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
 
 /// The temporary sibling of `path` used while it is written: `.<stem>.tmp.<ext>` (hidden from
 /// globs such as `task*.hdf5`, and keeping the extension, which tells some writers the format).
@@ -38,4 +57,154 @@ pub fn write_atomic_with<E>(
 /// Writes `bytes` to `path` all or nothing (see [`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     write_atomic_with(path, |tmp| std::fs::write(tmp, bytes), |_, e| e)
+}
+
+/// Writes `value` as pretty JSON to `path`, atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), FileError> {
+    let text = serde_json::to_string_pretty(value).expect("figures serialise");
+    write_atomic(path, text.as_bytes()).map_err(|e| file_error(path, e))
+}
+
+/// Reads a run-directory text file; when it is missing, the error adds `missing_hint`.
+pub fn read_text(path: &Path, missing_hint: &str) -> Result<String, FileError> {
+    std::fs::read_to_string(path).map_err(|e| {
+        let hint = if e.kind() == std::io::ErrorKind::NotFound && !missing_hint.is_empty() {
+            format!(" ({missing_hint})")
+        } else {
+            String::new()
+        };
+        file_error(path, format!("cannot read: {e}{hint}"))
+    })
+}
+
+/// Reads a run-directory JSON file; a malformed one's error names the key where it fails.
+pub fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    missing_hint: &str,
+) -> Result<T, FileError> {
+    let text = read_text(path, missing_hint)?;
+    let de = &mut serde_json::Deserializer::from_str(&text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let at = e.path().to_string();
+        let at = if at == "." {
+            String::new()
+        } else {
+            format!(" at `{at}`")
+        };
+        file_error(path, format!("malformed{at}: {}", e.inner()))
+    })
+}
+
+/// Writes the output directory `out` whole: `write` fills a staging sibling
+/// (`.<name>.partial-<pid>`) and returns the files it wrote there, then the staging directory
+/// replaces `out`, so no file of an earlier output stays beside the new ones and a failed
+/// `write` leaves the earlier output as it was. An existing `out` that holds files but not
+/// `marker` (a file every such output has, e.g. `table.md`) is not one: it is refused rather
+/// than replaced. Returns the files at their final place.
+pub fn write_dir_whole<E: From<FileError>>(
+    out: &Path,
+    marker: &str,
+    write: impl FnOnce(&Path) -> Result<Vec<PathBuf>, E>,
+) -> Result<Vec<PathBuf>, E> {
+    let occupied = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some());
+    if occupied && !out.join(marker).is_file() {
+        return Err(E::from(file_error(
+            out,
+            format!("exists and is not such an output (it has no {marker}): choose another --out"),
+        )));
+    }
+    let name = out
+        .file_name()
+        .ok_or_else(|| file_error(out, "is not a directory name"))?
+        .to_string_lossy();
+    let pid = std::process::id();
+    let staging = out.with_file_name(format!(".{name}.partial-{pid}"));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).map_err(|e| file_error(&staging, e))?;
+    let replaced = write(&staging).and_then(|written| {
+        let previous = out.with_file_name(format!(".{name}.previous-{pid}"));
+        if out.exists() {
+            std::fs::rename(out, &previous).map_err(|e| E::from(file_error(out, e)))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| E::from(file_error(out, e)))?;
+        let _ = std::fs::remove_dir_all(&previous);
+        Ok(written)
+    });
+    let _ = std::fs::remove_dir_all(&staging);
+    Ok(replaced?
+        .into_iter()
+        .map(|p| {
+            p.strip_prefix(&staging)
+                .map_or(p.clone(), |rest| out.join(rest))
+        })
+        .collect())
+}
+
+/// An exclusive lock on an output (the file `<dir>/.<name>.lock`), held while the value lives
+/// and released by the OS when the process ends however it ends, so a `kill -9` leaves
+/// nothing to clean up. The holder writes its process id into the file.
+#[derive(Debug)]
+pub struct OutputLock {
+    _file: std::fs::File,
+}
+
+impl OutputLock {
+    /// Takes the lock `name` of `dir` (created if missing) for `what` (e.g. `train`); when
+    /// another process holds it, fails at once with an error naming that process.
+    pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<OutputLock, FileError> {
+        Self::take(dir, name, what, false)
+    }
+
+    /// Like [`OutputLock::acquire`], but waits for the holder to finish.
+    pub fn wait_for(dir: &Path, name: &str, what: &str) -> Result<OutputLock, FileError> {
+        Self::take(dir, name, what, true)
+    }
+
+    fn take(dir: &Path, name: &str, what: &str, wait: bool) -> Result<OutputLock, FileError> {
+        use std::io::{Read, Seek, Write};
+        std::fs::create_dir_all(dir).map_err(|e| file_error(dir, e))?;
+        let path = dir.join(format!(".{name}.lock"));
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| file_error(&path, e))?;
+        let locked = if wait {
+            file.lock().map_err(std::fs::TryLockError::Error)
+        } else {
+            file.try_lock()
+        };
+        match locked {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                // The holder writes its id right after it takes the lock: give it a moment.
+                let mut holder = String::new();
+                for _ in 0..20 {
+                    holder.clear();
+                    let _ = file.rewind().and_then(|_| file.read_to_string(&mut holder));
+                    if !holder.trim().is_empty() {
+                        break;
+                    }
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+                let holder = holder.trim();
+                return Err(file_error(
+                    &dir.join(name),
+                    format!(
+                        "in use by another {what} (process {}); wait for it or choose another output",
+                        if holder.is_empty() { "unknown" } else { holder }
+                    ),
+                ));
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(file_error(&path, e)),
+        }
+        let id = std::process::id().to_string();
+        file.set_len(0)
+            .and_then(|_| file.rewind())
+            .and_then(|_| file.write_all(id.as_bytes()))
+            .map_err(|e| file_error(&path, e))?;
+        Ok(OutputLock { _file: file })
+    }
 }

@@ -1,6 +1,5 @@
-//! A run directory and the one way files are written into it (or anywhere else): to a
-//! temporary sibling, then renamed into place, so an interrupted process never leaves a
-//! half-written file under the final name.
+//! A run directory: its settings, its files and the context its stages share. Files are
+//! written into it through [`crate::fsio`] (whole or absent).
 //!
 //! A run directory (`runs/<env>/<method>/seed<S>/` by default) holds the resolved settings
 //! (`config.toml`), each stage's checkpoints and learning curves, and the JSON results that
@@ -13,12 +12,11 @@ use crate::algo::encoder::EncoderConfig;
 use crate::algo::sids::AdaptConfig;
 use crate::config::{self, CommandLineSettings, ConfigError, Profile};
 use crate::env::{EnvError, MetaEnv};
+use crate::fsio::{read_json, read_text, write_atomic, write_json, FileError};
 use crate::method::{Method, MethodSpec};
 use crate::nn::checkpoint::CheckpointError;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-
-pub use crate::fsio::{temporary_sibling, write_atomic, write_atomic_with};
 
 /// Errors of the stages that read and write run directories (train, adapt, report).
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +34,15 @@ pub enum RunError {
     Run { path: PathBuf, message: String },
     #[error("neural network: {0}")]
     Nn(#[from] candle_core::Error),
+}
+
+impl From<FileError> for RunError {
+    fn from(error: FileError) -> Self {
+        RunError::Run {
+            path: error.path,
+            message: error.message,
+        }
+    }
 }
 
 /// A run-directory error naming `path`.
@@ -396,7 +403,7 @@ impl RunPaths {
         };
         match write_json(&self.failed(), &failure) {
             Ok(()) => run_error(&self.root, message),
-            Err(e) => e,
+            Err(e) => e.into(),
         }
     }
 }
@@ -503,87 +510,6 @@ pub fn per_task_key(settings: &TrainSettings, dataset_checksums: &[u64]) -> Stri
     format!("{:016x}", hasher.digest())
 }
 
-/// Writes `value` as pretty JSON to `path`, atomically.
-pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), RunError> {
-    let text = serde_json::to_string_pretty(value).expect("figures serialise");
-    write_atomic(path, text.as_bytes()).map_err(|e| run_error(path, e))
-}
-
-/// Reads a run-directory text file; when it is missing, the error adds `missing_hint`.
-pub fn read_text(path: &Path, missing_hint: &str) -> Result<String, RunError> {
-    std::fs::read_to_string(path).map_err(|e| {
-        let hint = if e.kind() == std::io::ErrorKind::NotFound && !missing_hint.is_empty() {
-            format!(" ({missing_hint})")
-        } else {
-            String::new()
-        };
-        run_error(path, format!("cannot read: {e}{hint}"))
-    })
-}
-
-/// Reads a run-directory JSON file; a malformed one's error names the key where it fails.
-pub fn read_json<T: serde::de::DeserializeOwned>(
-    path: &Path,
-    missing_hint: &str,
-) -> Result<T, RunError> {
-    let text = read_text(path, missing_hint)?;
-    let de = &mut serde_json::Deserializer::from_str(&text);
-    serde_path_to_error::deserialize(de).map_err(|e| {
-        let at = e.path().to_string();
-        let at = if at == "." {
-            String::new()
-        } else {
-            format!(" at `{at}`")
-        };
-        run_error(path, format!("malformed{at}: {}", e.inner()))
-    })
-}
-
-/// Writes the output directory `out` whole: `write` fills a staging sibling
-/// (`.<name>.partial-<pid>`) and returns the files it wrote there, then the staging directory
-/// replaces `out`, so no file of an earlier output stays beside the new ones and a failed
-/// `write` leaves the earlier output as it was. An existing `out` that holds files but not
-/// `marker` (a file every such output has, e.g. `table.md`) is not one: it is refused rather
-/// than replaced. Returns the files at their final place.
-pub fn write_dir_whole(
-    out: &Path,
-    marker: &str,
-    write: impl FnOnce(&Path) -> Result<Vec<PathBuf>, RunError>,
-) -> Result<Vec<PathBuf>, RunError> {
-    let occupied = std::fs::read_dir(out).is_ok_and(|mut entries| entries.next().is_some());
-    if occupied && !out.join(marker).is_file() {
-        return Err(run_error(
-            out,
-            format!("exists and is not such an output (it has no {marker}): choose another --out"),
-        ));
-    }
-    let name = out
-        .file_name()
-        .ok_or_else(|| run_error(out, "is not a directory name"))?
-        .to_string_lossy();
-    let pid = std::process::id();
-    let staging = out.with_file_name(format!(".{name}.partial-{pid}"));
-    let _ = std::fs::remove_dir_all(&staging);
-    std::fs::create_dir_all(&staging).map_err(|e| run_error(&staging, e))?;
-    let replaced = write(&staging).and_then(|written| {
-        let previous = out.with_file_name(format!(".{name}.previous-{pid}"));
-        if out.exists() {
-            std::fs::rename(out, &previous).map_err(|e| run_error(out, e))?;
-        }
-        std::fs::rename(&staging, out).map_err(|e| run_error(out, e))?;
-        let _ = std::fs::remove_dir_all(&previous);
-        Ok(written)
-    });
-    let _ = std::fs::remove_dir_all(&staging);
-    Ok(replaced?
-        .into_iter()
-        .map(|p| {
-            p.strip_prefix(&staging)
-                .map_or(p.clone(), |rest| out.join(rest))
-        })
-        .collect())
-}
-
 /// What every stage of a training run reads: the env, the run directory, the resolved
 /// settings, the datasets (one per training task, in task order) and the threads for
 /// independent work (per-task models, the losses of a CPQ update, evaluation episodes).
@@ -611,74 +537,5 @@ impl RunContext<'_> {
     /// The run's seed.
     pub fn seed(&self) -> u64 {
         self.settings.run.seed
-    }
-}
-
-/// An exclusive lock on an output (the file `<dir>/.<name>.lock`), held while the value lives
-/// and released by the OS when the process ends however it ends, so a `kill -9` leaves
-/// nothing to clean up. The holder writes its process id into the file.
-#[derive(Debug)]
-pub struct OutputLock {
-    _file: std::fs::File,
-}
-
-impl OutputLock {
-    /// Takes the lock `name` of `dir` (created if missing) for `what` (e.g. `train`); when
-    /// another process holds it, fails at once with an error naming that process.
-    pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<OutputLock, RunError> {
-        Self::take(dir, name, what, false)
-    }
-
-    /// Like [`OutputLock::acquire`], but waits for the holder to finish.
-    pub fn wait_for(dir: &Path, name: &str, what: &str) -> Result<OutputLock, RunError> {
-        Self::take(dir, name, what, true)
-    }
-
-    fn take(dir: &Path, name: &str, what: &str, wait: bool) -> Result<OutputLock, RunError> {
-        use std::io::{Read, Seek, Write};
-        std::fs::create_dir_all(dir).map_err(|e| run_error(dir, e))?;
-        let path = dir.join(format!(".{name}.lock"));
-        let mut file = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(|e| run_error(&path, e))?;
-        let locked = if wait {
-            file.lock().map_err(std::fs::TryLockError::Error)
-        } else {
-            file.try_lock()
-        };
-        match locked {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                // The holder writes its id right after it takes the lock: give it a moment.
-                let mut holder = String::new();
-                for _ in 0..20 {
-                    holder.clear();
-                    let _ = file.rewind().and_then(|_| file.read_to_string(&mut holder));
-                    if !holder.trim().is_empty() {
-                        break;
-                    }
-                    std::thread::sleep(std::time::Duration::from_millis(10));
-                }
-                let holder = holder.trim();
-                return Err(run_error(
-                    &dir.join(name),
-                    format!(
-                        "in use by another {what} (process {}); wait for it or choose another output",
-                        if holder.is_empty() { "unknown" } else { holder }
-                    ),
-                ));
-            }
-            Err(std::fs::TryLockError::Error(e)) => return Err(run_error(&path, e)),
-        }
-        let id = std::process::id().to_string();
-        file.set_len(0)
-            .and_then(|_| file.rewind())
-            .and_then(|_| file.write_all(id.as_bytes()))
-            .map_err(|e| run_error(&path, e))?;
-        Ok(OutputLock { _file: file })
     }
 }

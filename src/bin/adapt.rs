@@ -119,7 +119,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
         &set.given,
     ));
     let text = serde_json::to_string_pretty(&file).expect("results serialise");
-    costa::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
+    costa::fsio::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
     outln!(
         "{} {} seed {} mode {:?}{} ({} tasks, {:?} policy) -> {}",
         file.env,

@@ -82,7 +82,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
             let config = TsneConfig::load()?;
             let study = study::tsne_study(&runs, &behaviour, config, seed, threads)?;
             // The directory whole: no figure of an earlier study stays beside these.
-            let written = costa::run::write_dir_whole(&out, "tsne.csv", |dir| study.write(dir))?;
+            let written = costa::fsio::write_dir_whole(&out, "tsne.csv", |dir| study.write(dir))?;
             outln!(
                 "{}: {} behaviour trajectories per task ({} in all) from {}",
                 study.env,
@@ -111,7 +111,7 @@ fn run(cli: Cli) -> Result<(), RunError> {
         }
         Study::Transfer { runs, out } => {
             let (env, tasks, curves) = study::transfer::transfer_curves(&runs)?;
-            let written = costa::run::write_dir_whole(&out, "transfer.csv", |dir| {
+            let written = costa::fsio::write_dir_whole(&out, "transfer.csv", |dir| {
                 study::transfer::write_transfer(&env, &tasks, &curves, dir)
             })?;
             outln!(

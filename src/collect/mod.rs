@@ -4,196 +4,25 @@
 //! counters) is saved atomically; a checkpoint's trajectories are staged in a copy of the
 //! dataset, counted by the saved state, then renamed into place (see [`crate::data`]).
 
+mod learner;
 mod rollout;
+mod settings;
 
-use crate::algo::cpo::{self, CpoConfig, GaussianPolicy, ValueNet};
-use crate::config::{self, CommandLineSettings, ConfigError};
+pub use learner::{finished, load_policy, unfinished, Counters, Learner};
+pub use settings::{CollectSettings, Schedule};
+
+use crate::algo::cpo;
+use crate::config::ConfigError;
 use crate::data::{self, DatasetInfo};
 use crate::env::rollout::{RolloutClock, VecEnv};
 use crate::env::MetaEnv;
 use crate::nn::checkpoint;
 use crate::progress::CsvRow;
-use crate::rng::{self, derived_rng};
-use candle_core::{DType, Device, Tensor};
+use crate::rng;
 use rollout::{rollout_epoch, rollout_trajectories, seed_rollout};
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-
-/// Checkpoints `start:end:spacing` in learner env steps.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Schedule {
-    pub start: u64,
-    pub end: u64,
-    pub spacing: u64,
-}
-
-impl Schedule {
-    /// Parses `start:end:spacing`; numbers may be written like `6e5`.
-    pub fn parse(text: &str) -> Result<Schedule, String> {
-        let parts: Vec<&str> = text.split(':').collect();
-        let [start, end, spacing] = parts[..] else {
-            return Err(format!("`{text}` is not start:end:spacing"));
-        };
-        let number = |s: &str| -> Result<u64, String> {
-            let v: f64 = s
-                .trim()
-                .parse()
-                .map_err(|_| format!("`{s}` in `{text}` is not a number"))?;
-            if v < 0.0 || v.fract() != 0.0 || !v.is_finite() {
-                return Err(format!("`{s}` in `{text}` is not a whole number of steps"));
-            }
-            Ok(v as u64)
-        };
-        let schedule = Schedule {
-            start: number(start)?,
-            end: number(end)?,
-            spacing: number(spacing)?,
-        };
-        if schedule.spacing == 0 || schedule.end <= schedule.start {
-            return Err(format!("`{text}` needs spacing > 0 and end > start"));
-        }
-        Ok(schedule)
-    }
-
-    /// Whether trajectories are saved after the epoch that brings the step count to `steps`.
-    pub fn is_checkpoint(&self, steps: u64) -> bool {
-        steps >= self.start && steps < self.end && (steps - self.start).is_multiple_of(self.spacing)
-    }
-
-    /// The step count of the last checkpoint (training stops there).
-    pub fn last_checkpoint(&self) -> u64 {
-        self.start + (self.end - 1 - self.start) / self.spacing * self.spacing
-    }
-
-    /// Number of checkpoints after a positive number of steps.
-    pub fn num_checkpoints(&self, steps_per_epoch: u64) -> u64 {
-        (1..=self.last_checkpoint() / steps_per_epoch)
-            .filter(|e| self.is_checkpoint(e * steps_per_epoch))
-            .count() as u64
-    }
-}
-
-/// Everything a collection needs, resolved from the env file, the profile and the flags.
-#[derive(Debug, Clone)]
-pub struct CollectSettings {
-    pub profile: String,
-    pub cpo: CpoConfig,
-    pub schedule: Schedule,
-    pub schedule_text: String,
-    pub trajectories: usize,
-    pub seed: u64,
-    /// Worker threads for the environments and the policy step's Fisher products.
-    pub threads: usize,
-    /// The `--set section.key=value` given, as given (part of the resume key and recorded in
-    /// each dataset's schedule).
-    pub set: Vec<String>,
-}
-
-#[derive(serde::Deserialize, Default)]
-#[serde(deny_unknown_fields)]
-struct ProfileCollect {
-    schedule: Option<String>,
-    trajectories: Option<usize>,
-}
-
-impl CollectSettings {
-    /// The sections `collect --set` may set.
-    pub const SECTIONS: [&'static str; 2] = ["collect", "cpo"];
-
-    /// [`CollectSettings::resolve_with`] without command-line settings.
-    pub fn resolve(
-        meta: &MetaEnv,
-        profile: &str,
-        seed: u64,
-        threads: usize,
-    ) -> Result<Self, ConfigError> {
-        Self::resolve_with(
-            meta,
-            profile,
-            seed,
-            threads,
-            &CommandLineSettings::default(),
-        )
-    }
-
-    /// Resolves `assets/algos/cpo.toml` < the env's `[collect]` and `[cpo]` < the profile <
-    /// the command line's `--set`.
-    pub fn resolve_with(
-        meta: &MetaEnv,
-        profile: &str,
-        seed: u64,
-        threads: usize,
-        command_line: &CommandLineSettings,
-    ) -> Result<Self, ConfigError> {
-        let profile = config::Profile::load(profile)?;
-        let profile_path = profile.path.clone();
-        let cpo_layers = [
-            (meta.spec.path.as_path(), meta.spec.overrides("cpo")),
-            (profile_path.as_path(), profile.section("cpo")),
-            (command_line.path(), command_line.section("cpo")),
-        ];
-        let (cpo, _): (CpoConfig, _) = config::layered("cpo", &cpo_layers)?;
-        cpo.validate().map_err(|(key, msg)| {
-            let path = config::source_of("cpo", &cpo_layers, &key);
-            ConfigError::invalid(&path, format!("cpo.{key}"), msg)
-        })?;
-        let section = |path: &Path, table: Option<&toml::Table>| match table {
-            Some(t) => config::parse_toml::<ProfileCollect>(
-                path,
-                &toml::to_string(t).expect("a table serialises"),
-            ),
-            None => Ok(ProfileCollect::default()),
-        };
-        let from_profile = section(&profile_path, profile.section("collect"))?;
-        let given = section(command_line.path(), command_line.section("collect"))?;
-        let given_path = command_line.path().to_path_buf();
-        let (schedule_text, schedule_source) = match (given.schedule, from_profile.schedule) {
-            (Some(s), _) => (s, given_path.clone()),
-            (None, Some(s)) => (s, profile_path.clone()),
-            (None, None) => (meta.spec.collect.schedule.clone(), meta.spec.path.clone()),
-        };
-        let schedule = Schedule::parse(&schedule_text)
-            .map_err(|m| ConfigError::invalid(&schedule_source, "collect.schedule", m))?;
-        let epoch = cpo.steps_per_epoch as u64;
-        if schedule.start % epoch != 0 || schedule.spacing % epoch != 0 {
-            return Err(ConfigError::invalid(
-                &schedule_source,
-                "collect.schedule",
-                format!("start and spacing of `{schedule_text}` must be multiples of steps_per_epoch {epoch}"),
-            ));
-        }
-        let (trajectories, trajectories_source) =
-            match (given.trajectories, from_profile.trajectories) {
-                (Some(n), _) => (n, given_path),
-                (None, Some(n)) => (n, profile_path.clone()),
-                (None, None) => (meta.spec.collect.trajectories, meta.spec.path.clone()),
-            };
-        if trajectories == 0 {
-            return Err(ConfigError::invalid(
-                &trajectories_source,
-                "collect.trajectories",
-                "must be >= 1",
-            ));
-        }
-        Ok(CollectSettings {
-            profile: profile.name,
-            cpo,
-            schedule,
-            schedule_text,
-            trajectories,
-            seed,
-            threads: threads.max(1),
-            set: command_line.given.clone(),
-        })
-    }
-
-    /// Number of CPO epochs (up to the last checkpoint).
-    pub fn epochs(&self) -> u64 {
-        self.schedule.last_checkpoint() / self.cpo.steps_per_epoch as u64
-    }
-}
 
 /// Errors of a collection.
 #[derive(Debug, thiserror::Error)]
@@ -210,7 +39,7 @@ pub enum CollectError {
     Nn(#[from] candle_core::Error),
     /// The output is in use by another collection.
     #[error(transparent)]
-    Lock(#[from] crate::run::RunError),
+    Lock(#[from] crate::fsio::FileError),
     /// A learner state that cannot be written or read.
     #[error(transparent)]
     Checkpoint(#[from] checkpoint::CheckpointError),
@@ -233,229 +62,6 @@ impl TaskFiles {
             progress: dir.join(format!("task{task}.progress.csv")),
         }
     }
-}
-
-/// The counters of the learner state `<stem>.learner.safetensors` beside `dataset`, when it
-/// has a readable one (imported or copied datasets have none).
-fn learner_counters(dataset: &Path) -> Option<Counters> {
-    let stem = dataset.file_stem()?.to_string_lossy().into_owned();
-    let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
-    Counters::read(&checkpoint::load(&learner).ok()?)
-}
-
-/// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
-/// beside it) has not finished; none for finished collections and for files without a
-/// learner state (imported or copied datasets).
-pub fn unfinished(dataset: &Path) -> Option<String> {
-    let counters = learner_counters(dataset).filter(|c| !c.finished)?;
-    Some(format!(
-        "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
-        counters.epoch
-    ))
-}
-
-/// Whether the collection writing `dataset` finished: its learner state beside it says so.
-pub fn finished(dataset: &Path) -> bool {
-    learner_counters(dataset).is_some_and(|c| c.finished)
-}
-
-/// The learner's counters, saved with its networks (the tensor `counters`, 5 values).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Counters {
-    pub epoch: u64,
-    pub env_steps: u64,
-    pub transitions: u64,
-    pub trajectories: u64,
-    pub finished: bool,
-}
-
-impl Counters {
-    /// The counters of a saved learner state, if it holds them.
-    fn read(tensors: &HashMap<String, Tensor>) -> Option<Counters> {
-        let c = tensors.get("counters")?.to_vec1::<f64>().ok()?;
-        (c.len() == 5).then(|| Counters {
-            epoch: c[0] as u64,
-            env_steps: c[1] as u64,
-            transitions: c[2] as u64,
-            trajectories: c[3] as u64,
-            finished: c[4] != 0.0,
-        })
-    }
-}
-
-/// CPO's learner: policy, value and cost-value networks with their optimisers.
-pub struct Learner {
-    pub policy: GaussianPolicy,
-    pub value: ValueNet,
-    pub cost_value: ValueNet,
-    pub counters: Counters,
-}
-
-impl Learner {
-    /// Fresh networks initialised from the run's seed.
-    pub fn new(
-        obs_dim: usize,
-        act_dim: usize,
-        cfg: &CpoConfig,
-        seed: u64,
-    ) -> candle_core::Result<Self> {
-        let mut rng = derived_rng(seed, rng::purpose::CPO_INIT, 0);
-        let policy = GaussianPolicy::new(
-            obs_dim,
-            act_dim,
-            &cfg.hidden,
-            cfg.init_log_std,
-            &mut rng,
-            DType::F32,
-        )?;
-        let value = ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, cfg.precision, &mut rng)?;
-        let cost_value =
-            ValueNet::new(obs_dim, &cfg.hidden, cfg.value_lr, cfg.precision, &mut rng)?;
-        Ok(Learner {
-            policy,
-            value,
-            cost_value,
-            counters: Counters::default(),
-        })
-    }
-
-    fn named_vars(&self) -> Vec<(String, candle_core::Var)> {
-        let mut out = Vec::new();
-        for (prefix, vars) in [
-            ("policy", self.policy.vars()),
-            ("value", self.value.net.vars()),
-            ("cost_value", self.cost_value.net.vars()),
-        ] {
-            out.extend(
-                vars.into_iter()
-                    .enumerate()
-                    .map(|(i, v)| (format!("{prefix}.{i}"), v)),
-            );
-        }
-        out
-    }
-
-    /// Saves everything to `path` atomically (temporary file, then rename).
-    pub fn save(&self, path: &Path, settings_key: &str) -> Result<(), CollectError> {
-        let mut tensors: HashMap<String, Tensor> = self
-            .named_vars()
-            .into_iter()
-            .map(|(name, var)| (name, var.as_tensor().clone()))
-            .collect();
-        tensors.extend(self.value.optimiser.state("value.adam")?);
-        tensors.extend(self.cost_value.optimiser.state("cost_value.adam")?);
-        let c = &self.counters;
-        let counters = [
-            c.epoch,
-            c.env_steps,
-            c.transitions,
-            c.trajectories,
-            u64::from(c.finished),
-        ];
-        tensors.insert(
-            "counters".into(),
-            Tensor::from_vec(
-                counters.iter().map(|&v| v as f64).collect::<Vec<_>>(),
-                5,
-                &Device::Cpu,
-            )?,
-        );
-        let key: Vec<u8> = settings_key.bytes().collect();
-        tensors.insert(
-            "settings".into(),
-            Tensor::from_vec(key.clone(), key.len(), &Device::Cpu)?,
-        );
-        Ok(checkpoint::save(path, &tensors)?)
-    }
-
-    /// Restores a state saved by [`Learner::save`] with the same settings.
-    pub fn load(&mut self, path: &Path, settings_key: &str) -> Result<(), CollectError> {
-        let bad = |message: String| CollectError::State {
-            path: path.to_path_buf(),
-            message,
-        };
-        let tensors = checkpoint::load(path)?;
-        let saved_key = tensors
-            .get("settings")
-            .and_then(|t| t.to_vec1::<u8>().ok())
-            .map(|b| String::from_utf8_lossy(&b).into_owned())
-            .ok_or_else(|| bad("no settings record".into()))?;
-        if saved_key != settings_key {
-            return Err(bad(format!(
-                "was made with other settings ({saved_key}); now {settings_key}"
-            )));
-        }
-        for (name, var) in self.named_vars() {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| bad(format!("missing tensor `{name}`")))?;
-            if t.shape() != var.shape() {
-                return Err(bad(format!(
-                    "tensor `{name}` has shape {:?}, expected {:?}",
-                    t.shape(),
-                    var.shape()
-                )));
-            }
-            var.set(t)?;
-        }
-        self.value
-            .optimiser
-            .restore("value.adam", &tensors)
-            .ok_or_else(|| bad("value optimiser state missing".into()))?;
-        self.cost_value
-            .optimiser
-            .restore("cost_value.adam", &tensors)
-            .ok_or_else(|| bad("cost-value optimiser state missing".into()))?;
-        self.counters = Counters::read(&tensors).ok_or_else(|| bad("counters missing".into()))?;
-        Ok(())
-    }
-}
-
-/// The CPO policy of a collection's learner state (`task<i>.learner.safetensors`), to act with
-/// (the t-SNE study's behaviour policy): its hidden sizes are read from the saved weights
-/// (`policy.<2i>` is layer i's (in, out) weight, the last `policy.<k>` the log-std), and a
-/// file that is not a learner state for `obs_dim` -> `act_dim` is an error naming the tensor.
-pub fn load_policy(
-    path: &Path,
-    obs_dim: usize,
-    act_dim: usize,
-) -> Result<GaussianPolicy, crate::nn::checkpoint::CheckpointError> {
-    use crate::nn::checkpoint::CheckpointError;
-    let tensors = checkpoint::load(path)?;
-    let bad = |message: String| CheckpointError {
-        path: path.to_path_buf(),
-        message,
-    };
-    let saved = (0..)
-        .take_while(|i| tensors.contains_key(&format!("policy.{i}")))
-        .count();
-    if saved < 3 || saved % 2 == 0 {
-        return Err(bad(format!(
-            "not a CPO learner state: {saved} `policy.<i>` tensors (an MLP's weights and biases, then the log-std)"
-        )));
-    }
-    let hidden = (0..saved / 2 - 1)
-        .map(|layer| {
-            let name = format!("policy.{}", 2 * layer);
-            match tensors[&name].dims() {
-                [_, out] => Ok(*out),
-                dims => Err(bad(format!(
-                    "tensor `{name}` has shape {dims:?}, not (in, out)"
-                ))),
-            }
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let policy = GaussianPolicy::new(
-        obs_dim,
-        act_dim,
-        &hidden,
-        0.0,
-        &mut rng::unused(),
-        DType::F32,
-    )
-    .map_err(|e| bad(e.to_string()))?;
-    checkpoint::restore(path, &tensors, &checkpoint::named("policy", &policy.vars()))?;
-    Ok(policy)
 }
 
 /// Statistics of one epoch, one row of the progress CSV.
@@ -537,7 +143,7 @@ pub fn collect_task(
     // One writer per task file: a second collection of this task into the same directory
     // would append to the same dataset.
     let dir = files.dataset.parent().unwrap_or(Path::new("."));
-    let _lock = crate::run::OutputLock::acquire(dir, &format!("task{task}"), "collect")?;
+    let _lock = crate::fsio::OutputLock::acquire(dir, &format!("task{task}"), "collect")?;
     let cfg = &settings.cpo;
     let key = resume_key(meta, task, settings);
     let seed = rng::collection_seed(settings.seed, task);
@@ -840,5 +446,5 @@ fn truncate_progress(path: &Path, epoch: u64) -> Result<(), CollectError> {
             kept.push('\n');
         }
     }
-    crate::run::write_atomic(path, kept.as_bytes()).map_err(|e| state_io(path, e))
+    crate::fsio::write_atomic(path, kept.as_bytes()).map_err(|e| state_io(path, e))
 }

@@ -10,44 +10,22 @@
 //! jobs' logs and outputs.
 
 pub mod estimate;
+mod file;
 pub mod local;
 pub mod slurm;
+mod state;
+
+use file::parse_adaptation;
+pub use file::GridFile;
+pub use state::{
+    process_alive, status, CHILD_MARK, EXIT_MARK, LOG_MARK, PID_MARK, RUN_MARK, SLURM_MARK,
+};
 
 use crate::adapt::{AdaptFile, Mode};
 use crate::env::MetaEnv;
-use crate::eval::EvalFile;
 use crate::method::Method;
 use crate::run::{Checkpoint, RunError, RunPaths, TrainSettings};
-use serde::Deserialize;
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-
-/// A grid file.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GridFile {
-    /// Output root (relative to the working directory): `data/`, `runs/`, `reports/` and
-    /// `logs/` go under it.
-    pub root: PathBuf,
-    /// A profile of `assets/profiles/`.
-    pub profile: String,
-    pub envs: Vec<String>,
-    /// Methods of `assets/methods/`.
-    pub methods: Vec<String>,
-    pub seeds: Vec<u64>,
-    /// Per method its adaptations: a mode (`sids`, `ts`, `avg`, `oracle`, `idaq`), `-notrunc`
-    /// for the bank modes without truncation, `@unseen` for the env's unseen tasks (skipped on
-    /// envs without any). A method not listed gets each of its modes once on the training
-    /// tasks.
-    #[serde(default)]
-    pub adapt: BTreeMap<String, Vec<String>>,
-    /// Method variants the grid defines, usable in `methods` and `adapt`: per name its
-    /// `base` method and the algorithm sections it overrides (`encoder = { alpha_cc = 0.01 }`).
-    /// The grid writes each as a method file under `<root>/methods/`, and the runs are named
-    /// after it.
-    #[serde(default)]
-    pub variants: BTreeMap<String, toml::Table>,
-}
 
 /// What a grid error names: the grid file and the key.
 #[derive(Debug, thiserror::Error)]
@@ -64,16 +42,7 @@ pub enum GridError {
     Io { path: PathBuf, message: String },
 }
 
-/// Whether `name` can be one path component under a grid's root: letters, digits, `-`, `_`,
-/// `.`, not empty and not starting with `.` (so neither `..` nor a hidden file).
-fn safe_name(name: &str) -> bool {
-    !name.is_empty()
-        && !name.starts_with('.')
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
-}
-
+/// A grid error naming `key` of the grid file `path`.
 pub(crate) fn invalid(path: &Path, key: &str, message: impl Into<String>) -> GridError {
     GridError::Invalid {
         path: path.to_path_buf(),
@@ -199,170 +168,6 @@ pub enum JobState {
     /// Its log has no exit line and nothing is running it (an interrupted run).
     Interrupted,
     Pending,
-}
-
-impl GridFile {
-    /// Reads and checks a grid file (names of envs, methods, the profile, the modes).
-    pub fn load(path: &Path) -> Result<GridFile, GridError> {
-        let grid: GridFile =
-            crate::config::load_toml(path).map_err(|e| invalid(path, "grid", e.to_string()))?;
-        for (key, empty) in [
-            ("envs", grid.envs.is_empty()),
-            ("methods", grid.methods.is_empty()),
-            ("seeds", grid.seeds.is_empty()),
-        ] {
-            if empty {
-                return Err(invalid(path, key, "needs at least one entry"));
-            }
-        }
-        // Names become directory and file names under the root: none may leave it.
-        let names = grid
-            .envs
-            .iter()
-            .map(|n| ("envs", n))
-            .chain(grid.methods.iter().map(|n| ("methods", n)))
-            .chain(grid.variants.keys().map(|n| ("variants", n)))
-            .chain(std::iter::once(("profile", &grid.profile)));
-        for (key, name) in names {
-            if !safe_name(name) {
-                return Err(invalid(
-                    path,
-                    key,
-                    format!("`{name}` is not a name: use letters, digits, `-`, `_` and `.`, not starting with `.`"),
-                ));
-            }
-        }
-        crate::config::Profile::load(&grid.profile)
-            .map_err(|e| invalid(path, "profile", e.to_string()))?;
-        for env in &grid.envs {
-            MetaEnv::load(env).map_err(|e| invalid(path, "envs", e.to_string()))?;
-        }
-        let assets = crate::config::toml_stems(&crate::config::assets_dir().join("methods"))
-            .map_err(|e| invalid(path, "variants", e.to_string()))?;
-        for name in grid.variants.keys() {
-            let key = format!("variants.{name}");
-            if assets.contains(name) {
-                return Err(invalid(
-                    path,
-                    &key,
-                    "is a method of assets/methods: give the variant another name",
-                ));
-            }
-            grid.variant_text(name)
-                .map_err(|m| invalid(path, &key, m))?;
-        }
-        for method in &grid.methods {
-            let base = match grid.variants.get(method) {
-                Some(_) => grid.variant_base(method).expect("checked above"),
-                None => method.as_str(),
-            };
-            let m = Method::load(base).map_err(|e| invalid(path, "methods", e.to_string()))?;
-            for entry in grid.adapt.get(method).into_iter().flatten() {
-                let (mode, truncate, _) = parse_adaptation(entry)
-                    .map_err(|e| invalid(path, &format!("adapt.{method}"), e))?;
-                if !m.spec.modes.contains(&mode) {
-                    return Err(invalid(
-                        path,
-                        &format!("adapt.{method}"),
-                        format!("method `{method}` does not adapt with `{}`", mode.name()),
-                    ));
-                }
-                if !truncate && !mode.uses_bank() {
-                    return Err(invalid(
-                        path,
-                        &format!("adapt.{method}"),
-                        format!("`-notrunc` applies to sids and avg, not `{entry}`"),
-                    ));
-                }
-            }
-        }
-        if let Some(other) = grid.adapt.keys().find(|k| !grid.methods.contains(k)) {
-            return Err(invalid(
-                path,
-                &format!("adapt.{other}"),
-                "is not one of the grid's methods",
-            ));
-        }
-        Ok(grid)
-    }
-
-    /// A variant's base method, when its table names one.
-    fn variant_base(&self, name: &str) -> Option<&str> {
-        self.variants.get(name)?.get("base")?.as_str()
-    }
-
-    /// The method file text of variant `name`.
-    fn variant_text(&self, name: &str) -> Result<String, String> {
-        let table = &self.variants[name];
-        let base = self
-            .variant_base(name)
-            .ok_or("needs `base = \"<method>\"`, the method it varies")?;
-        let mut overrides = table.clone();
-        overrides.remove("base");
-        Method::variant_text(base, &overrides)
-    }
-
-    /// Where variant `name`'s method file goes.
-    pub fn variant_file(&self, name: &str) -> PathBuf {
-        self.root.join("methods").join(format!("{name}.toml"))
-    }
-
-    /// What `train --method` gets for one of the grid's methods: its name, or a variant's file.
-    pub fn method_arg(&self, method: &str) -> String {
-        match self.variants.contains_key(method) {
-            true => self.variant_file(method).display().to_string(),
-            false => method.to_string(),
-        }
-    }
-
-    /// Every variant's method file and its text.
-    fn variant_files(&self, grid_path: &Path) -> Result<Vec<(PathBuf, String)>, GridError> {
-        self.variants
-            .keys()
-            .map(|name| {
-                let text = self
-                    .variant_text(name)
-                    .map_err(|m| invalid(grid_path, &format!("variants.{name}"), m))?;
-                Ok((self.variant_file(name), text))
-            })
-            .collect()
-    }
-
-    /// Where an env's datasets go.
-    pub fn data_dir(&self, env: &str) -> PathBuf {
-        self.root.join("data").join(&self.profile).join(env)
-    }
-
-    /// A run directory.
-    pub fn run_dir(&self, env: &str, method: &str, seed: u64) -> PathBuf {
-        self.root
-            .join("runs")
-            .join(&self.profile)
-            .join(env)
-            .join(method)
-            .join(format!("seed{seed}"))
-    }
-
-    /// Where the job logs go.
-    pub fn log_dir(&self) -> PathBuf {
-        self.root.join("logs")
-    }
-}
-
-/// `mode[-notrunc][@unseen]` -> (mode, truncate, unseen).
-fn parse_adaptation(entry: &str) -> Result<(Mode, bool, bool), String> {
-    let (rest, unseen) = match entry.strip_suffix("@unseen") {
-        Some(r) => (r, true),
-        None => (entry, false),
-    };
-    let (name, truncate) = match rest.strip_suffix("-notrunc") {
-        Some(r) => (r, false),
-        None => (rest, true),
-    };
-    let mode = <Mode as clap::ValueEnum>::from_str(name, false).map_err(|_| {
-        format!("`{entry}`: not mode[-notrunc][@unseen] with mode sids, ts, avg, oracle or idaq")
-    })?;
-    Ok((mode, truncate, unseen))
 }
 
 fn strings(items: &[&str]) -> Vec<String> {
@@ -601,10 +406,6 @@ fn report_job(id: &str, runs: &[PathBuf], out: &Path, deps: Vec<usize>, inputs: 
     }
 }
 
-fn modified(path: &Path) -> Option<std::time::SystemTime> {
-    std::fs::metadata(path).and_then(|m| m.modified()).ok()
-}
-
 impl Plan {
     /// The settings of grid method `method`'s train job for `seed` (a variant's from its text:
     /// planning needs no file written).
@@ -630,76 +431,9 @@ impl Plan {
                 message: e.to_string(),
             };
             std::fs::create_dir_all(file.parent().expect("under the root")).map_err(io)?;
-            crate::run::write_atomic(file, text.as_bytes()).map_err(io)?;
+            crate::fsio::write_atomic(file, text.as_bytes()).map_err(io)?;
         }
         Ok(())
-    }
-
-    /// Whether job `i`'s outputs are complete (then running it again changes nothing).
-    pub fn is_done(&self, i: usize) -> bool {
-        self.complete(i, &|d| self.is_done(d))
-    }
-
-    /// [`Plan::is_done`] of every job, each checked once (dependencies first, so a per-task
-    /// job reuses its datasets' answers and reads the datasets only when they are complete).
-    pub fn done(&self) -> Vec<bool> {
-        let mut done = Vec::with_capacity(self.jobs.len());
-        for i in 0..self.jobs.len() {
-            let complete = self.complete(i, &|d| done[d]);
-            done.push(complete);
-        }
-        done
-    }
-
-    /// Whether job `i`'s outputs are complete, `deps_done` answering for its dependencies.
-    fn complete(&self, i: usize, deps_done: &dyn Fn(usize) -> bool) -> bool {
-        match &self.jobs[i].done {
-            // Done means verified: the dataset reads back whole (its checksum) and the
-            // collection that wrote it says it finished.
-            Done::Dataset(file) => {
-                file.is_file() && crate::collect::finished(file) && crate::data::read(file).is_ok()
-            }
-            Done::PerTask { env, data, seed } => {
-                let datasets_done = self.jobs[i].deps.iter().all(|&d| deps_done(d));
-                datasets_done && self.per_task_done(env, data, *seed)
-            }
-            Done::Run { dir, epochs } => {
-                let paths = RunPaths { root: dir.clone() };
-                !paths.failed().exists()
-                    && crate::run::read_json::<EvalFile>(&paths.eval(), "")
-                        .is_ok_and(|e| e.latest.epoch >= *epochs)
-                    && crate::nn::checkpoint::load(&paths.policy(Checkpoint::Final)).is_ok()
-            }
-            Done::File(file) => crate::run::read_json::<AdaptFile>(file, "").is_ok(),
-            Done::Report { out, inputs } => {
-                let Some(table) = modified(&out.join("table.md")) else {
-                    return false;
-                };
-                inputs
-                    .iter()
-                    .all(|input| modified(input).is_some_and(|t| t <= table))
-            }
-        }
-    }
-
-    fn per_task_done(&self, env: &str, data: &Path, seed: u64) -> bool {
-        let Ok(meta) = MetaEnv::load(env) else {
-            return false;
-        };
-        let request = crate::train::TrainRequest {
-            meta: &meta,
-            data,
-            profile: &self.grid.profile,
-            method: "costa",
-            seed,
-            out: data,
-            per_task_dir: None,
-            precision: None,
-            tasks: &[],
-            init_from: None,
-            set: &crate::config::CommandLineSettings::default(),
-        };
-        crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
     }
 
     /// The log file of job `i`.
@@ -718,106 +452,4 @@ impl Plan {
         }
         line
     }
-
-    /// The state of job `i` from whether its outputs are `done` and from its log.
-    fn state(&self, i: usize, done: bool) -> JobState {
-        if done {
-            return JobState::Done;
-        }
-        let Ok(text) = std::fs::read_to_string(self.log(i)) else {
-            return JobState::Pending;
-        };
-        // Only the last run counts (a log keeps every run of its job).
-        let lines: Vec<&str> = text.lines().collect();
-        let start = lines
-            .iter()
-            .rposition(|l| l.starts_with(RUN_MARK))
-            .unwrap_or(0);
-        let last_run = &lines[start..];
-        let marked = |mark: &str| last_run.iter().rev().find_map(|l| l.strip_prefix(mark));
-        let last_line = last_run
-            .iter()
-            .rev()
-            .find(|l| !l.starts_with(LOG_MARK))
-            .map_or(String::new(), |l| l.trim().to_string());
-        match marked(EXIT_MARK).map(str::trim) {
-            Some("0") => JobState::Failed {
-                status: "0, but its outputs are incomplete".into(),
-                last_line,
-            },
-            Some(status) => JobState::Failed {
-                status: status.to_string(),
-                last_line,
-            },
-            None => {
-                let alive = match marked(SLURM_MARK) {
-                    // On a cluster the process may be on another node: ask Slurm.
-                    Some(job) => slurm_job_alive(job.trim()),
-                    // The runner, or the job's own process (it may outlive a runner killed
-                    // before it could stop it, and holds the job's output locks).
-                    None => [PID_MARK, CHILD_MARK].iter().any(|&mark| {
-                        marked(mark)
-                            .and_then(|p| p.trim().parse::<u32>().ok())
-                            .is_some_and(process_alive)
-                    }),
-                };
-                if alive {
-                    JobState::Running
-                } else {
-                    JobState::Interrupted
-                }
-            }
-        }
-    }
-
-    /// Jobs per stage, and how many of them are `done` (from [`Plan::done`]).
-    pub fn counts(&self, done: &[bool]) -> Vec<(Stage, usize, usize)> {
-        Stage::ALL
-            .iter()
-            .map(|&stage| {
-                let of = || (0..self.jobs.len()).filter(|&i| self.jobs[i].stage == stage);
-                (stage, of().count(), of().filter(|&i| done[i]).count())
-            })
-            .collect()
-    }
-}
-
-/// Every line the grid writes into a job's log starts with this.
-pub const LOG_MARK: &str = "grid: ";
-/// The line that names the process running a job: `grid: pid <pid>`.
-pub const PID_MARK: &str = "grid: pid ";
-/// The line that names a job's own process, started by `grid run`: `grid: child <pid>`.
-pub const CHILD_MARK: &str = "grid: child ";
-/// The line written when a job ends: `grid: exit <status>`.
-pub const EXIT_MARK: &str = "grid: exit ";
-/// The line that names the Slurm job running a job: `grid: slurm <array job>_<task>`.
-pub const SLURM_MARK: &str = "grid: slurm ";
-/// The line that starts each run of a job: `grid: run <command line>`.
-pub const RUN_MARK: &str = "grid: run ";
-
-/// Whether process `pid` exists and has not ended: a zombie (ended, not yet reaped by its
-/// parent, which for an orphan may never happen in a container) counts as ended.
-pub fn process_alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|stat| {
-        // The state follows the command name, which is in parentheses and may hold blanks.
-        let state = stat.rsplit(')').next().unwrap_or("").trim_start();
-        !state.starts_with('Z') && !state.starts_with('X')
-    })
-}
-
-/// Whether Slurm still knows the job `id` as pending or running (`squeue` prints its state);
-/// without `squeue`, or when it has forgotten the job, it is not alive.
-fn slurm_job_alive(id: &str) -> bool {
-    std::process::Command::new("squeue")
-        .args(["-h", "-o", "%T", "-j", id])
-        .output()
-        .is_ok_and(|out| out.status.success() && !out.stdout.trim_ascii().is_empty())
-}
-
-/// The states of every job of `plan`.
-pub fn status(plan: &Plan) -> Vec<JobState> {
-    let done = plan.done();
-    (0..plan.jobs.len())
-        .map(|i| plan.state(i, done[i]))
-        .collect()
 }

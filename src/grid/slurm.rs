@@ -111,7 +111,7 @@ pub fn write_scripts(
         }
         let path = dir.join(format!("{}.sbatch", stage.name()));
         let text = script(plan, stage, &jobs, options, bin_dir, work_dir, &slurm_logs);
-        crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))?;
+        crate::fsio::write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))?;
         scripts.push(StageScript { stage, path, jobs });
     }
     Ok(scripts)

@@ -428,7 +428,7 @@ pub fn write(
     let (mut tables, mut plots) = (Vec::new(), Vec::new());
     let mut table = |name: &str, text: String| -> Result<(), RunError> {
         let path = out.join(name);
-        crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
+        crate::fsio::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
         tables.push(path);
         Ok(())
     };

@@ -188,7 +188,7 @@ impl TsneStudy {
             ("separation.csv", self.separation_csv()),
         ] {
             let path = out.join(name);
-            crate::run::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
+            crate::fsio::write_atomic(&path, text.as_bytes()).map_err(|e| run_error(&path, e))?;
             written.push(path);
         }
         let spec = crate::env::spec::EnvSpec::load(&self.env)?;

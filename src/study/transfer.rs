@@ -5,9 +5,10 @@
 //! mean and standard error over seeds.
 
 use crate::eval::EvalFile;
+use crate::fsio::read_json;
 use crate::report::studies::{csv_figures, OverSeeds};
 use crate::report::{method_label, read_curve};
-use crate::run::{read_json, run_error, RunError, RunPaths, TrainSettings};
+use crate::run::{run_error, RunError, RunPaths, TrainSettings};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -118,7 +119,7 @@ pub fn write_transfer(
     use crate::report::plot::{self, LinePanel};
     std::fs::create_dir_all(out).map_err(|e| run_error(out, e))?;
     let csv = out.join("transfer.csv");
-    crate::run::write_atomic(&csv, transfer_csv(curves).as_bytes())
+    crate::fsio::write_atomic(&csv, transfer_csv(curves).as_bytes())
         .map_err(|e| run_error(&csv, e))?;
     let series = |f: fn(&(usize, OverSeeds, OverSeeds)) -> OverSeeds| {
         curves

@@ -21,12 +21,11 @@ pub use per_task::{TaskFigures, TaskModels};
 
 use crate::data::{self, Transitions};
 use crate::env::MetaEnv;
+use crate::fsio::{self, OutputLock};
 use crate::method::EncoderKind;
 use crate::nn::checkpoint;
 use crate::rng::{derived_rng, purpose};
-use crate::run::{
-    self, run_error, OutputLock, PerTaskPaths, RunContext, RunError, RunPaths, TrainSettings,
-};
+use crate::run::{run_error, PerTaskPaths, RunContext, RunError, RunPaths, TrainSettings};
 use std::path::Path;
 use std::time::Instant;
 
@@ -183,7 +182,7 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let (datasets, checksums) = load_datasets(meta, data_dir, &env_tasks)?;
     check_batches(&settings, &datasets, data_dir, &env_tasks)?;
     settings.run.dataset_sizes = datasets.iter().map(Transitions::len).collect();
-    settings.run.per_task_key = run::per_task_key(&settings, &checksums);
+    settings.run.per_task_key = crate::run::per_task_key(&settings, &checksums);
     let per_task_parent = request
         .per_task_dir
         .map_or_else(|| data_dir.join("per-task"), Path::to_path_buf);
@@ -318,7 +317,7 @@ pub fn train(request: &TrainRequest, threads: usize) -> Result<TrainReport, RunE
         .encoder();
         if from.is_file() && !paths.encoder().is_file() {
             let bytes = std::fs::read(&from).map_err(|e| run_error(&from, e))?;
-            run::write_atomic(&paths.encoder(), &bytes)
+            fsio::write_atomic(&paths.encoder(), &bytes)
                 .map_err(|e| run_error(&paths.encoder(), e))?;
         }
     }

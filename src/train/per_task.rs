@@ -6,13 +6,11 @@ use crate::algo::cost_model::{self, CostModel, CostModelEpoch};
 use crate::algo::cpq::OodThreshold;
 use crate::algo::cvae::{self, Cvae, CvaeEpoch, KlFigures, OodDetector, OodScore, ScoreFigures};
 use crate::data::Transitions;
+use crate::fsio::{read_json, write_atomic, write_json, OutputLock};
 use crate::nn::checkpoint;
 use crate::progress::{CsvRow, StageBar};
 use crate::rng::{derived_rng, purpose};
-use crate::run::{
-    read_json, run_error, write_atomic, write_json, OutputLock, PerTaskPaths, RunError,
-    TrainSettings,
-};
+use crate::run::{run_error, PerTaskPaths, RunError, TrainSettings};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 

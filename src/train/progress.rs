@@ -1,8 +1,9 @@
 //! Resumable CSV learning curves of the training stages; their progress display is
 //! [`crate::progress::StageBar`].
 
+use crate::fsio::write_atomic;
 pub use crate::progress::CsvRow;
-use crate::run::{run_error, write_atomic, RunError};
+use crate::run::{run_error, RunError};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
