@@ -88,7 +88,7 @@ fn two_collections_into_one_output_do_not_duplicate_transitions() {
 #[test]
 fn a_run_directory_in_use_is_refused_naming_the_holder() {
     let dir = temp_dir("robust-lock").join("run");
-    let _held = costa::run::OutputLock::acquire(&dir, "train", "test").unwrap();
+    let _held = costa::fsio::OutputLock::acquire(&dir, "train", "test").unwrap();
     let out = train(None, &dir, &[]);
     let pid = std::process::id().to_string();
     one_line_error(&out, &["in use by another train", &pid]);
