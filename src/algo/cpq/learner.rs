@@ -105,6 +105,40 @@ struct Optimisers {
     alpha: Adam,
 }
 
+impl Optimisers {
+    /// The names their states are saved under, in the order of [`Optimisers::each_mut`].
+    const NAMES: [&'static str; 5] = [
+        "actor.adam",
+        "reward0.adam",
+        "reward1.adam",
+        "cost.adam",
+        "alpha.adam",
+    ];
+
+    /// Each optimiser, in the order of [`Optimisers::NAMES`].
+    fn each_mut(&mut self) -> [&mut Adam; 5] {
+        let [reward0, reward1] = &mut self.reward;
+        [
+            &mut self.actor,
+            reward0,
+            reward1,
+            &mut self.cost,
+            &mut self.alpha,
+        ]
+    }
+
+    /// Each optimiser, in the order of [`Optimisers::NAMES`].
+    fn each(&self) -> [&Adam; 5] {
+        [
+            &self.actor,
+            &self.reward[0],
+            &self.reward[1],
+            &self.cost,
+            &self.alpha,
+        ]
+    }
+}
+
 /// The CPQ learner: actor, two reward critics, a cost critic, their targets, optimisers and
 /// the entropy temperature. The frozen CVAE of the batch's task comes with each update.
 pub struct CpqLearner {
@@ -521,14 +555,7 @@ impl CpqLearner {
             .into_iter()
             .map(|(n, v)| (n, v.as_tensor().clone()))
             .collect();
-        let o = &self.optimisers;
-        for (name, opt) in [
-            ("actor.adam", &o.actor),
-            ("reward0.adam", &o.reward[0]),
-            ("reward1.adam", &o.reward[1]),
-            ("cost.adam", &o.cost),
-            ("alpha.adam", &o.alpha),
-        ] {
+        for (name, opt) in Optimisers::NAMES.iter().zip(self.optimisers.each()) {
             out.extend(opt.state(name)?);
         }
         Ok(out)
@@ -551,19 +578,7 @@ impl CpqLearner {
         tensors: &std::collections::HashMap<String, Tensor>,
     ) -> std::result::Result<(), crate::nn::checkpoint::CheckpointError> {
         crate::nn::checkpoint::restore(path, tensors, &self.named_vars())?;
-        let Optimisers {
-            actor,
-            reward: [reward0, reward1],
-            cost,
-            alpha,
-        } = &mut self.optimisers;
-        for (name, opt) in [
-            ("actor.adam", actor),
-            ("reward0.adam", reward0),
-            ("reward1.adam", reward1),
-            ("cost.adam", cost),
-            ("alpha.adam", alpha),
-        ] {
+        for (name, opt) in Optimisers::NAMES.iter().zip(self.optimisers.each_mut()) {
             opt.restore(name, tensors)
                 .ok_or_else(|| crate::nn::checkpoint::CheckpointError {
                     path: path.to_path_buf(),
