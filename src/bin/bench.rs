@@ -43,6 +43,17 @@ enum Command {
         /// sizes, batch, OOD samples), as `train --profile` does.
         #[arg(long, default_value = "paper")]
         profile: String,
+        /// Rows of the update's batch, instead of the profile's `cpq.batch_size` (the demo: 256).
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        batch: Option<usize>,
+        /// Hidden widths of the actor and the critics, instead of the profile's `cpq.hidden`
+        /// (the demo: 256,256).
+        #[arg(long, value_delimiter = ',', value_parser = costa::config::parse_positive)]
+        hidden: Option<Vec<usize>>,
+        /// Policy samples per state for the OOD and CQL terms, instead of the profile's
+        /// `cpq.ood_samples` (the demo: 4).
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        ood_samples: Option<usize>,
         /// Methods (assets/methods/), measured back to back: each update embeds a context of
         /// the method's size with its encoder, in the update's graph for CORRO and PEARL
         /// (their encoder's step included), as a constant otherwise.
@@ -128,13 +139,23 @@ fn main() -> ExitCode {
             updates,
             sizes,
             profile,
+            batch,
+            hidden,
+            ood_samples,
             method,
             precision,
-        } => method.iter().try_for_each(|m| {
-            precision
-                .iter()
-                .try_for_each(|&p| bench_cpq(threads, updates, sizes, &profile, m, p))
-        }),
+        } => {
+            let shape = CpqShape {
+                batch,
+                hidden,
+                ood_samples,
+            };
+            method.iter().try_for_each(|m| {
+                precision
+                    .iter()
+                    .try_for_each(|&p| bench_cpq(threads, updates, sizes, &profile, &shape, m, p))
+            })
+        }
         Command::Encoder {
             threads,
             steps,
@@ -470,11 +491,19 @@ fn bench_encoder(
     Ok(())
 }
 
+/// The update's sizes that `bench cpq` sets over the profile's (none: the profile's).
+struct CpqShape {
+    batch: Option<usize>,
+    hidden: Option<Vec<usize>>,
+    ood_samples: Option<usize>,
+}
+
 fn bench_cpq(
     threads: usize,
     updates: usize,
     sizes: Sizes,
     profile: &str,
+    shape: &CpqShape,
     method: &str,
     precision: Precision,
 ) -> candle_core::Result<()> {
@@ -486,6 +515,15 @@ fn bench_cpq(
     let mut settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
         .map_err(|e| msg(e.to_string()))?;
     settings.resolve_precision(Some(precision));
+    if let Some(batch) = shape.batch {
+        settings.cpq.batch_size = batch;
+    }
+    if let Some(hidden) = &shape.hidden {
+        settings.cpq.hidden = hidden.clone();
+    }
+    if let Some(samples) = shape.ood_samples {
+        settings.cpq.ood_samples = samples;
+    }
     let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
         .map_err(|e| msg(e.to_string()))?;
     let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);
@@ -493,6 +531,7 @@ fn bench_cpq(
     let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
     let latent = encoder.latent();
     let batch_size = config.batch_size;
+    let (hidden, ood_samples) = (config.hidden.clone(), config.ood_samples);
     let mut rng = derived_rng(0, 0, 0);
     let cvae = table_test(
         Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?,
@@ -601,7 +640,7 @@ fn bench_cpq(
         seconds += clock.elapsed().as_secs_f64();
     }
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} precision={} {:.2} updates/s",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s",
         precision_used.name(),
         updates as f64 / seconds
     );
