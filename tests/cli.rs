@@ -1,4 +1,4 @@
-//! The `envs` command lines that later tests and scripts rely on.
+//! The command lines of `envs` and `bench` that later tests and scripts rely on.
 
 mod common;
 
@@ -362,4 +362,27 @@ fn a_model_that_fails_to_load_gives_mujocos_message() {
         err.contains("gear"),
         "MuJoCo's own text names the attribute: {err}"
     );
+}
+
+/// `bench cpq`'s sizes reach the update: a tiny one runs at the batch, widths and OOD samples
+/// given (printed in its line), and a zero width is refused naming the flag.
+#[test]
+fn bench_cpq_runs_at_the_batch_widths_and_ood_samples_it_is_given() {
+    let bench = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_bench"))
+            .args(["cpq", "--sizes", "cheetah-walk", "--updates", "1"])
+            .args(args)
+            .output()
+            .expect("bench runs")
+    };
+    let out = bench(&["--batch", "8", "--hidden", "16,16", "--ood-samples", "2"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let line = text(&out.stdout);
+    assert!(
+        line.contains("batch=8 hidden=[16, 16] ood=2 "),
+        "the sizes given are not the sizes run: {line}"
+    );
+    let out = bench(&["--hidden", "16,0"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("--hidden"), "{}", text(&out.stderr));
 }
