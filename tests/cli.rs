@@ -384,5 +384,9 @@ fn bench_cpq_runs_at_the_batch_widths_and_ood_samples_it_is_given() {
     );
     let out = bench(&["--hidden", "16,0"]);
     assert!(!out.status.success());
-    assert!(text(&out.stderr).contains("--hidden"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("--hidden"),
+        "{}",
+        text(&out.stderr)
+    );
 }
