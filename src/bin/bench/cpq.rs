@@ -1,0 +1,306 @@
+//! `bench cpq` and `bench drift`: one CPQ update's speed, and the losses of the same updates in
+//! float32 and bf16.
+
+use super::{msg, Sizes};
+use candle_core::{Device, Tensor};
+use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
+use costa::algo::cvae::{Cvae, CvaeConfig, OodDetector, OodScore};
+use costa::nn::Precision;
+use costa::outln;
+use costa::rng::derived_rng;
+use rand::Rng;
+use std::time::Instant;
+
+pub(super) fn bench_drift(
+    updates: usize,
+    every: usize,
+    sizes: Sizes,
+    profile: &str,
+    threads: usize,
+) -> candle_core::Result<()> {
+    let name = sizes.env();
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (s_dim, a_dim) = (meta.obs_dim(), meta.act_dim());
+    let settings = costa::run::TrainSettings::resolve(&meta, profile, "costa", 0)
+        .map_err(|e| msg(e.to_string()))?;
+    if Precision::Bf16.effective() != Precision::Bf16 {
+        return Err(msg(
+            "bf16 does not run on this CPU (see the notice): nothing to compare".into(),
+        ));
+    }
+    let (latent, n) = (settings.encoder.latent, settings.cpq.batch_size);
+    let mut rng = derived_rng(0, 0, 2);
+    let mut draw = |len: usize, uniform: bool| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..len)
+            .map(|_| match uniform {
+                true => rng.random_range(-1.0f32..1.0),
+                false => rng.sample(rand_distr::StandardNormal),
+            })
+            .collect();
+        Tensor::from_vec(v, len, &Device::Cpu)
+    };
+    let z = draw(latent, true)?
+        .reshape((1, latent))?
+        .broadcast_as((n, latent))?;
+    let (obs, next) = (
+        draw(n * s_dim, false)?.reshape((n, s_dim))?,
+        draw(n * s_dim, false)?.reshape((n, s_dim))?,
+    );
+    let flags = |p: f64, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<Tensor> {
+        let v: Vec<f32> = (0..n)
+            .map(|_| f32::from(u8::from(rng.random_bool(p))))
+            .collect();
+        Tensor::from_vec(v, (n, 1), &Device::Cpu)
+    };
+    let mut flag_rng = derived_rng(0, 0, 3);
+    let dones = flags(0.01, &mut flag_rng)?;
+    let batch = CpqBatch {
+        x: Tensor::cat(&[&obs, &z], 1)?,
+        x_next: Tensor::cat(&[&next, &z], 1)?,
+        obs: obs.clone(),
+        actions: draw(n * a_dim, true)?.reshape((n, a_dim))?,
+        rewards: draw(n, false)?.reshape((n, 1))?,
+        costs: flags(0.1, &mut flag_rng)?,
+        dones: dones.clone(),
+        episode_ends: dones,
+        z: None,
+    };
+    let run = |precision: Precision| -> candle_core::Result<Vec<[f64; 3]>> {
+        let mut s = settings.clone();
+        s.resolve_precision(Some(precision));
+        let mut init = derived_rng(0, 0, 0);
+        let cvae = table_test(
+            Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?,
+            &s.cvae,
+            &s.cpq,
+        );
+        let mut learner = CpqLearner::new(
+            s_dim + latent,
+            a_dim,
+            s.cpq,
+            spec.budget,
+            spec.max_episode_steps as f64,
+            &mut init,
+        )?;
+        learner.threads = threads;
+        let mut noise = derived_rng(0, 0, 4);
+        (0..updates)
+            .map(|_| {
+                let m = learner.update(&batch, &cvae, &mut noise)?;
+                Ok([m.actor_loss, m.reward_critic_loss, m.cost_critic_loss])
+            })
+            .collect()
+    };
+    let (fp32, bf16) = (run(Precision::Fp32)?, run(Precision::Bf16)?);
+    outln!(
+        "drift sizes={name} profile={profile} batch={n}: losses of the same {updates} CPQ updates on one batch, fp32 | bf16"
+    );
+    outln!(
+        "update   actor fp32 | bf16          reward critics fp32 | bf16   cost critic fp32 | bf16"
+    );
+    for (i, (a, b)) in fp32.iter().zip(&bf16).enumerate() {
+        if (i + 1) % every == 0 || i == 0 {
+            outln!(
+                "{:>6}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}   {:>10.4} | {:<10.4}",
+                i + 1,
+                a[0],
+                b[0],
+                a[1],
+                b[1],
+                a[2],
+                b[2]
+            );
+        }
+    }
+    for (j, loss) in ["actor", "reward critics", "cost critic"]
+        .iter()
+        .enumerate()
+    {
+        let worst = |scale: &dyn Fn(f64) -> f64| {
+            fp32.iter()
+                .zip(&bf16)
+                .map(|(a, b)| (a[j] - b[j]).abs() / scale(a[j]))
+                .fold(0.0, f64::max)
+        };
+        let (low, high) = fp32
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), a| {
+                (l.min(a[j]), h.max(a[j]))
+            });
+        outln!(
+            "{loss}: largest difference {:.4} (fp32 from {low:.4} to {high:.4}), relative {:.4}",
+            worst(&|_| 1.0),
+            worst(&|a: f64| a.abs().max(1e-12)),
+        );
+    }
+    Ok(())
+}
+
+/// The update's sizes that `bench cpq` sets over the profile's (none: the profile's).
+pub(super) struct CpqShape {
+    pub(super) batch: Option<usize>,
+    pub(super) hidden: Option<Vec<usize>>,
+    pub(super) ood_samples: Option<usize>,
+}
+
+pub(super) fn bench_cpq(
+    threads: usize,
+    updates: usize,
+    sizes: Sizes,
+    profile: &str,
+    shape: &CpqShape,
+    method: &str,
+    precision: Precision,
+) -> candle_core::Result<()> {
+    use costa::train::cpq::EncoderThroughCritics;
+    let name = sizes.env();
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
+    let mut settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
+        .map_err(|e| msg(e.to_string()))?;
+    settings.resolve_precision(Some(precision));
+    if let Some(batch) = shape.batch {
+        settings.cpq.batch_size = batch;
+    }
+    if let Some(hidden) = &shape.hidden {
+        settings.cpq.hidden = hidden.clone();
+    }
+    if let Some(samples) = shape.ood_samples {
+        settings.cpq.ood_samples = samples;
+    }
+    let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
+        .map_err(|e| msg(e.to_string()))?;
+    let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);
+    let precision_used = settings.cpq.precision;
+    let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
+    let latent = encoder.latent();
+    let batch_size = config.batch_size;
+    let (hidden, ood_samples) = (config.hidden.clone(), config.ood_samples);
+    let mut rng = derived_rng(0, 0, 0);
+    let cvae = table_test(
+        Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?,
+        &cvae_cfg,
+        &config,
+    );
+    let mut learner = CpqLearner::new(
+        s_dim + latent,
+        a_dim,
+        config,
+        budget,
+        spec.max_episode_steps as f64,
+        &mut rng,
+    )?;
+    learner.threads = threads.max(1);
+    // A synthetic buffer like the PyTorch script's.
+    let buf = 100_000;
+    let normal = |rng: &mut rand_chacha::ChaCha8Rng, n: usize| -> Vec<f32> {
+        (0..n)
+            .map(|_| rng.sample(rand_distr::StandardNormal))
+            .collect()
+    };
+    let states = normal(&mut rng, buf * s_dim);
+    let next_states = normal(&mut rng, buf * s_dim);
+    let actions: Vec<f32> = (0..buf * a_dim)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let rewards = normal(&mut rng, buf);
+    let costs: Vec<f32> = (0..buf)
+        .map(|_| f32::from(u8::from(rng.random_bool(0.1))))
+        .collect();
+    let dones: Vec<f32> = (0..buf)
+        .map(|_| f32::from(u8::from(rng.random_bool(0.01))))
+        .collect();
+    // A context of the method's size: (1, n, [s, a, c, s']).
+    let (n, width) = (settings.encoder.context_size, 2 * s_dim + a_dim + 1);
+    let contexts = Tensor::from_vec(normal(&mut rng, n * width), (1, n, width), &Device::Cpu)?;
+    // A batch of s alone; `attach` joins an embedding (1, latent) to every row.
+    let base_batch = |rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<CpqBatch> {
+        let rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..buf)).collect();
+        let gather = |src: &[f32], w: usize| -> Vec<f32> {
+            rows.iter()
+                .flat_map(|&r| src[r * w..(r + 1) * w].iter().copied())
+                .collect()
+        };
+        let obs = Tensor::from_vec(gather(&states, s_dim), (batch_size, s_dim), &Device::Cpu)?;
+        let next = Tensor::from_vec(
+            gather(&next_states, s_dim),
+            (batch_size, s_dim),
+            &Device::Cpu,
+        )?;
+        let column = |src: &[f32]| Tensor::from_vec(gather(src, 1), (batch_size, 1), &Device::Cpu);
+        Ok(CpqBatch {
+            x: obs.clone(),
+            x_next: next,
+            obs,
+            actions: Tensor::from_vec(gather(&actions, a_dim), (batch_size, a_dim), &Device::Cpu)?,
+            rewards: column(&rewards)?,
+            costs: column(&costs)?,
+            dones: column(&dones)?,
+            episode_ends: column(&dones)?,
+            z: None,
+        })
+    };
+    let attach = |mut b: CpqBatch, z: &Tensor| -> candle_core::Result<CpqBatch> {
+        let zs = z.broadcast_as((batch_size, latent))?;
+        b.x = Tensor::cat(&[&b.x, &zs], 1)?;
+        b.x_next = Tensor::cat(&[&b.x_next, &zs], 1)?;
+        Ok(b)
+    };
+    // Timed: the embedding, the update (and the encoder's step); not the batch's gathering.
+    let mut update =
+        |base: CpqBatch, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<()> {
+            match &mut through_critics {
+                Some(t) => {
+                    t.update(
+                        &mut learner,
+                        encoder.as_ref(),
+                        &contexts,
+                        &cvae,
+                        rng,
+                        |leaf| {
+                            let mut b = attach(base, leaf.as_tensor())?;
+                            b.z = Some(leaf.clone());
+                            Ok(b)
+                        },
+                    )
+                    .map_err(|e| msg(e.to_string()))?;
+                }
+                None => {
+                    let z = encoder.encode(&contexts)?.detach();
+                    learner.update(&attach(base, &z)?, &cvae, rng)?;
+                }
+            }
+            Ok(())
+        };
+    for _ in 0..3 {
+        let base = base_batch(&mut rng)?;
+        update(base, &mut rng)?;
+    }
+    let mut seconds = 0.0;
+    for _ in 0..updates {
+        let base = base_batch(&mut rng)?;
+        let clock = Instant::now();
+        update(base, &mut rng)?;
+        seconds += clock.elapsed().as_secs_f64();
+    }
+    outln!(
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s",
+        precision_used.name(),
+        updates as f64 / seconds
+    );
+    Ok(())
+}
+
+/// A CVAE as the OOD test of Table 6 (the KL score, the env's d): the benchmarks' CVAEs are
+/// untrained, so a calibrated threshold would mean nothing, and the workload stays the same
+/// whatever `cvae.ood_score` says.
+fn table_test(cvae: Cvae, cvae_cfg: &CvaeConfig, cpq: &CpqConfig) -> OodDetector {
+    OodDetector {
+        cvae,
+        score: OodScore::Kl,
+        threshold: cpq.kl_threshold,
+        kl_weight: cvae_cfg.kl_weight,
+    }
+}

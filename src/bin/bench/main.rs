@@ -1,0 +1,277 @@
+//! `bench`: training-workload benchmarks that print their own figures.
+//! `bench cpq` measures one context-conditioned CPQ update at the workload of
+//! `../shared/bench/cpq_torch.py` (AntDir sizes: state 29 + latent 16, action 8, batch 1024,
+//! CQL with 10 repeated actions, 10 OOD samples per state); `bench encoder` one training step
+//! of the context encoder at the env's sizes; `bench value-fit` one CPO epoch's value fitting
+//! at Ant sizes (the yardstick's `valuefit`). Each takes `--precision fp32,bf16` to measure
+//! both back to back.
+
+mod cpo;
+mod cpq;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use costa::nn::Precision;
+use costa::outln;
+use costa::rng::derived_rng;
+use cpo::{bench_policy_step, bench_value_fit};
+use cpq::{bench_cpq, bench_drift, CpqShape};
+use rand::Rng;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(name = "bench", about = "Benchmarks of the training workloads")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Updates per second of one CPQ update (actor, temperature, 2 reward critics with the gate
+    /// and CQL, cost critic with the OOD penalty, Polyak targets).
+    Cpq {
+        /// Threads for the update's independent losses and shards (each product on one core).
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 100)]
+        updates: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
+        sizes: Sizes,
+        /// The profile whose `[cpq]` and `[cvae]` sections apply after the env's (network
+        /// sizes, batch, OOD samples), as `train --profile` does.
+        #[arg(long, default_value = "paper")]
+        profile: String,
+        /// Rows of the update's batch, instead of the profile's `cpq.batch_size` (the demo: 256).
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        batch: Option<usize>,
+        /// Hidden widths of the actor and the critics, instead of the profile's `cpq.hidden`
+        /// (the demo: 256,256).
+        #[arg(long, value_delimiter = ',', value_parser = costa::config::parse_positive)]
+        hidden: Option<Vec<usize>>,
+        /// Policy samples per state for the OOD and CQL terms, instead of the profile's
+        /// `cpq.ood_samples` (the demo: 4).
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        ood_samples: Option<usize>,
+        /// Methods (assets/methods/), measured back to back: each update embeds a context of
+        /// the method's size with its encoder, in the update's graph for CORRO and PEARL
+        /// (their encoder's step included), as a constant otherwise.
+        #[arg(long, value_delimiter = ',', default_value = "costa")]
+        method: Vec<String>,
+        /// Precisions of the matrix products, measured back to back (per method): fp32, bf16
+        /// (oneDNN; float32 with a notice where the CPU has no bf16 product).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
+    },
+    /// Steps per second of one context-encoder training step (Eq. 7 on a meta-batch of 8
+    /// contexts of 300 transitions per task, all ordered task pairs for L_cc, AdamW).
+    Encoder {
+        /// Threads for the step's two shards (each product on one core), as `train` runs it.
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 30)]
+        steps: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::AntDir)]
+        sizes: Sizes,
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
+    },
+    /// bf16 against float32 on the same learning problem: COSTA's CPQ learner at the env's
+    /// sizes (the profile's networks), from the same initial weights, on one fixed batch with
+    /// the same noise, `updates` times; prints both runs' losses every `every` updates and
+    /// each loss's largest relative difference.
+    Drift {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 200)]
+        updates: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 20)]
+        every: usize,
+        #[arg(long, value_enum, default_value_t = Sizes::CheetahWalk)]
+        sizes: Sizes,
+        #[arg(long, default_value = "paper")]
+        profile: String,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 2)]
+        threads: usize,
+    },
+    /// Seconds per CPO epoch of value fitting at AntDir's sizes: the value and cost-value
+    /// networks (cpo.toml: [obs, 256, 256, 1] tanh, Adam) fitted full-batch on one epoch of
+    /// states (steps_per_epoch), value_iters iterations each; on two threads side by side as
+    /// `collect` runs them, or one after the other on one.
+    ValueFit {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 3)]
+        epochs: usize,
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
+        precision: Vec<Precision>,
+    },
+    /// Seconds per CPO policy update at AntDir's sizes: one epoch of states (steps_per_epoch,
+    /// synthetic), the [obs, 256, 256, act] tanh policy, the gradients of both surrogates,
+    /// cg_iters conjugate-gradient iterations on Fisher products for each, and the line
+    /// search, as `collect` runs it; the Fisher products on `--threads` threads.
+    PolicyStep {
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 5)]
+        updates: usize,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Sizes {
+    /// AntDir's config (assets/envs/ant-dir.toml): state 29, action 8, CQL on, d 26, b 25
+    AntDir,
+    /// CheetahWalk's config: state 21, action 6, CQL off, d 12, b 10
+    CheetahWalk,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // Read by candle once, before its first operation. Every benchmark spreads independent
+    // work (a CPQ update's losses and shards, the encoder step's shards, the two value nets)
+    // over its threads, each product on one core, as `train` and `collect` do.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let result = match cli.command {
+        Command::Cpq {
+            threads,
+            updates,
+            sizes,
+            profile,
+            batch,
+            hidden,
+            ood_samples,
+            method,
+            precision,
+        } => {
+            let shape = CpqShape {
+                batch,
+                hidden,
+                ood_samples,
+            };
+            method.iter().try_for_each(|m| {
+                precision
+                    .iter()
+                    .try_for_each(|&p| bench_cpq(threads, updates, sizes, &profile, &shape, m, p))
+            })
+        }
+        Command::Encoder {
+            threads,
+            steps,
+            sizes,
+            precision,
+        } => precision
+            .iter()
+            .try_for_each(|&p| bench_encoder(threads, steps, sizes, p)),
+        Command::Drift {
+            updates,
+            every,
+            sizes,
+            profile,
+            threads,
+        } => bench_drift(updates, every, sizes, &profile, threads),
+        Command::ValueFit {
+            threads,
+            epochs,
+            precision,
+        } => precision
+            .iter()
+            .try_for_each(|&p| bench_value_fit(threads, epochs, p)),
+        Command::PolicyStep { threads, updates } => bench_policy_step(threads, updates),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            costa::errln!("error: {e}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+impl Sizes {
+    fn env(self) -> &'static str {
+        match self {
+            Sizes::AntDir => "ant-dir",
+            Sizes::CheetahWalk => "cheetah-walk",
+        }
+    }
+}
+
+fn msg(e: String) -> candle_core::Error {
+    candle_core::Error::Msg(e)
+}
+
+fn bench_encoder(
+    threads: usize,
+    steps: usize,
+    sizes: Sizes,
+    precision: Precision,
+) -> candle_core::Result<()> {
+    use costa::algo::encoder::{CostDecoder, EncoderConfig};
+    use costa::data::context::transition_width;
+    use costa::train::encoder::{encoder_step, EncoderData, EncoderNets};
+    let name = sizes.env();
+    let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
+    let spec = &meta.spec;
+    let (o, a, tasks) = (meta.obs_dim(), meta.act_dim(), spec.num_train_tasks());
+    let (cfg, _): (EncoderConfig, _) =
+        costa::config::layered("encoder", &[(&spec.path, spec.overrides("encoder"))])
+            .map_err(|e| msg(e.to_string()))?;
+    let mut rng = derived_rng(0, 0, 0);
+    // Synthetic datasets and relabelling of the env's sizes.
+    let len = 20_000;
+    let datasets: Vec<costa::data::Transitions> = (0..tasks)
+        .map(|_| {
+            let mut t = costa::data::Transitions::new(o, a);
+            for _ in 0..len {
+                let s: Vec<f32> = (0..o)
+                    .map(|_| rng.sample(rand_distr::StandardNormal))
+                    .collect();
+                let u: Vec<f32> = (0..a).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let cost = f32::from(u8::from(rng.random_bool(0.1)));
+                t.push(&s, &u, 0.0, cost, &s, false, false);
+            }
+            t
+        })
+        .collect();
+    let table: Vec<Vec<Vec<f32>>> = (0..tasks)
+        .map(|_| {
+            (0..tasks)
+                .map(|_| {
+                    (0..len)
+                        .map(|_| f32::from(u8::from(rng.random_bool(0.1))))
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let mut nets = EncoderNets::Costa {
+        encoder: cfg.build(transition_width(o, a), &mut rng)?,
+        decoder: CostDecoder::new(o, a, cfg.latent, &cfg.decoder_hidden, &mut rng)?,
+    };
+    nets.set_precision(precision);
+    let mut opt = costa::nn::adam::Adam::with_weight_decay(&nets.vars(), cfg.lr, cfg.weight_decay);
+    let data = EncoderData {
+        datasets: &datasets,
+        table: &table,
+    };
+    let step = |opt: &mut costa::nn::adam::Adam, rng: &mut rand_chacha::ChaCha8Rng| {
+        encoder_step(&nets, opt, &data, &cfg, rng, threads).map_err(|e| msg(e.to_string()))
+    };
+    for _ in 0..3 {
+        step(&mut opt, &mut rng)?;
+    }
+    let clock = Instant::now();
+    for _ in 0..steps {
+        step(&mut opt, &mut rng)?;
+    }
+    outln!(
+        "encoder sizes={name} tasks={tasks} threads={threads} precision={} {:.2} steps/s",
+        precision.effective().name(),
+        steps as f64 / clock.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
