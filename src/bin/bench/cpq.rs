@@ -5,6 +5,7 @@ use super::{msg, Sizes};
 use candle_core::{Device, Tensor};
 use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
 use costa::algo::cvae::{Cvae, CvaeConfig, OodDetector, OodScore};
+use costa::config::CommandLineSettings;
 use costa::nn::Precision;
 use costa::outln;
 use costa::rng::derived_rng;
@@ -137,19 +138,14 @@ pub(super) fn bench_drift(
     Ok(())
 }
 
-/// The update's sizes that `bench cpq` sets over the profile's (none: the profile's).
-pub(super) struct CpqShape {
-    pub(super) batch: Option<usize>,
-    pub(super) hidden: Option<Vec<usize>>,
-    pub(super) ood_samples: Option<usize>,
-}
-
+/// One CPQ update's speed at `sizes`, the profile's settings with `set` (the sizes given on the
+/// command line) over them.
 pub(super) fn bench_cpq(
     threads: usize,
     updates: usize,
     sizes: Sizes,
     profile: &str,
-    shape: &CpqShape,
+    set: &CommandLineSettings,
     method: &str,
     precision: Precision,
 ) -> candle_core::Result<()> {
@@ -158,18 +154,11 @@ pub(super) fn bench_cpq(
     let meta = costa::env::MetaEnv::load(name).map_err(|e| msg(e.to_string()))?;
     let spec = &meta.spec;
     let (s_dim, a_dim, budget) = (meta.obs_dim(), meta.act_dim(), spec.budget);
-    let mut settings = costa::run::TrainSettings::resolve(&meta, profile, method, 0)
-        .map_err(|e| msg(e.to_string()))?;
+    let method_file = costa::method::Method::load(method).map_err(|e| msg(e.to_string()))?;
+    let mut settings =
+        costa::run::TrainSettings::resolve_method(&meta, profile, &method_file, 0, set)
+            .map_err(|e| msg(e.to_string()))?;
     settings.resolve_precision(Some(precision));
-    if let Some(batch) = shape.batch {
-        settings.cpq.batch_size = batch;
-    }
-    if let Some(hidden) = &shape.hidden {
-        settings.cpq.hidden = hidden.clone();
-    }
-    if let Some(samples) = shape.ood_samples {
-        settings.cpq.ood_samples = samples;
-    }
     let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
         .map_err(|e| msg(e.to_string()))?;
     let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);

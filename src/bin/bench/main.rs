@@ -14,7 +14,7 @@ use costa::nn::Precision;
 use costa::outln;
 use costa::rng::derived_rng;
 use cpo::{bench_policy_step, bench_value_fit};
-use cpq::{bench_cpq, bench_drift, CpqShape};
+use cpq::{bench_cpq, bench_drift};
 use rand::Rng;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -147,16 +147,24 @@ fn main() -> ExitCode {
             method,
             precision,
         } => {
-            let shape = CpqShape {
-                batch,
-                hidden,
-                ood_samples,
-            };
-            method.iter().try_for_each(|m| {
-                precision
-                    .iter()
-                    .try_for_each(|&p| bench_cpq(threads, updates, sizes, &profile, &shape, m, p))
-            })
+            // The sizes as `--set` assignments, so they are checked as a run's settings are.
+            let given: Vec<String> = [
+                batch.map(|n| format!("cpq.batch_size={n}")),
+                hidden.map(|h| format!("cpq.hidden={h:?}")),
+                ood_samples.map(|n| format!("cpq.ood_samples={n}")),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            costa::config::CommandLineSettings::parse(&given, &["cpq"])
+                .map_err(|e| msg(e.to_string()))
+                .and_then(|set| {
+                    method.iter().try_for_each(|m| {
+                        precision.iter().try_for_each(|&p| {
+                            bench_cpq(threads, updates, sizes, &profile, &set, m, p)
+                        })
+                    })
+                })
         }
         Command::Encoder {
             threads,
