@@ -126,6 +126,21 @@ pub struct CollectSummary {
     pub seconds: f64,
 }
 
+impl CollectSummary {
+    /// The summary of a learner at `counters`: this session's rollout `clock` and `seconds`.
+    fn of(counters: Counters, skipped: bool, clock: RolloutClock, seconds: f64) -> Self {
+        CollectSummary {
+            skipped,
+            epochs: counters.epoch,
+            env_steps: counters.env_steps,
+            transitions: counters.transitions,
+            trajectories: counters.trajectories,
+            clock,
+            seconds,
+        }
+    }
+}
+
 /// Hooks for progress display: called after every epoch.
 pub trait Progress {
     fn epoch(&mut self, stats: &EpochStats, total_epochs: u64);
@@ -206,16 +221,12 @@ pub fn collect_task(
         }
         progress.epoch(&stats, total_epochs);
     }
-    let c = learner.counters;
-    Ok(CollectSummary {
-        skipped: false,
-        epochs: c.epoch,
-        env_steps: c.env_steps,
-        transitions: c.transitions,
-        trajectories: c.trajectories,
-        clock: session_clock,
-        seconds: start.elapsed().as_secs_f64(),
-    })
+    Ok(CollectSummary::of(
+        learner.counters,
+        false,
+        session_clock,
+        start.elapsed().as_secs_f64(),
+    ))
 }
 
 /// What a learner state must have been saved with to be resumed into this collection.
@@ -258,15 +269,8 @@ fn check_resumable(
             ),
         });
     }
-    Ok(c.finished.then(|| CollectSummary {
-        skipped: true,
-        epochs: c.epoch,
-        env_steps: c.env_steps,
-        transitions: c.transitions,
-        trajectories: c.trajectories,
-        clock: RolloutClock::default(),
-        seconds: 0.0,
-    }))
+    Ok(c.finished
+        .then(|| CollectSummary::of(c, true, RolloutClock::default(), 0.0)))
 }
 
 /// A new, empty dataset file with its attributes, and a learning curve with its header.
