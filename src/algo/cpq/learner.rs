@@ -2,7 +2,7 @@
 //! [`super::shard`]) and the same update as one graph for the tests, and its saved state.
 
 use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target};
-use super::losses::{soft_update, temperature_loss, TanhGaussianActor};
+use super::losses::{repeat_rows, soft_update, temperature_loss, TanhGaussianActor};
 use super::shard::{Loss, Shard, ShardLosses, UpdateNoise};
 use super::CpqConfig;
 use crate::algo::cvae::OodDetector;
@@ -161,12 +161,6 @@ pub struct CpqLearner {
 /// `[x, a]`, the critics' input.
 pub(super) fn critic_input(x: &Tensor, a: &Tensor) -> Result<Tensor> {
     Tensor::cat(&[x, a], D::Minus1)
-}
-
-/// `x` repeated `k` times row by row: (n, w) -> (n k, w).
-pub(super) fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (n, w) = x.dims2()?;
-    x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
 }
 
 /// The sum (1, latent) of the gradients with respect to `z` in `stores`, in their order.

@@ -48,16 +48,38 @@ impl TanhGaussianActor {
     /// `noise` (n, act) comes from the caller's seeded RNG.
     pub fn sample(&self, x: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
         let (mean, log_std) = self.distribution(x)?;
-        let u = (&mean + (log_std.exp()? * noise)?)?;
-        let action = u.tanh()?;
-        let log_prob = tanh_gaussian_log_prob(noise, &log_std, &action)?;
-        Ok((action, log_prob))
+        sample_from(&mean, &log_std, noise)
+    }
+
+    /// `k` reparameterised actions per state of `x` (n, in), detached, as (n k, act) in
+    /// [`repeat_rows`] order: the network runs once per state, not once per draw, and its mean
+    /// and log-std are repeated; `noise` (n k, act).
+    pub fn sample_repeated(&self, x: &Tensor, k: usize, noise: &Tensor) -> Result<Tensor> {
+        let (mean, log_std) = self.distribution(&x.detach())?;
+        let repeated = |t: &Tensor| repeat_rows(&t.detach(), k);
+        Ok(sample_from(&repeated(&mean)?, &repeated(&log_std)?, noise)?
+            .0
+            .detach())
     }
 
     /// The deterministic action `tanh(mean)`.
     pub fn deterministic(&self, x: &Tensor) -> Result<Tensor> {
         self.distribution(x)?.0.tanh()
     }
+}
+
+/// `x` repeated `k` times row by row: (n, w) -> (n k, w).
+pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (n, w) = x.dims2()?;
+    x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
+}
+
+/// `tanh(mean + std * noise)` and its log-densities (n), all (n, act) but the last.
+fn sample_from(mean: &Tensor, log_std: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
+    let u = (mean + (log_std.exp()? * noise)?)?;
+    let action = u.tanh()?;
+    let log_prob = tanh_gaussian_log_prob(noise, log_std, &action)?;
+    Ok((action, log_prob))
 }
 
 /// Log-density of `a = tanh(mean + std * noise)`: the Gaussian density of the pre-tanh value

@@ -5,8 +5,8 @@
 //! add up to the whole batch's: [`super::CpqLearner::reference_update`] is the same update as
 //! one graph, and the tests hold the two equal.
 
-use super::learner::{critic_input, repeat_rows, CpqBatch, CpqLearner};
-use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target};
+use super::learner::{critic_input, CpqBatch, CpqLearner};
+use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target, repeat_rows};
 use crate::algo::cvae::OodDetector;
 use crate::nn::whole::WeightGrads;
 use crate::nn::Mlp;
@@ -178,10 +178,7 @@ impl Shard {
     ) -> Result<ShardTargets> {
         let (actor, cfg, k) = (&learner.actor, &learner.config, self.k);
         // One distribution, drawn once: CQL's current-policy actions and the OOD candidates.
-        let current_actions = actor
-            .sample(&self.xr, &self.rows(&noise.current, k)?)?
-            .0
-            .detach();
+        let current_actions = actor.sample_repeated(&self.x, k, &self.rows(&noise.current, k)?)?;
         let ood_mask = ood.flags(&repeat_rows(&self.obs, k)?, &current_actions)?;
         let next_actions = actor
             .sample(&self.x_next, &self.rows(&noise.next, 1)?)?
@@ -192,10 +189,8 @@ impl Shard {
         let next_cost_value = learner.targets.cost.forward(&xa_next)?;
         let cql_actions = match &noise.cql {
             Some((uniform, next_noise)) => {
-                let next_policy = actor
-                    .sample(&repeat_rows(&self.x_next, k)?, &self.rows(next_noise, k)?)?
-                    .0
-                    .detach();
+                let next_policy =
+                    actor.sample_repeated(&self.x_next, k, &self.rows(next_noise, k)?)?;
                 Some([self.rows(uniform, k)?, current_actions.clone(), next_policy])
             }
             None => None,
