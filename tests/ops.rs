@@ -197,6 +197,134 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
     }
 }
 
+/// Rows that share their states against the same rows written out: the output and the
+/// gradients of states, weights and biases equal up to float rounding (the first layer's state
+/// part is summed once per state), for ReLU and tanh, blocks of 1 and several rows per state,
+/// float32 and (where oneDNN has one) bf16, and a frozen pass; moving actions are refused.
+#[test]
+fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
+    use costa::nn::{repeat_rows, Activation, Mlp, Precision};
+    use rand::Rng;
+    use rand_chacha::rand_core::SeedableRng;
+    let bf16 = match costa::nn::dnnl::bf16_support() {
+        Ok(()) => Precision::Bf16,
+        Err(_) => Precision::Fp32,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut random = |rows: usize, cols: usize| {
+        let v: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect();
+        Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap()
+    };
+    // (activation, precision, tolerance, states, state width, action width, rows per state)
+    let cases = [
+        (
+            Activation::Relu,
+            Precision::Fp32,
+            2e-5,
+            37,
+            29,
+            8,
+            vec![1, 10, 10, 10],
+        ),
+        (Activation::Tanh, Precision::Fp32, 2e-5, 5, 3, 2, vec![4, 1]),
+        (Activation::Relu, bf16, 3e-2, 64, 21, 6, vec![1, 4]),
+    ];
+    for (activation, precision, tolerance, n, width, act, repeats) in cases {
+        let mut net = Mlp::new(
+            &[width + act, 32, 16, 1],
+            activation,
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(n as u64),
+            DType::F32,
+        )
+        .unwrap();
+        net.precision = precision;
+        let states = Var::from_tensor(&random(n, width)).unwrap();
+        let actions: Vec<Tensor> = repeats.iter().map(|&k| random(n * k, act)).collect();
+        let blocks: Vec<(&Tensor, usize)> = actions.iter().zip(repeats.iter().copied()).collect();
+        let written_out = Tensor::cat(
+            &blocks
+                .iter()
+                .map(|(a, k)| {
+                    let s = repeat_rows(states.as_tensor(), *k).unwrap();
+                    Tensor::cat(&[&s, *a], 1).unwrap()
+                })
+                .collect::<Vec<_>>(),
+            0,
+        )
+        .unwrap();
+        let rows = written_out.dim(0).unwrap();
+        let r = random(rows, 1);
+        let what = format!("{activation:?} {precision:?} {n} states, repeats {repeats:?}");
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            assert_eq!(a.len(), b.len(), "{what}");
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+            for (x, y) in a.iter().zip(b) {
+                assert!(
+                    (x - y).abs() <= tolerance * (1.0 + scale),
+                    "{what}: {x} against {y}"
+                );
+            }
+        };
+        for train in [true, false] {
+            let run = |out: (Tensor, costa::nn::whole::WeightGrads)| {
+                let mut grads = (&out.0 * &r)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .backward()
+                    .unwrap();
+                out.1.add_into(&net.vars(), &mut grads).unwrap();
+                (flat(&out.0), grads)
+            };
+            let (plain, plain_grads) = run(net.forward_whole(&written_out, train).unwrap());
+            let (shared, shared_grads) = run(net
+                .forward_whole_shared(states.as_tensor(), &blocks, train)
+                .unwrap());
+            assert_ne!(plain, vec![0.0; rows], "{what}: a real output");
+            close(&shared, &plain, &format!("{what}: outputs"));
+            close(
+                &flat(shared_grads.get(&states).expect("a state gradient")),
+                &flat(plain_grads.get(&states).unwrap()),
+                &format!("{what}: state gradient (train {train})"),
+            );
+            for (i, var) in net.vars().iter().enumerate() {
+                match train {
+                    true => close(
+                        &flat(shared_grads.get(var).expect("a weight gradient")),
+                        &flat(plain_grads.get(var).unwrap()),
+                        &format!("{what}: gradient of var {i}"),
+                    ),
+                    false => assert!(shared_grads.get(var).is_none(), "{what}: frozen var {i}"),
+                }
+            }
+        }
+    }
+    let net = Mlp::new(
+        &[5, 8, 1],
+        Activation::Relu,
+        &mut rand_chacha::ChaCha8Rng::seed_from_u64(1),
+        DType::F32,
+    )
+    .unwrap();
+    let states = random(2, 3);
+    let moving = Var::from_tensor(&random(4, 2)).unwrap();
+    let err = net
+        .forward_whole_shared(&states, &[(moving.as_tensor(), 2)], true)
+        .err()
+        .expect("moving actions are refused")
+        .to_string();
+    assert!(err.contains("must be constants"), "{err}");
+    let err = net
+        .forward_whole_shared(&states, &[(&random(3, 2), 2)], true)
+        .err()
+        .expect("a block of the wrong length is refused")
+        .to_string();
+    assert!(err.contains("3 actions for 2 states 2 times"), "{err}");
+}
+
 /// Eq. 3's pooling as candle's graph: x (groups n, d + 1) -> (groups, d).
 fn graph_attention_pool(x: &Tensor, groups: usize) -> Tensor {
     let (rows, cols) = x.dims2().unwrap();

@@ -229,3 +229,9 @@ pub fn flat_grad(grads: &candle_core::backprop::GradStore, vars: &[Var]) -> Resu
 pub fn matrix(data: Vec<f32>, rows: usize, cols: usize) -> Result<Tensor> {
     Tensor::from_vec(data, (rows, cols), &Device::Cpu)
 }
+
+/// `x` repeated `k` times row by row: (n, w) -> (n k, w).
+pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (n, w) = x.dims2()?;
+    x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
+}

@@ -43,20 +43,68 @@ fn error(message: impl Into<String>) -> candle_core::Error {
 }
 
 /// What a layer's backward pass needs from the forward one: its input and output values, and
-/// in bf16 the rounded input and weight.
+/// in bf16 the rounded input and weight (for a first layer over shared states, the states'
+/// bits then the actions').
 struct Saved {
     outputs: Vec<Vec<f32>>,
     rounded: Vec<(Vec<u16>, Vec<u16>)>,
 }
 
+/// The first layer's second input when rows share their states ([`Mlp::forward_whole_shared`]).
+struct SharedStates {
+    /// Every row's action, blocks in order (rows, `width`), row-major.
+    actions: Vec<f32>,
+    width: usize,
+    /// Per block, its rows per state k: the block has `states * k` rows, row `r` of it pairs
+    /// state `r / k` with its action.
+    repeats: Vec<usize>,
+}
+
+impl SharedStates {
+    /// Rows in all blocks for `states` states.
+    fn rows(&self, states: usize) -> usize {
+        states * self.repeats.iter().sum::<usize>()
+    }
+
+    /// Each row's (rows, h) values `y` plus its state's (states, h) values `p`, then `act`.
+    fn add_states(&self, activation: Fused, y: &mut [f32], p: &[f32], h: usize) {
+        let mut blocks = y;
+        for &k in &self.repeats {
+            let (block, rest) = blocks.split_at_mut(p.len() * k);
+            for (rows, state) in block.chunks_exact_mut(k * h).zip(p.chunks_exact(h)) {
+                dnnl::bias_activation(activation, rows, state);
+            }
+            blocks = rest;
+        }
+    }
+
+    /// The (states, h) sums of the (rows, h) gradient `g` over each state's rows.
+    fn sum_over_states(&self, g: &[f32], states: usize, h: usize) -> Vec<f32> {
+        let mut sums = vec![0.0f32; states * h];
+        let mut blocks = g;
+        for &k in &self.repeats {
+            let (block, rest) = blocks.split_at(states * k * h);
+            for (rows, sum) in block.chunks_exact(k * h).zip(sums.chunks_exact_mut(h)) {
+                for row in rows.chunks_exact(h) {
+                    dnnl::add_assign(sum, row);
+                }
+            }
+            blocks = rest;
+        }
+        sums
+    }
+}
+
 struct Node {
-    /// Per layer: weight (in, out) and bias (out), contiguous; the last bias is the node's
-    /// second argument and is read from there.
+    /// Per layer: weight (in, out) and bias (out), contiguous (the last bias is also the
+    /// node's second argument, so that candle's graph reaches the network).
     weights: Vec<(Tensor, Tensor)>,
     activations: Vec<Fused>,
     precision: Precision,
     /// Whether the weights train (else backward forms the input's gradient only).
     train: bool,
+    /// Where the node's input is the rows' states, the actions they pair with.
+    shared: Option<SharedStates>,
     saved: Mutex<Option<Saved>>,
     grads: WeightGrads,
 }
@@ -74,6 +122,54 @@ fn product(
     }
 }
 
+/// In bf16, the bits of `values`.
+fn rounded(precision: Precision, values: &[f32]) -> Option<Vec<u16>> {
+    (precision == Precision::Bf16).then(|| dnnl::to_bf16_bits(values))
+}
+
+impl Node {
+    /// The first layer over shared states `x` (n, s): `x W_s + b` once per state, then each
+    /// row's `a W_a` plus its state's, then the activation: (rows, out).
+    fn shared_first_layer(
+        &self,
+        shared: &SharedStates,
+        x: &[f32],
+        (w, b): (&[f32], &[f32]),
+        (n, width): (usize, usize),
+        saved: &mut Saved,
+    ) -> Result<Vec<f32>> {
+        let out = b.len();
+        let (w_states, w_actions) = w.split_at(width * out);
+        let (xb, wb) = (rounded(self.precision, x), rounded(self.precision, w));
+        let ab = rounded(self.precision, &shared.actions);
+        let bits = |v: &Option<Vec<u16>>, range: std::ops::Range<usize>| {
+            v.as_ref().map(|v| v[range].to_vec())
+        };
+        let mut p = product(
+            self.precision,
+            (false, false),
+            (n, out, width),
+            (x, xb.as_deref()),
+            (w_states, bits(&wb, 0..width * out).as_deref()),
+        )?;
+        dnnl::bias_activation(Fused::Identity, &mut p, b);
+        let rows = shared.rows(n);
+        let mut y = product(
+            self.precision,
+            (false, false),
+            (rows, out, shared.width),
+            (&shared.actions, ab.as_deref()),
+            (w_actions, bits(&wb, width * out..w.len()).as_deref()),
+        )?;
+        shared.add_states(self.activations[0], &mut y, &p, out);
+        if let (Some(mut xb), Some(ab), Some(wb)) = (xb, ab, wb) {
+            xb.extend_from_slice(&ab);
+            saved.rounded.push((xb, wb));
+        }
+        Ok(y)
+    }
+}
+
 impl candle_core::CustomOp2 for Node {
     fn name(&self) -> &'static str {
         "mlp"
@@ -83,57 +179,61 @@ impl candle_core::CustomOp2 for Node {
         &self,
         s1: &CpuStorage,
         l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
+        _bias: &CpuStorage,
+        _bias_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(last_bias)) = (s1, s2) else {
+        // The second argument, the last layer's bias, is there for the graph: its values are
+        // the last of `weights`.
+        let CpuStorage::F32(x) = s1 else {
             return Err(error("inputs must be f32"));
         };
-        let (m, inputs) = l1.shape().dims2()?;
+        let (n, inputs) = l1.shape().dims2()?;
+        let m = match &self.shared {
+            Some(shared) => shared.rows(n),
+            None => n,
+        };
         let mut h = super::ops::contiguous(x, l1, "mlp node input")?.to_vec();
-        let last_bias = super::ops::contiguous(last_bias, l2, "mlp node bias")?;
-        let last = self.weights.len() - 1;
         let mut saved = Saved {
             outputs: Vec::with_capacity(self.weights.len() + 1),
             rounded: Vec::new(),
         };
         let mut width = inputs;
         for (i, (w, b)) in self.weights.iter().enumerate() {
-            let (k, n) = w.dims2()?;
-            if k != width {
-                return Err(error(format!("layer {i} takes {k} inputs, not {width}")));
+            let (k, out) = w.dims2()?;
+            let extra = match (i, &self.shared) {
+                (0, Some(shared)) => shared.width,
+                _ => 0,
+            };
+            if k != width + extra {
+                return Err(error(format!(
+                    "layer {i} takes {k} inputs, not {}",
+                    width + extra
+                )));
             }
-            let mut y = with_values(w, |w| match self.precision {
-                Precision::Bf16 => {
-                    let (xb, wb) = (dnnl::to_bf16_bits(&h), dnnl::to_bf16_bits(w));
-                    let y = product(
-                        self.precision,
-                        (false, false),
-                        (m, n, k),
-                        (&h, Some(&xb)),
-                        (w, Some(&wb)),
-                    )?;
-                    saved.rounded.push((xb, wb));
-                    Ok(y)
-                }
-                Precision::Fp32 => product(
-                    self.precision,
-                    (false, false),
-                    (m, n, k),
-                    (&h, None),
-                    (w, None),
-                ),
+            let y = with_values(w, |w| {
+                with_values(b, |b| match (i, &self.shared) {
+                    (0, Some(shared)) => {
+                        self.shared_first_layer(shared, &h, (w, b), (n, width), &mut saved)
+                    }
+                    _ => {
+                        let (xb, wb) = (rounded(self.precision, &h), rounded(self.precision, w));
+                        let mut y = product(
+                            self.precision,
+                            (false, false),
+                            (m, out, k),
+                            (&h, xb.as_deref()),
+                            (w, wb.as_deref()),
+                        )?;
+                        if let (Some(xb), Some(wb)) = (xb, wb) {
+                            saved.rounded.push((xb, wb));
+                        }
+                        dnnl::bias_activation(self.activations[i], &mut y, b);
+                        Ok(y)
+                    }
+                })
             })?;
-            if i == last {
-                dnnl::bias_activation(self.activations[i], &mut y, last_bias);
-            } else {
-                with_values(b, |b| {
-                    dnnl::bias_activation(self.activations[i], &mut y, b);
-                    Ok(())
-                })?;
-            }
             saved.outputs.push(std::mem::replace(&mut h, y));
-            width = n;
+            width = out;
         }
         let out = h.clone();
         saved.outputs.push(h);
@@ -148,13 +248,20 @@ impl candle_core::CustomOp2 for Node {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let Saved { outputs, rounded } = self
+        let Saved {
+            outputs,
+            rounded: layer_bits,
+        } = self
             .saved
             .lock()
             .expect("not poisoned")
             .take()
             .ok_or_else(|| error("backward before forward, or twice"))?;
-        let m = x.dim(0)?;
+        let n = x.dim(0)?;
+        let m = match &self.shared {
+            Some(shared) => shared.rows(n),
+            None => n,
+        };
         let layers = self.weights.len();
         let mut grads: Vec<Tensor> = Vec::with_capacity(2 * layers);
         // The gradient with respect to the current layer's output, then (in place) its
@@ -163,11 +270,11 @@ impl candle_core::CustomOp2 for Node {
         let mut dx = None;
         for i in (0..layers).rev() {
             let (w, _) = &self.weights[i];
-            let (k, n) = w.dims2()?;
-            let mut bias_grad = vec![0.0f32; n];
+            let (k, out) = w.dims2()?;
+            let mut bias_grad = vec![0.0f32; out];
             let bits = match self.precision {
                 Precision::Bf16 => {
-                    let mut bits = vec![0u16; m * n];
+                    let mut bits = vec![0u16; m * out];
                     dnnl::pre_activation_grad(
                         self.activations[i],
                         &g,
@@ -175,6 +282,10 @@ impl candle_core::CustomOp2 for Node {
                         &mut bits,
                         &mut bias_grad,
                     );
+                    // The shared first layer sums the rounded gradient over each state's rows.
+                    if i == 0 && self.shared.is_some() {
+                        g = bits.iter().map(|&b| dnnl::bf16_value(b)).collect();
+                    }
                     Some(bits)
                 }
                 Precision::Fp32 => {
@@ -187,28 +298,71 @@ impl candle_core::CustomOp2 for Node {
                     None
                 }
             };
-            let (xb, wb) = match rounded.get(i) {
+            let (xb, wb) = match layer_bits.get(i) {
                 Some((xb, wb)) => (Some(xb.as_slice()), Some(wb.as_slice())),
                 None => (None, None),
             };
+            if let (0, Some(shared)) = (i, &self.shared) {
+                let width = k - shared.width;
+                let per_state = shared.sum_over_states(&g, n, out);
+                let per_state_bits = rounded(self.precision, &per_state);
+                let (xb_states, xb_actions) = match xb {
+                    Some(xb) => {
+                        let (s, a) = xb.split_at(n * width);
+                        (Some(s), Some(a))
+                    }
+                    None => (None, None),
+                };
+                if self.train {
+                    let mut dw = product(
+                        self.precision,
+                        (true, false),
+                        (width, out, n),
+                        (&outputs[0], xb_states),
+                        (&per_state, per_state_bits.as_deref()),
+                    )?;
+                    dw.extend(product(
+                        self.precision,
+                        (true, false),
+                        (shared.width, out, m),
+                        (&shared.actions, xb_actions),
+                        (&g, bits.as_deref()),
+                    )?);
+                    grads.push(Tensor::from_vec(bias_grad, out, x.device())?);
+                    grads.push(Tensor::from_vec(dw, (k, out), x.device())?);
+                }
+                if x.track_op() {
+                    let next = with_values(w, |w| {
+                        product(
+                            self.precision,
+                            (false, true),
+                            (n, width, out),
+                            (&per_state, per_state_bits.as_deref()),
+                            (&w[..width * out], wb.map(|wb| &wb[..width * out])),
+                        )
+                    })?;
+                    dx = Some(Tensor::from_vec(next, (n, width), x.device())?);
+                }
+                continue;
+            }
             let input = &outputs[i];
             if self.train {
                 let dw = product(
                     self.precision,
                     (true, false),
-                    (k, n, m),
+                    (k, out, m),
                     (input, xb),
                     (&g, bits.as_deref()),
                 )?;
-                grads.push(Tensor::from_vec(bias_grad, n, x.device())?);
-                grads.push(Tensor::from_vec(dw, (k, n), x.device())?);
+                grads.push(Tensor::from_vec(bias_grad, out, x.device())?);
+                grads.push(Tensor::from_vec(dw, (k, out), x.device())?);
             }
             if i > 0 || x.track_op() {
                 let next = with_values(w, |w| {
                     product(
                         self.precision,
                         (false, true),
-                        (m, k, n),
+                        (m, k, out),
                         (&g, bits.as_deref()),
                         (w, wb),
                     )
@@ -235,18 +389,77 @@ impl Mlp {
     /// store (with `train` false the weights are constants, as [`Mlp::forward_frozen`]).
     /// Other networks take the layer-by-layer path, and their gradients are in the store.
     pub fn forward_whole(&self, x: &Tensor, train: bool) -> Result<(Tensor, WeightGrads)> {
-        let fused = match self.activation {
-            Activation::Relu => Some(Fused::Relu),
-            Activation::Tanh => Some(Fused::Tanh),
-            Activation::Swish => None,
+        self.whole_node(x, None, train)
+    }
+
+    /// [`Mlp::forward_whole`] of the rows `[states[r / k], actions[r]]` of blocks that share
+    /// the states (n, s): per block its actions (n k, act) and its k; the output (rows, out)
+    /// has the blocks' rows in order, as `forward_whole` of the blocks' rows concatenated
+    /// would (up to float rounding: the first layer's state part is one product per state, not
+    /// per row, added to each row's). Gradients reach the states and the weights; the actions
+    /// must be constants.
+    pub fn forward_whole_shared(
+        &self,
+        states: &Tensor,
+        blocks: &[(&Tensor, usize)],
+        train: bool,
+    ) -> Result<(Tensor, WeightGrads)> {
+        let n = states.dim(0)?;
+        for (actions, k) in blocks {
+            if actions.track_op() {
+                return Err(error("the actions of shared-state rows must be constants"));
+            }
+            if actions.dim(0)? != n * k {
+                return Err(error(format!(
+                    "a block of {} actions for {n} states {k} times",
+                    actions.dim(0)?
+                )));
+            }
+        }
+        if !self.fuses(states) {
+            let rows = blocks
+                .iter()
+                .map(|(a, k)| {
+                    let repeated = super::repeat_rows(states, *k)?;
+                    Tensor::cat(&[&repeated, *a], candle_core::D::Minus1)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            return self.forward_whole(&Tensor::cat(&rows, 0)?, train);
+        }
+        let actions = Tensor::cat(&blocks.iter().map(|(a, _)| *a).collect::<Vec<_>>(), 0)?;
+        let shared = SharedStates {
+            width: actions.dim(1)?,
+            actions: actions.flatten_all()?.to_vec1::<f32>()?,
+            repeats: blocks.iter().map(|(_, k)| *k).collect(),
         };
+        self.whole_node(states, Some(shared), train)
+    }
+
+    /// Whether [`Mlp::forward_whole`] takes `x` in one node: a fused activation (ReLU, tanh)
+    /// and float32 rows (n, in).
+    fn fuses(&self, x: &Tensor) -> bool {
+        self.activation != Activation::Swish
+            && x.rank() == 2
+            && x.dtype() == candle_core::DType::F32
+    }
+
+    fn whole_node(
+        &self,
+        x: &Tensor,
+        shared: Option<SharedStates>,
+        train: bool,
+    ) -> Result<(Tensor, WeightGrads)> {
         let grads = WeightGrads::default();
-        let (Some(hidden), 2, candle_core::DType::F32) = (fused, x.rank(), x.dtype()) else {
+        if !self.fuses(x) {
             let out = match train {
                 true => self.forward(x)?,
                 false => self.forward_frozen(x)?,
             };
             return Ok((out, grads));
+        }
+        let hidden = match self.activation {
+            Activation::Tanh => Fused::Tanh,
+            _ => Fused::Relu,
         };
         let last = self.layers.len() - 1;
         let node = Node {
@@ -265,6 +478,7 @@ impl Mlp {
                 .collect(),
             precision: self.precision,
             train,
+            shared,
             saved: Mutex::new(None),
             grads: grads.clone(),
         };

@@ -2,13 +2,13 @@
 //! [`super::shard`]) and the same update as one graph for the tests, and its saved state.
 
 use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target};
-use super::losses::{repeat_rows, soft_update, temperature_loss, TanhGaussianActor};
+use super::losses::{soft_update, temperature_loss, TanhGaussianActor};
 use super::shard::{Loss, Shard, ShardLosses, UpdateNoise};
 use super::CpqConfig;
 use crate::algo::cvae::OodDetector;
 use crate::nn::adam::Adam;
 use crate::nn::parallel::{run_tasks, summed_grads, Task};
-use crate::nn::{Activation, Mlp};
+use crate::nn::{repeat_rows, Activation, Mlp};
 use candle_core::{DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 

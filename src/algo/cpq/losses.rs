@@ -3,7 +3,7 @@
 //! actor loss and the entropy-temperature loss, and Polyak averaging. Every function works on
 //! batches: rows are transitions, z is already concatenated to s by the caller.
 
-use crate::nn::{Activation, Mlp};
+use crate::nn::{repeat_rows, Activation, Mlp};
 use candle_core::{DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
 
@@ -66,12 +66,6 @@ impl TanhGaussianActor {
     pub fn deterministic(&self, x: &Tensor) -> Result<Tensor> {
         self.distribution(x)?.0.tanh()
     }
-}
-
-/// `x` repeated `k` times row by row: (n, w) -> (n k, w).
-pub fn repeat_rows(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (n, w) = x.dims2()?;
-    x.unsqueeze(1)?.broadcast_as((n, k, w))?.reshape((n * k, w))
 }
 
 /// `tanh(mean + std * noise)` and its log-densities (n), all (n, act) but the last.

@@ -6,10 +6,10 @@
 //! one graph, and the tests hold the two equal.
 
 use super::learner::{critic_input, CpqBatch, CpqLearner};
-use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target, repeat_rows};
+use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target};
 use crate::algo::cvae::OodDetector;
 use crate::nn::whole::WeightGrads;
-use crate::nn::Mlp;
+use crate::nn::{repeat_rows, Mlp};
 use candle_core::{backprop::GradStore, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
 
@@ -87,14 +87,10 @@ pub struct Shard {
     costs: Tensor,
     dones: Tensor,
     episode_ends: Tensor,
-    /// `x` with every row repeated k times (len k, obs + latent).
-    xr: Tensor,
 }
 
 /// A shard's Bellman targets and the policy samples its losses need (no gradient in any).
 pub struct ShardTargets {
-    /// `[s, z, a]` of the data (len, obs + latent + act).
-    xa_data: Tensor,
     /// Eq. 11-12's gated reward target (len, 1).
     reward_target: Tensor,
     /// The cost target of Eq. 10's undiscounted backup (len, 1).
@@ -149,7 +145,6 @@ impl Shard {
                     len,
                     share: len as f64 / n as f64,
                     k,
-                    xr: repeat_rows(&x, k)?,
                     x,
                     x_next: cut(&b.x_next)?,
                     obs: cut(&b.obs)?,
@@ -196,7 +191,6 @@ impl Shard {
             None => None,
         };
         Ok(ShardTargets {
-            xa_data: critic_input(&self.x, &self.actions)?,
             reward_target: gated_reward_target(
                 &self.rewards,
                 &self.dones,
@@ -260,15 +254,15 @@ impl Shard {
     }
 
     /// A reward critic's Bellman error to the gated target, with CQL's regulariser when it is
-    /// on; all its inputs in one pass (one product per layer).
+    /// on; all its inputs in one pass (one product per layer, the states' part of the first
+    /// once per state).
     fn reward_loss(&self, learner: &CpqLearner, q: &Mlp, t: &ShardTargets) -> Result<Loss> {
-        let mut inputs = vec![t.xa_data.clone()];
+        let k = self.k;
+        let mut blocks = vec![(&self.actions, 1)];
         if let Some(actions) = &t.cql_actions {
-            for a in actions {
-                inputs.push(critic_input(&self.xr, a)?);
-            }
+            blocks.extend(actions.iter().map(|a| (a, k)));
         }
-        let (out, weight_grads) = q.forward_whole(&Tensor::cat(&inputs, 0)?, true)?;
+        let (out, weight_grads) = q.forward_whole_shared(&self.x, &blocks, true)?;
         let (len, k) = (self.len, self.k);
         let q_data = out.narrow(0, 0, len)?;
         let mut loss = q_data.sub(&t.reward_target)?.sqr()?.mean_all()?;
@@ -288,8 +282,8 @@ impl Shard {
     fn cost_loss(&self, learner: &CpqLearner, t: &ShardTargets) -> Result<Loss> {
         let qc = &learner.critics.cost;
         let cfg = &learner.config;
-        let inputs = [&t.xa_data, &critic_input(&self.xr, &t.current_actions)?];
-        let (out, weight_grads) = qc.forward_whole(&Tensor::cat(&inputs, 0)?, true)?;
+        let blocks = [(&self.actions, 1), (&t.current_actions, self.k)];
+        let (out, weight_grads) = qc.forward_whole_shared(&self.x, &blocks, true)?;
         let (len, k) = (self.len, self.k);
         let loss = cost_critic_loss(
             &out.narrow(0, 0, len)?,
