@@ -117,16 +117,15 @@ fn bias_ops_reject_a_bias_of_the_wrong_width() {
 
 /// The whole-network node against the layer-by-layer graph: the same output and the same
 /// gradients for input, weights and biases, exactly (the same products in the same order),
-/// for ReLU and tanh, float32 and (where oneDNN has one) bf16, odd widths, a frozen pass.
+/// for ReLU and tanh, float32 and bf16, odd widths, a frozen pass. Except bf16 tanh's
+/// gradients: the node keeps a hidden layer's output as the bf16 bits the next product takes,
+/// so tanh's slope `1 - y^2` comes from the rounded output, within 2^-7 of the exact one.
 #[test]
 fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
     use costa::nn::{Activation, Mlp, Precision};
     use rand::Rng;
     use rand_chacha::rand_core::SeedableRng;
-    let bf16 = match costa::nn::dnnl::bf16_support() {
-        Ok(()) => Precision::Bf16,
-        Err(_) => Precision::Fp32,
-    };
+    let bf16 = Precision::Bf16;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     for (activation, precision, sizes, rows) in [
         (Activation::Relu, Precision::Fp32, vec![53, 64, 37, 1], 300),
@@ -178,17 +177,27 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
             weight_grads
                 .add_into(&net.vars(), &mut whole_grads)
                 .unwrap();
-            assert_eq!(
-                flat(plain_grads.get(&x).unwrap()),
+            let rounded_slope = precision == Precision::Bf16 && activation == Activation::Tanh;
+            let same = |whole: Vec<f32>, plain: Vec<f32>, what: &str| {
+                if !rounded_slope {
+                    return assert_eq!(plain, whole, "{what}");
+                }
+                let scale = plain.iter().fold(0f32, |m, v| m.max(v.abs()));
+                for (w, p) in whole.iter().zip(&plain) {
+                    assert!((w - p).abs() <= scale / 128.0, "{what}: {w} against {p}");
+                }
+            };
+            same(
                 flat(whole_grads.get(&x).unwrap()),
-                "{what}: input gradient (train {train})"
+                flat(plain_grads.get(&x).unwrap()),
+                &format!("{what}: input gradient (train {train})"),
             );
             for (i, var) in net.vars().iter().enumerate() {
                 match train {
-                    true => assert_eq!(
-                        flat(plain_grads.get(var).unwrap()),
+                    true => same(
                         flat(whole_grads.get(var).expect("a weight gradient")),
-                        "{what}: gradient of var {i}"
+                        flat(plain_grads.get(var).unwrap()),
+                        &format!("{what}: gradient of var {i}"),
                     ),
                     false => assert!(whole_grads.get(var).is_none(), "{what}: frozen var {i}"),
                 }
@@ -200,16 +209,13 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
 /// Rows that share their states against the same rows written out: the output and the
 /// gradients of states, weights and biases equal up to float rounding (the first layer's state
 /// part is summed once per state), for ReLU and tanh, blocks of 1 and several rows per state,
-/// float32 and (where oneDNN has one) bf16, and a frozen pass; moving actions are refused.
+/// float32 and bf16, and a frozen pass; moving actions are refused.
 #[test]
 fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
     use costa::nn::{repeat_rows, Activation, Mlp, Precision};
     use rand::Rng;
     use rand_chacha::rand_core::SeedableRng;
-    let bf16 = match costa::nn::dnnl::bf16_support() {
-        Ok(()) => Precision::Bf16,
-        Err(_) => Precision::Fp32,
-    };
+    let bf16 = Precision::Bf16;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let mut random = |rows: usize, cols: usize| {
         let v: Vec<f32> = (0..rows * cols)

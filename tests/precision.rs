@@ -1,26 +1,18 @@
 //! bf16 matrix products on oneDNN: rounding by hand, the product and both gradients against
 //! exact float64 references within the bound bf16 rounding allows, and the float32 fallback
 //! where oneDNN has no bf16 product (forced with `ONEDNN_MAX_CPU_ISA=AVX2`) or only an emulated
-//! one (`ONEDNN_MAX_CPU_ISA=AVX512_CORE`). The numerical tests run oneDNN's bf16 product
-//! wherever it exists, emulated or not: its rounding is the same.
+//! one (`ONEDNN_MAX_CPU_ISA=AVX512_CORE`). The numerical tests run bf16 on every CPU: on
+//! oneDNN's bf16 product where it has one (emulated or not: its rounding is the same), else on
+//! the bf16 values widened to float32 (the same products, exact in float32, and float32 sums).
 
 mod common;
 
 use candle_core::{Device, Tensor, Var};
-use costa::nn::dnnl::{bf16_bits, bf16_support, bf16_value, to_bf16_bits};
+use costa::nn::dnnl::{bf16_bits, bf16_value, to_bf16_bits};
 use costa::nn::precision::matmul;
 use costa::nn::Precision;
 use rand::Rng;
 use rand_chacha::rand_core::SeedableRng;
-
-/// bf16 where oneDNN has a bf16 product at all (on bf16 instructions or emulated), else
-/// float32: the numerics under test, whether or not a run would choose it.
-fn bf16_kernel() -> Precision {
-    match bf16_support() {
-        Ok(()) => Precision::Bf16,
-        Err(_) => Precision::Fp32,
-    }
-}
 
 #[test]
 fn rounding_to_bf16_is_to_nearest_with_ties_to_even() {
@@ -94,11 +86,6 @@ fn assert_within_bf16(got: &[f32], exact: &[f64], magnitude: &[f64], k: usize, w
 
 #[test]
 fn the_bf16_product_and_its_gradients_are_within_bf16_rounding_of_the_exact_ones() {
-    if let Err(status) = bf16_support() {
-        // Then the network runs in float32 (the fallback test below covers it); say so.
-        assert_eq!(Precision::Bf16.effective(), Precision::Fp32, "{status}");
-        return;
-    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     // (batch, inputs, outputs): the odd input widths of the envs, batch 1 and 10240.
     for (m, k, n) in [
@@ -155,7 +142,7 @@ fn the_bf16_product_and_its_gradients_are_within_bf16_rounding_of_the_exact_ones
 fn a_leading_batch_dimension_is_kept() {
     let x = Tensor::ones((2, 3, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
     let w = Tensor::ones((4, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
-    for precision in [Precision::Fp32, bf16_kernel()] {
+    for precision in [Precision::Fp32, Precision::Bf16] {
         let y = matmul(&x, &w, precision).unwrap();
         assert_eq!(y.dims(), &[2, 3, 5], "{precision:?}");
         let values: Vec<f32> = y.flatten_all().unwrap().to_vec1().unwrap();
@@ -264,14 +251,7 @@ fn the_fused_layer_equals_the_product_then_bias_and_activation() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     // bf16: the same rounded inputs, so equal up to float32 noise; float32: oneDNN's sgemm
     // against candle's gemm, which sum the products in other orders.
-    // (Where oneDNN has no bf16 product at all, as on AVX2-only CPUs, only float32 runs: the
-    // bf16 bound would be applied to float32's sums.)
-    let mut precisions = vec![(Precision::Fp32, 1e-5)];
-    if bf16_kernel() == Precision::Bf16 {
-        precisions.push((Precision::Bf16, 1e-6));
-    } else {
-        eprintln!("this CPU has no bf16 product: the fused layer's bf16 case is not run here");
-    }
+    let precisions = [(Precision::Fp32, 1e-5), (Precision::Bf16, 1e-6)];
     for (m, k, n) in [(1, 53, 37), (513, 21, 64), (64, 256, 1)] {
         for (activation, (precision, tolerance)) in [Fused::Identity, Fused::Relu, Fused::Tanh]
             .into_iter()
@@ -327,10 +307,6 @@ fn learner_in(
     precision: Precision,
 ) -> (costa::algo::cpq::CpqLearner, costa::algo::cvae::OodDetector) {
     let (mut learner, cvae) = common::small_learner(21);
-    let precision = match precision {
-        Precision::Bf16 => bf16_kernel(),
-        Precision::Fp32 => precision,
-    };
     learner.actor.net.precision = precision;
     for net in learner.critics.iter_mut().chain(learner.targets.iter_mut()) {
         net.precision = precision;
@@ -342,10 +318,6 @@ fn learner_in(
 fn bf16_learns_as_float32_does_on_a_fixed_batch() {
     use costa::algo::cpq::CpqBatch;
     const UPDATES: usize = 100;
-    if bf16_support().is_err() {
-        assert_eq!(Precision::Bf16.effective(), Precision::Fp32);
-        return;
-    }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
     let n = 128;
     let mut m = |cols: usize| {

@@ -159,6 +159,7 @@ pub fn bf16_bits(value: f32) -> u16 {
 }
 
 /// The value of bf16 bits.
+#[inline(always)]
 pub fn bf16_value(bits: u16) -> f32 {
     f32::from_bits(u32::from(bits) << 16)
 }
@@ -223,6 +224,52 @@ vectorised! {
                 Fused::Identity => pairs.for_each(|(v, b)| *v += b),
                 Fused::Relu => pairs.for_each(|(v, b)| *v = (*v + b).max(0.0)),
                 Fused::Tanh => pairs.for_each(|(v, b)| *v = crate::nn::ops::tanh_f32(*v + b)),
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// Rows of `y` (cols = `bias.len()`) through `act(row + bias)`, rounded to bf16 into `bits`
+    /// in the same pass: a bf16 layer's output as the next product takes it.
+    fn bias_activation_bits(activation: Fused, y: &[f32], bias: &[f32], bits: &mut [u16]) {
+        let n = bias.len();
+        for (row, out) in y.chunks_exact(n).zip(bits.chunks_exact_mut(n)) {
+            let values = row.iter().zip(bias).zip(out.iter_mut());
+            match activation {
+                Fused::Identity => values.for_each(|((v, b), o)| *o = bf16_bits(v + b)),
+                Fused::Relu => values.for_each(|((v, b), o)| *o = bf16_bits((v + b).max(0.0))),
+                Fused::Tanh => values.for_each(|((v, b), o)| {
+                    *o = bf16_bits(crate::nn::ops::tanh_f32(v + b))
+                }),
+            }
+        }
+    }
+}
+
+vectorised! {
+    /// [`pre_activation_grad`] from the output's bf16 bits `y` (a hidden layer's output as a
+    /// bf16 network keeps it).
+    fn pre_activation_grad_bits(
+        activation: Fused,
+        g: &[f32],
+        y: &[u16],
+        bits: &mut [u16],
+        column_sums: &mut [f32],
+    ) {
+        let n = column_sums.len();
+        let rows = g.chunks_exact(n).zip(y.chunks_exact(n)).zip(bits.chunks_exact_mut(n));
+        for ((g_row, y_row), b_row) in rows {
+            let values = column_sums.iter_mut().zip(g_row).zip(y_row).zip(b_row.iter_mut());
+            for (((s, &g), &y), b) in values {
+                let y = bf16_value(y);
+                let p = match activation {
+                    Fused::Identity => g,
+                    Fused::Relu => if y > 0.0 { g } else { 0.0 },
+                    Fused::Tanh => g * (1.0 - y * y),
+                };
+                *s += p;
+                *b = bf16_bits(p);
             }
         }
     }

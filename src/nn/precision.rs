@@ -135,12 +135,25 @@ fn values<'a>(storage: &'a CpuStorage, layout: &Layout) -> Result<((usize, usize
 }
 
 /// oneDNN's bf16 product ([`dnnl::gemm_bf16`]) on candle's threads, errors as candle's.
+/// Where oneDNN has no bf16 product (a CPU without AVX-512), the same product of the bf16
+/// values in float32's `sgemm`: the products of two bf16 values are exact in float32 and the
+/// sums float32 either way, so it has bf16's numerics (up to summation order), at float32's
+/// speed plus the widening, for testing bf16 networks on any CPU ([`Precision::effective`]
+/// still runs float32 there).
 pub(crate) fn product(
     trans: (bool, bool),
     dims: (usize, usize, usize),
     a: &[u16],
     b: &[u16],
 ) -> Result<Vec<f32>> {
+    if dnnl::bf16_support().is_err() {
+        let widened = |bits: &[u16]| {
+            bits.iter()
+                .map(|&b| dnnl::bf16_value(b))
+                .collect::<Vec<_>>()
+        };
+        return sgemm(trans, dims, &widened(a), &widened(b));
+    }
     dnnl::gemm_bf16(trans, dims, a, b, candle_core::utils::get_num_threads())
         .map_err(|e| error(e.to_string()))
 }

@@ -42,12 +42,62 @@ fn error(message: impl Into<String>) -> candle_core::Error {
     candle_core::Error::Msg(format!("mlp node: {}", message.into()))
 }
 
-/// What a layer's backward pass needs from the forward one: its input and output values, and
-/// in bf16 the rounded input and weight (for a first layer over shared states, the states'
-/// bits then the actions').
+/// A layer's input as the backward pass reads it: float32 values, or in a bf16 network the
+/// bits the product took (half the values' size, rounded once, in the pass that made them).
+enum Kept {
+    Values(Vec<f32>),
+    Bits(Vec<u16>),
+}
+
+/// A product's operand: float32 values, or bf16 bits.
+#[derive(Clone, Copy)]
+enum Operand<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
+}
+
+impl Kept {
+    fn operand(&self) -> Operand<'_> {
+        match self {
+            Kept::Values(v) => Operand::F32(v),
+            Kept::Bits(b) => Operand::Bf16(b),
+        }
+    }
+}
+
+impl<'a> Operand<'a> {
+    /// Values `range` of it.
+    fn part(self, range: std::ops::Range<usize>) -> Operand<'a> {
+        match self {
+            Operand::F32(v) => Operand::F32(&v[range]),
+            Operand::Bf16(b) => Operand::Bf16(&b[range]),
+        }
+    }
+}
+
+/// `a b` (transposed as `trans` says) of two operands of one precision.
+fn product(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: Operand,
+    b: Operand,
+) -> Result<Vec<f32>> {
+    match (a, b) {
+        (Operand::F32(a), Operand::F32(b)) => super::precision::sgemm(trans, dims, a, b),
+        (Operand::Bf16(a), Operand::Bf16(b)) => super::precision::product(trans, dims, a, b),
+        _ => Err(error("a product of a float32 and a bf16 operand")),
+    }
+}
+
+/// What the backward pass needs from the forward one.
 struct Saved {
-    outputs: Vec<Vec<f32>>,
-    rounded: Vec<(Vec<u16>, Vec<u16>)>,
+    /// Per layer, its input (for a first layer over shared states, the states); the last
+    /// layer's output is the node's.
+    inputs: Vec<Kept>,
+    /// In bf16, per layer, its weight's bits.
+    weight_bits: Vec<Vec<u16>>,
+    /// In bf16 with shared states, the actions' bits.
+    action_bits: Option<Vec<u16>>,
 }
 
 /// The first layer's second input when rows share their states ([`Mlp::forward_whole_shared`]).
@@ -66,32 +116,60 @@ impl SharedStates {
         states * self.repeats.iter().sum::<usize>()
     }
 
-    /// Each row's (rows, h) values `y` plus its state's (states, h) values `p`, then `act`.
-    fn add_states(&self, activation: Fused, y: &mut [f32], p: &[f32], h: usize) {
-        let mut blocks = y;
+    /// `f(values, state)` for each state's rows, blocks in order: the range of their values
+    /// (`per_row` a row) and the state's index.
+    fn for_each_state(
+        &self,
+        states: usize,
+        per_row: usize,
+        mut f: impl FnMut(std::ops::Range<usize>, usize),
+    ) {
+        let mut start = 0;
         for &k in &self.repeats {
-            let (block, rest) = blocks.split_at_mut(p.len() * k);
-            for (rows, state) in block.chunks_exact_mut(k * h).zip(p.chunks_exact(h)) {
-                dnnl::bias_activation(activation, rows, state);
+            for state in 0..states {
+                f(start..start + k * per_row, state);
+                start += k * per_row;
             }
-            blocks = rest;
         }
     }
 
     /// The (states, h) sums of the (rows, h) gradient `g` over each state's rows.
     fn sum_over_states(&self, g: &[f32], states: usize, h: usize) -> Vec<f32> {
         let mut sums = vec![0.0f32; states * h];
-        let mut blocks = g;
-        for &k in &self.repeats {
-            let (block, rest) = blocks.split_at(states * k * h);
-            for (rows, sum) in block.chunks_exact(k * h).zip(sums.chunks_exact_mut(h)) {
-                for row in rows.chunks_exact(h) {
-                    dnnl::add_assign(sum, row);
-                }
+        self.for_each_state(states, h, |rows, state| {
+            let sum = &mut sums[state * h..(state + 1) * h];
+            for row in g[rows].chunks_exact(h) {
+                dnnl::add_assign(sum, row);
             }
-            blocks = rest;
-        }
+        });
         sums
+    }
+}
+
+/// The bias each row of a layer's product gets: one for all rows, or (a first layer over
+/// shared states) its state's `x W_s + b` (states, out).
+enum RowBias<'a> {
+    All(&'a [f32]),
+    PerState {
+        shared: &'a SharedStates,
+        values: &'a [f32],
+        out: usize,
+    },
+}
+
+impl RowBias<'_> {
+    /// `f(values, bias)` over the ranges of a product's `len` values that share a bias.
+    fn each(&self, len: usize, mut f: impl FnMut(std::ops::Range<usize>, &[f32])) {
+        match *self {
+            RowBias::All(bias) => f(0..len, bias),
+            RowBias::PerState {
+                shared,
+                values,
+                out,
+            } => shared.for_each_state(values.len() / out, out, |rows, state| {
+                f(rows, &values[state * out..(state + 1) * out])
+            }),
+        }
     }
 }
 
@@ -109,64 +187,28 @@ struct Node {
     grads: WeightGrads,
 }
 
-fn product(
-    precision: Precision,
-    trans: (bool, bool),
-    dims: (usize, usize, usize),
-    a: (&[f32], Option<&[u16]>),
-    b: (&[f32], Option<&[u16]>),
-) -> Result<Vec<f32>> {
-    match (precision, a.1, b.1) {
-        (Precision::Bf16, Some(a), Some(b)) => super::precision::product(trans, dims, a, b),
-        _ => super::precision::sgemm(trans, dims, a.0, b.0),
-    }
-}
-
-/// In bf16, the bits of `values`.
-fn rounded(precision: Precision, values: &[f32]) -> Option<Vec<u16>> {
-    (precision == Precision::Bf16).then(|| dnnl::to_bf16_bits(values))
-}
-
 impl Node {
-    /// The first layer over shared states `x` (n, s): `x W_s + b` once per state, then each
-    /// row's `a W_a` plus its state's, then the activation: (rows, out).
-    fn shared_first_layer(
-        &self,
-        shared: &SharedStates,
-        x: &[f32],
-        (w, b): (&[f32], &[f32]),
-        (n, width): (usize, usize),
-        saved: &mut Saved,
-    ) -> Result<Vec<f32>> {
-        let out = b.len();
-        let (w_states, w_actions) = w.split_at(width * out);
-        let (xb, wb) = (rounded(self.precision, x), rounded(self.precision, w));
-        let ab = rounded(self.precision, &shared.actions);
-        let bits = |v: &Option<Vec<u16>>, range: std::ops::Range<usize>| {
-            v.as_ref().map(|v| v[range].to_vec())
-        };
-        let mut p = product(
-            self.precision,
-            (false, false),
-            (n, out, width),
-            (x, xb.as_deref()),
-            (w_states, bits(&wb, 0..width * out).as_deref()),
-        )?;
-        dnnl::bias_activation(Fused::Identity, &mut p, b);
-        let rows = shared.rows(n);
-        let mut y = product(
-            self.precision,
-            (false, false),
-            (rows, out, shared.width),
-            (&shared.actions, ab.as_deref()),
-            (w_actions, bits(&wb, width * out..w.len()).as_deref()),
-        )?;
-        shared.add_states(self.activations[0], &mut y, &p, out);
-        if let (Some(mut xb), Some(ab), Some(wb)) = (xb, ab, wb) {
-            xb.extend_from_slice(&ab);
-            saved.rounded.push((xb, wb));
+    /// `values` as this network's products take them.
+    fn keep(&self, values: &[f32]) -> Kept {
+        match self.precision {
+            Precision::Fp32 => Kept::Values(values.to_vec()),
+            Precision::Bf16 => Kept::Bits(dnnl::to_bf16_bits(values)),
         }
-        Ok(y)
+    }
+
+    /// A layer's product `y` plus its bias, through `activation`, in one pass: float32, or
+    /// (`bits`) rounded to bf16 as the next bf16 product takes it.
+    fn epilogue(&self, activation: Fused, mut y: Vec<f32>, bias: &RowBias, bits: bool) -> Kept {
+        let len = y.len();
+        if bits {
+            let mut out = vec![0u16; len];
+            bias.each(len, |r, b| {
+                dnnl::bias_activation_bits(activation, &y[r.clone()], b, &mut out[r])
+            });
+            return Kept::Bits(out);
+        }
+        bias.each(len, |r, b| dnnl::bias_activation(activation, &mut y[r], b));
+        Kept::Values(y)
     }
 }
 
@@ -188,69 +230,91 @@ impl candle_core::CustomOp2 for Node {
             return Err(error("inputs must be f32"));
         };
         let (n, inputs) = l1.shape().dims2()?;
-        let m = match &self.shared {
-            Some(shared) => shared.rows(n),
-            None => n,
-        };
-        let mut h = super::ops::contiguous(x, l1, "mlp node input")?.to_vec();
+        let m = self.shared.as_ref().map_or(n, |s| s.rows(n));
+        let bf16 = self.precision == Precision::Bf16;
+        let last = self.weights.len() - 1;
         let mut saved = Saved {
-            outputs: Vec::with_capacity(self.weights.len() + 1),
-            rounded: Vec::new(),
+            inputs: vec![self.keep(super::ops::contiguous(x, l1, "mlp node input")?)],
+            weight_bits: Vec::new(),
+            action_bits: None,
         };
         let mut width = inputs;
         for (i, (w, b)) in self.weights.iter().enumerate() {
             let (k, out) = w.dims2()?;
-            let extra = match (i, &self.shared) {
-                (0, Some(shared)) => shared.width,
-                _ => 0,
-            };
-            if k != width + extra {
-                return Err(error(format!(
-                    "layer {i} takes {k} inputs, not {}",
-                    width + extra
-                )));
+            let shared = self.shared.as_ref().filter(|_| i == 0);
+            let expected = width + shared.map_or(0, |s| s.width);
+            if k != expected {
+                return Err(error(format!("layer {i} takes {k} inputs, not {expected}")));
             }
-            let y = with_values(w, |w| {
-                with_values(b, |b| match (i, &self.shared) {
-                    (0, Some(shared)) => {
-                        self.shared_first_layer(shared, &h, (w, b), (n, width), &mut saved)
-                    }
-                    _ => {
-                        let (xb, wb) = (rounded(self.precision, &h), rounded(self.precision, w));
-                        let mut y = product(
-                            self.precision,
-                            (false, false),
-                            (m, out, k),
-                            (&h, xb.as_deref()),
-                            (w, wb.as_deref()),
-                        )?;
-                        if let (Some(xb), Some(wb)) = (xb, wb) {
-                            saved.rounded.push((xb, wb));
+            let next = with_values(w, |w| {
+                with_values(b, |b| {
+                    let wb = bf16.then(|| dnnl::to_bf16_bits(w));
+                    let w_op = wb.as_deref().map_or(Operand::F32(w), Operand::Bf16);
+                    let input = saved.inputs[i].operand();
+                    let next = match shared {
+                        None => {
+                            let y = product((false, false), (m, out, k), input, w_op)?;
+                            self.epilogue(
+                                self.activations[i],
+                                y,
+                                &RowBias::All(b),
+                                bf16 && i < last,
+                            )
                         }
-                        dnnl::bias_activation(self.activations[i], &mut y, b);
-                        Ok(y)
-                    }
+                        Some(shared) => {
+                            // x W_s + b once per state, a W_a per row, their sum per row.
+                            let states = width * out;
+                            let mut p = product(
+                                (false, false),
+                                (n, out, width),
+                                input,
+                                w_op.part(0..states),
+                            )?;
+                            dnnl::bias_activation(Fused::Identity, &mut p, b);
+                            let ab = bf16.then(|| dnnl::to_bf16_bits(&shared.actions));
+                            let a_op = ab
+                                .as_deref()
+                                .map_or(Operand::F32(&shared.actions), Operand::Bf16);
+                            let y = product(
+                                (false, false),
+                                (m, out, shared.width),
+                                a_op,
+                                w_op.part(states..k * out),
+                            )?;
+                            saved.action_bits = ab;
+                            let bias = RowBias::PerState {
+                                shared,
+                                values: &p,
+                                out,
+                            };
+                            self.epilogue(self.activations[i], y, &bias, bf16 && i < last)
+                        }
+                    };
+                    saved.weight_bits.extend(wb);
+                    Ok(next)
                 })
             })?;
-            saved.outputs.push(std::mem::replace(&mut h, y));
+            saved.inputs.push(next);
             width = out;
         }
-        let out = h.clone();
-        saved.outputs.push(h);
+        let Some(Kept::Values(output)) = saved.inputs.pop() else {
+            return Err(error("the last layer's output is float32"));
+        };
         *self.saved.lock().expect("not poisoned") = Some(saved);
-        Ok((CpuStorage::F32(out), Shape::from((m, width))))
+        Ok((CpuStorage::F32(output), Shape::from((m, width))))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         _last_bias: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let Saved {
-            outputs,
-            rounded: layer_bits,
+            inputs,
+            weight_bits,
+            action_bits,
         } = self
             .saved
             .lock()
@@ -258,120 +322,117 @@ impl candle_core::CustomOp2 for Node {
             .take()
             .ok_or_else(|| error("backward before forward, or twice"))?;
         let n = x.dim(0)?;
-        let m = match &self.shared {
-            Some(shared) => shared.rows(n),
-            None => n,
-        };
+        let m = self.shared.as_ref().map_or(n, |s| s.rows(n));
         let layers = self.weights.len();
         let mut grads: Vec<Tensor> = Vec::with_capacity(2 * layers);
-        // The gradient with respect to the current layer's output, then (in place) its
-        // pre-activation.
+        // The gradient with respect to the current layer's output, then (in place, or as bf16
+        // bits) its pre-activation.
         let mut g = with_values(grad, |g| Ok(g.to_vec()))?;
         let mut dx = None;
         for i in (0..layers).rev() {
             let (w, _) = &self.weights[i];
             let (k, out) = w.dims2()?;
+            let activation = self.activations[i];
             let mut bias_grad = vec![0.0f32; out];
-            let bits = match self.precision {
-                Precision::Bf16 => {
-                    let mut bits = vec![0u16; m * out];
-                    dnnl::pre_activation_grad(
-                        self.activations[i],
-                        &g,
-                        &outputs[i + 1],
-                        &mut bits,
-                        &mut bias_grad,
-                    );
-                    // The shared first layer sums the rounded gradient over each state's rows.
-                    if i == 0 && self.shared.is_some() {
-                        g = bits.iter().map(|&b| dnnl::bf16_value(b)).collect();
-                    }
-                    Some(bits)
-                }
-                Precision::Fp32 => {
-                    dnnl::pre_activation_grad_in_place(
-                        self.activations[i],
-                        &mut g,
-                        &outputs[i + 1],
-                        &mut bias_grad,
-                    );
-                    None
-                }
-            };
-            let (xb, wb) = match layer_bits.get(i) {
-                Some((xb, wb)) => (Some(xb.as_slice()), Some(wb.as_slice())),
-                None => (None, None),
-            };
-            if let (0, Some(shared)) = (i, &self.shared) {
-                let width = k - shared.width;
-                let per_state = shared.sum_over_states(&g, n, out);
-                let per_state_bits = rounded(self.precision, &per_state);
-                let (xb_states, xb_actions) = match xb {
-                    Some(xb) => {
-                        let (s, a) = xb.split_at(n * width);
-                        (Some(s), Some(a))
-                    }
-                    None => (None, None),
+            // The layer's output: a hidden layer's is the next one's input, the last is `res`.
+            let bits = with_values(res, |last_output| {
+                let output = match inputs.get(i + 1) {
+                    Some(kept) => kept.operand(),
+                    None => Operand::F32(last_output),
                 };
-                if self.train {
-                    let mut dw = product(
-                        self.precision,
-                        (true, false),
-                        (width, out, n),
-                        (&outputs[0], xb_states),
-                        (&per_state, per_state_bits.as_deref()),
-                    )?;
-                    dw.extend(product(
-                        self.precision,
-                        (true, false),
-                        (shared.width, out, m),
-                        (&shared.actions, xb_actions),
-                        (&g, bits.as_deref()),
-                    )?);
-                    grads.push(Tensor::from_vec(bias_grad, out, x.device())?);
-                    grads.push(Tensor::from_vec(dw, (k, out), x.device())?);
+                Ok(match output {
+                    Operand::F32(y) if self.precision == Precision::Fp32 => {
+                        dnnl::pre_activation_grad_in_place(activation, &mut g, y, &mut bias_grad);
+                        None
+                    }
+                    Operand::F32(y) => {
+                        let mut bits = vec![0u16; m * out];
+                        dnnl::pre_activation_grad(activation, &g, y, &mut bits, &mut bias_grad);
+                        Some(bits)
+                    }
+                    Operand::Bf16(y) => {
+                        let mut bits = vec![0u16; m * out];
+                        dnnl::pre_activation_grad_bits(
+                            activation,
+                            &g,
+                            y,
+                            &mut bits,
+                            &mut bias_grad,
+                        );
+                        Some(bits)
+                    }
+                })
+            })?;
+            let g_op = bits.as_deref().map_or(Operand::F32(&g), Operand::Bf16);
+            let w_values = match weight_bits.get(i) {
+                Some(_) => Vec::new(),
+                None => with_values(w, |w| Ok(w.to_vec()))?,
+            };
+            let w_op = weight_bits
+                .get(i)
+                .map_or(Operand::F32(&w_values), |b| Operand::Bf16(b));
+            let input = inputs[i].operand();
+            let (dw, next) = match self.shared.as_ref().filter(|_| i == 0) {
+                None => {
+                    let dw = match self.train {
+                        true => Some(product((true, false), (k, out, m), input, g_op)?),
+                        false => None,
+                    };
+                    let next = match i > 0 || x.track_op() {
+                        true => Some(product((false, true), (m, k, out), g_op, w_op)?),
+                        false => None,
+                    };
+                    (dw, next)
                 }
-                if x.track_op() {
-                    let next = with_values(w, |w| {
-                        product(
-                            self.precision,
+                Some(shared) => {
+                    // Each state's rows summed first: its part of dW and its gradient.
+                    let width = k - shared.width;
+                    let g_values = match &bits {
+                        Some(bits) => bits.iter().map(|&b| dnnl::bf16_value(b)).collect(),
+                        None => std::mem::take(&mut g),
+                    };
+                    let per_state = shared.sum_over_states(&g_values, n, out);
+                    let per_state_bits = bits.as_ref().map(|_| dnnl::to_bf16_bits(&per_state));
+                    let s_op = per_state_bits
+                        .as_deref()
+                        .map_or(Operand::F32(&per_state), Operand::Bf16);
+                    let g_op = bits
+                        .as_deref()
+                        .map_or(Operand::F32(&g_values), Operand::Bf16);
+                    let a_op = action_bits
+                        .as_deref()
+                        .map_or(Operand::F32(&shared.actions), Operand::Bf16);
+                    let dw = match self.train {
+                        true => {
+                            let mut dw = product((true, false), (width, out, n), input, s_op)?;
+                            dw.extend(product((true, false), (shared.width, out, m), a_op, g_op)?);
+                            Some(dw)
+                        }
+                        false => None,
+                    };
+                    let next = match x.track_op() {
+                        true => Some(product(
                             (false, true),
                             (n, width, out),
-                            (&per_state, per_state_bits.as_deref()),
-                            (&w[..width * out], wb.map(|wb| &wb[..width * out])),
-                        )
-                    })?;
-                    dx = Some(Tensor::from_vec(next, (n, width), x.device())?);
+                            s_op,
+                            w_op.part(0..width * out),
+                        )?),
+                        false => None,
+                    };
+                    (dw, next)
                 }
-                continue;
-            }
-            let input = &outputs[i];
-            if self.train {
-                let dw = product(
-                    self.precision,
-                    (true, false),
-                    (k, out, m),
-                    (input, xb),
-                    (&g, bits.as_deref()),
-                )?;
+            };
+            if let Some(dw) = dw {
                 grads.push(Tensor::from_vec(bias_grad, out, x.device())?);
                 grads.push(Tensor::from_vec(dw, (k, out), x.device())?);
             }
-            if i > 0 || x.track_op() {
-                let next = with_values(w, |w| {
-                    product(
-                        self.precision,
-                        (false, true),
-                        (m, k, out),
-                        (&g, bits.as_deref()),
-                        (w, wb),
-                    )
-                })?;
-                if i == 0 {
-                    dx = Some(Tensor::from_vec(next, (m, k), x.device())?);
-                } else {
-                    g = next;
+            match (i, next) {
+                (0, Some(next)) => {
+                    let width = next.len() / n.max(1);
+                    dx = Some(Tensor::from_vec(next, (n, width), x.device())?);
                 }
+                (_, Some(next)) => g = next,
+                (_, None) => {}
             }
         }
         if self.train {
