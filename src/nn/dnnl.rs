@@ -164,7 +164,7 @@ pub fn bf16_value(bits: u16) -> f32 {
     f32::from_bits(u32::from(bits) << 16)
 }
 
-/// The activation fused into a bf16 dense layer ([`crate::nn::precision::dense_bf16`]).
+/// The activation fused into a dense layer ([`crate::nn::precision::dense`], [`crate::nn::whole`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fused {
     /// No activation (an output layer).

@@ -1,11 +1,16 @@
-//! A whole MLP's forward pass as one node of candle's graph (float32 networks with fused
+//! A whole MLP's forward pass as one node of candle's graph (float32 inputs, fused
 //! activations): its hidden activations never become graph tensors, so backward has no zero
 //! fill and add per hidden layer (candle's gradient accumulation), forms each layer's
-//! pre-activation gradient in place, and reuses no more memory than the layers' outputs. The
-//! node's only argument besides the input is the last layer's bias (so candle visits it when
-//! the weights train); the weights' and biases' gradients come back through [`WeightGrads`],
-//! which the caller adds to the loss's [`GradStore`]. [`Linearised`] keeps one forward pass
-//! of such a network for repeated Gauss-Newton products (CPO's Fisher-vector products).
+//! pre-activation gradient in place, and reuses no more memory than the layers' outputs. Each
+//! layer's bias and activation run in one pass after its product; in a bf16 network that pass
+//! also rounds the output to the bf16 bits the next product takes, and only those bits are kept
+//! for the backward pass. Rows that pair a few states with many actions (CQL's and the OOD
+//! penalty's samples) can share their states ([`Mlp::forward_whole_shared`]): the first layer's
+//! state part is then one product per state. The node's only argument besides the input is the
+//! last layer's bias (so candle visits it when the weights train); the weights' and biases'
+//! gradients come back through [`WeightGrads`], which the caller adds to the loss's
+//! [`GradStore`]. [`Linearised`] keeps one forward pass of such a network for repeated
+//! Gauss-Newton products (CPO's Fisher-vector products).
 
 use super::dnnl::{self, Fused};
 use super::parallel::{run_tasks, shard_ranges, Task};

@@ -70,8 +70,7 @@ fn random_matrix(rng: &mut ChaCha8Rng, rows: usize, cols: usize, uniform: bool) 
     Tensor::from_vec(v, (rows, cols), &candle_core::Device::Cpu)
 }
 
-/// One row range of a batch: its states and, for the OOD and CQL samples, each repeated k
-/// times.
+/// One row range of a batch, with `k` OOD and CQL samples per state.
 pub struct Shard {
     start: usize,
     len: usize,
