@@ -28,6 +28,15 @@ pub enum Activation {
 }
 
 impl Activation {
+    /// The fused kernels' form of this activation (ReLU, tanh); none for swish, which has none.
+    pub fn fused(self) -> Option<precision::Fused> {
+        match self {
+            Activation::Relu => Some(precision::Fused::Relu),
+            Activation::Tanh => Some(precision::Fused::Tanh),
+            Activation::Swish => None,
+        }
+    }
+
     fn apply(self, x: &Tensor) -> Result<Tensor> {
         match self {
             Activation::Tanh => ops::tanh(x),
@@ -125,11 +134,9 @@ impl Mlp {
                 )
             };
             // One fused node per layer where the activation allows it.
-            let fused = match (i < last, self.activation) {
-                (false, _) => Some(precision::Fused::Identity),
-                (true, Activation::Relu) => Some(precision::Fused::Relu),
-                (true, Activation::Tanh) => Some(precision::Fused::Tanh),
-                (true, Activation::Swish) => None,
+            let fused = match i < last {
+                true => self.activation.fused(),
+                false => Some(precision::Fused::Identity),
             };
             // (f32 only: the f64 networks of the tests keep candle's exact path.)
             if let (Some(fused), 2, DType::F32) = (fused, h.rank(), h.dtype()) {

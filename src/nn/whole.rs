@@ -15,7 +15,7 @@
 use super::dnnl::{self, Fused};
 use super::parallel::{run_tasks, shard_ranges, Task};
 use super::precision::{with_values, Precision};
-use super::{Activation, Mlp};
+use super::Mlp;
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor, Var};
 use std::sync::{Arc, Mutex};
@@ -178,10 +178,18 @@ impl RowBias<'_> {
     }
 }
 
+/// One layer's values as the node reads them.
+struct Layer {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    inputs: usize,
+}
+
 struct Node {
-    /// Per layer: weight (in, out) and bias (out), contiguous (the last bias is also the
-    /// node's second argument, so that candle's graph reaches the network).
-    weights: Vec<(Tensor, Tensor)>,
+    /// Per layer: the weight's (in, out) and the bias's (out) values, row-major, and the
+    /// weight's shape (the last bias is also the node's second argument, so that candle's
+    /// graph reaches the network).
+    weights: Vec<Layer>,
     activations: Vec<Fused>,
     precision: Precision,
     /// Whether the weights train (else backward forms the input's gradient only).
@@ -192,6 +200,21 @@ struct Node {
     grads: WeightGrads,
 }
 
+/// A layer's product `y` plus its bias, through `activation`, in one pass: float32, or
+/// (`bits`) rounded to bf16 as the next bf16 product takes it.
+fn epilogue(activation: Fused, mut y: Vec<f32>, bias: &RowBias, bits: bool) -> Kept {
+    let len = y.len();
+    if bits {
+        let mut out = vec![0u16; len];
+        bias.each(len, |r, b| {
+            dnnl::bias_activation_bits(activation, &y[r.clone()], b, &mut out[r])
+        });
+        return Kept::Bits(out);
+    }
+    bias.each(len, |r, b| dnnl::bias_activation(activation, &mut y[r], b));
+    Kept::Values(y)
+}
+
 impl Node {
     /// `values` as this network's products take them.
     fn keep(&self, values: &[f32]) -> Kept {
@@ -199,21 +222,6 @@ impl Node {
             Precision::Fp32 => Kept::Values(values.to_vec()),
             Precision::Bf16 => Kept::Bits(dnnl::to_bf16_bits(values)),
         }
-    }
-
-    /// A layer's product `y` plus its bias, through `activation`, in one pass: float32, or
-    /// (`bits`) rounded to bf16 as the next bf16 product takes it.
-    fn epilogue(&self, activation: Fused, mut y: Vec<f32>, bias: &RowBias, bits: bool) -> Kept {
-        let len = y.len();
-        if bits {
-            let mut out = vec![0u16; len];
-            bias.each(len, |r, b| {
-                dnnl::bias_activation_bits(activation, &y[r.clone()], b, &mut out[r])
-            });
-            return Kept::Bits(out);
-        }
-        bias.each(len, |r, b| dnnl::bias_activation(activation, &mut y[r], b));
-        Kept::Values(y)
     }
 }
 
@@ -244,61 +252,49 @@ impl candle_core::CustomOp2 for Node {
             action_bits: None,
         };
         let mut width = inputs;
-        for (i, (w, b)) in self.weights.iter().enumerate() {
-            let (k, out) = w.dims2()?;
+        for (i, layer) in self.weights.iter().enumerate() {
+            let (w, b) = (&layer.weight, &layer.bias);
+            let (k, out) = (layer.inputs, b.len());
             let shared = self.shared.as_ref().filter(|_| i == 0);
             let expected = width + shared.map_or(0, |s| s.width);
             if k != expected {
                 return Err(error(format!("layer {i} takes {k} inputs, not {expected}")));
             }
-            let next = with_values(w, |w| {
-                with_values(b, |b| {
-                    let wb = bf16.then(|| dnnl::to_bf16_bits(w));
-                    let w_op = wb.as_deref().map_or(Operand::F32(w), Operand::Bf16);
-                    let input = saved.inputs[i].operand();
-                    let next = match shared {
-                        None => {
-                            let y = product((false, false), (m, out, k), input, w_op)?;
-                            self.epilogue(
-                                self.activations[i],
-                                y,
-                                &RowBias::All(b),
-                                bf16 && i < last,
-                            )
-                        }
-                        Some(shared) => {
-                            // x W_s + b once per state, a W_a per row, their sum per row.
-                            let states = width * out;
-                            let mut p = product(
-                                (false, false),
-                                (n, out, width),
-                                input,
-                                w_op.part(0..states),
-                            )?;
-                            dnnl::bias_activation(Fused::Identity, &mut p, b);
-                            let ab = bf16.then(|| dnnl::to_bf16_bits(&shared.actions));
-                            let a_op = ab
-                                .as_deref()
-                                .map_or(Operand::F32(&shared.actions), Operand::Bf16);
-                            let y = product(
-                                (false, false),
-                                (m, out, shared.width),
-                                a_op,
-                                w_op.part(states..k * out),
-                            )?;
-                            saved.action_bits = ab;
-                            let bias = RowBias::PerState {
-                                shared,
-                                values: &p,
-                                out,
-                            };
-                            self.epilogue(self.activations[i], y, &bias, bf16 && i < last)
-                        }
+            let wb = bf16.then(|| dnnl::to_bf16_bits(w));
+            let w_op = wb.as_deref().map_or(Operand::F32(w), Operand::Bf16);
+            let input = saved.inputs[i].operand();
+            let activation = self.activations[i];
+            let next = match shared {
+                None => {
+                    let y = product((false, false), (m, out, k), input, w_op)?;
+                    epilogue(activation, y, &RowBias::All(b), bf16 && i < last)
+                }
+                Some(shared) => {
+                    // x W_s + b once per state, a W_a per row, their sum per row.
+                    let states = width * out;
+                    let mut p =
+                        product((false, false), (n, out, width), input, w_op.part(0..states))?;
+                    dnnl::bias_activation(Fused::Identity, &mut p, b);
+                    let ab = bf16.then(|| dnnl::to_bf16_bits(&shared.actions));
+                    let a_op = ab
+                        .as_deref()
+                        .map_or(Operand::F32(&shared.actions), Operand::Bf16);
+                    let y = product(
+                        (false, false),
+                        (m, out, shared.width),
+                        a_op,
+                        w_op.part(states..k * out),
+                    )?;
+                    saved.action_bits = ab;
+                    let bias = RowBias::PerState {
+                        shared,
+                        values: &p,
+                        out,
                     };
-                    saved.weight_bits.extend(wb);
-                    Ok(next)
-                })
-            })?;
+                    epilogue(activation, y, &bias, bf16 && i < last)
+                }
+            };
+            saved.weight_bits.extend(wb);
             saved.inputs.push(next);
             width = out;
         }
@@ -335,8 +331,8 @@ impl candle_core::CustomOp2 for Node {
         let mut g = with_values(grad, |g| Ok(g.to_vec()))?;
         let mut dx = None;
         for i in (0..layers).rev() {
-            let (w, _) = &self.weights[i];
-            let (k, out) = w.dims2()?;
+            let layer = &self.weights[i];
+            let (k, out) = (layer.inputs, layer.bias.len());
             let activation = self.activations[i];
             let mut bias_grad = vec![0.0f32; out];
             // The layer's output: a hidden layer's is the next one's input, the last is `res`.
@@ -369,13 +365,9 @@ impl candle_core::CustomOp2 for Node {
                 })
             })?;
             let g_op = bits.as_deref().map_or(Operand::F32(&g), Operand::Bf16);
-            let w_values = match weight_bits.get(i) {
-                Some(_) => Vec::new(),
-                None => with_values(w, |w| Ok(w.to_vec()))?,
-            };
             let w_op = weight_bits
                 .get(i)
-                .map_or(Operand::F32(&w_values), |b| Operand::Bf16(b));
+                .map_or(Operand::F32(&layer.weight), |b| Operand::Bf16(b));
             let input = inputs[i].operand();
             let (dw, next) = match self.shared.as_ref().filter(|_| i == 0) {
                 None => {
@@ -471,7 +463,14 @@ impl Mlp {
         train: bool,
     ) -> Result<(Tensor, WeightGrads)> {
         let n = states.dim(0)?;
+        let width = blocks.first().map_or(Ok(0), |(a, _)| a.dim(1))?;
         for (actions, k) in blocks {
+            if actions.dim(1)? != width {
+                return Err(error(format!(
+                    "blocks of {} and {width} action values",
+                    actions.dim(1)?
+                )));
+            }
             if actions.track_op() {
                 return Err(error("the actions of shared-state rows must be constants"));
             }
@@ -492,10 +491,13 @@ impl Mlp {
                 .collect::<Result<Vec<_>>>()?;
             return self.forward_whole(&Tensor::cat(&rows, 0)?, train);
         }
-        let actions = Tensor::cat(&blocks.iter().map(|(a, _)| *a).collect::<Vec<_>>(), 0)?;
+        let mut actions = Vec::new();
+        for (a, _) in blocks {
+            actions.extend(a.flatten_all()?.to_vec1::<f32>()?);
+        }
         let shared = SharedStates {
-            width: actions.dim(1)?,
-            actions: actions.flatten_all()?.to_vec1::<f32>()?,
+            width,
+            actions,
             repeats: blocks.iter().map(|(_, k)| *k).collect(),
         };
         self.whole_node(states, Some(shared), train)
@@ -504,9 +506,7 @@ impl Mlp {
     /// Whether [`Mlp::forward_whole`] takes `x` in one node: a fused activation (ReLU, tanh)
     /// and float32 rows (n, in).
     fn fuses(&self, x: &Tensor) -> bool {
-        self.activation != Activation::Swish
-            && x.rank() == 2
-            && x.dtype() == candle_core::DType::F32
+        self.activation.fused().is_some() && x.rank() == 2 && x.dtype() == candle_core::DType::F32
     }
 
     fn whole_node(
@@ -523,9 +523,8 @@ impl Mlp {
             };
             return Ok((out, grads));
         }
-        let hidden = match self.activation {
-            Activation::Tanh => Fused::Tanh,
-            _ => Fused::Relu,
+        let Some(hidden) = self.activation.fused() else {
+            return Err(error("a whole-network node needs ReLU or tanh"));
         };
         let last = self.layers.len() - 1;
         let node = Node {
@@ -533,10 +532,11 @@ impl Mlp {
                 .layers
                 .iter()
                 .map(|l| {
-                    Ok((
-                        l.weight.as_tensor().contiguous()?.detach(),
-                        l.bias.as_tensor().contiguous()?.detach(),
-                    ))
+                    Ok(Layer {
+                        weight: l.weight.as_tensor().flatten_all()?.to_vec1::<f32>()?,
+                        bias: l.bias.as_tensor().to_vec1::<f32>()?,
+                        inputs: l.weight.dim(0)?,
+                    })
                 })
                 .collect::<Result<_>>()?,
             activations: (0..=last)
@@ -586,10 +586,8 @@ impl Linearised {
     /// `mlp` linearised at `x` (n, in) (float32, fused activation), its products on up to
     /// `threads` threads.
     pub fn new(mlp: &Mlp, x: &Tensor, threads: usize) -> Result<Self> {
-        let hidden = match mlp.activation {
-            Activation::Relu => Fused::Relu,
-            Activation::Tanh => Fused::Tanh,
-            Activation::Swish => return Err(error("a linearised network needs ReLU or tanh")),
+        let Some(hidden) = mlp.activation.fused() else {
+            return Err(error("a linearised network needs ReLU or tanh"));
         };
         if x.dtype() != candle_core::DType::F32 {
             return Err(error("a linearised network takes float32 inputs"));

@@ -55,11 +55,9 @@ impl TanhGaussianActor {
     /// [`repeat_rows`] order: the network runs once per state, not once per draw, and its mean
     /// and log-std are repeated; `noise` (n k, act).
     pub fn sample_repeated(&self, x: &Tensor, k: usize, noise: &Tensor) -> Result<Tensor> {
-        let (mean, log_std) = self.distribution(&x.detach())?;
+        let (mean, log_std) = self.distribution(x)?;
         let repeated = |t: &Tensor| repeat_rows(&t.detach(), k);
-        Ok(sample_from(&repeated(&mean)?, &repeated(&log_std)?, noise)?
-            .0
-            .detach())
+        Ok(sample_from(&repeated(&mean)?, &repeated(&log_std)?, noise)?.0)
     }
 
     /// The deterministic action `tanh(mean)`.

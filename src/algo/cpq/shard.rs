@@ -256,13 +256,12 @@ impl Shard {
     /// on; all its inputs in one pass (one product per layer, the states' part of the first
     /// once per state).
     fn reward_loss(&self, learner: &CpqLearner, q: &Mlp, t: &ShardTargets) -> Result<Loss> {
-        let k = self.k;
+        let (len, k) = (self.len, self.k);
         let mut blocks = vec![(&self.actions, 1)];
         if let Some(actions) = &t.cql_actions {
             blocks.extend(actions.iter().map(|a| (a, k)));
         }
         let (out, weight_grads) = q.forward_whole_shared(&self.x, &blocks, true)?;
-        let (len, k) = (self.len, self.k);
         let q_data = out.narrow(0, 0, len)?;
         let mut loss = q_data.sub(&t.reward_target)?.sqr()?.mean_all()?;
         if t.cql_actions.is_some() {
