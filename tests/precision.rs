@@ -216,33 +216,41 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
 #[test]
 fn with_emulation_asked_for_a_bf16_run_keeps_bf16_on_the_emulated_product() {
     let data = common::smoke_cheetah_data();
-    let run = common::temp_dir("bf16-emulated").join("run");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
-        .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
-        .arg(data)
-        .arg("--out")
-        .arg(&run)
-        .args(["--precision", "bf16"])
-        .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
-        .env(costa::nn::precision::EMULATE_BF16, "1")
-        .output()
-        .unwrap();
+    let root = common::temp_dir("bf16-emulated");
+    let (run, fp32) = (root.join("run"), root.join("fp32"));
+    let train = |out: &std::path::Path, precision: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_train"))
+            .args(["--env", "cheetah-walk", "--profile", "smoke", "--data"])
+            .arg(data)
+            .arg("--out")
+            .arg(out)
+            .args(["--precision", precision])
+            .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
+            .env(costa::nn::precision::EMULATE_BF16, "1")
+            .output()
+            .unwrap()
+    };
+    let out = train(&run, "bf16");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
-    if stderr.contains("oneDNN has no bf16 matrix product") {
-        // A CPU without AVX-512: nothing to emulate with, so float32 as before.
-        assert!(!config.contains("bf16"), "{config}");
-        return;
-    }
-    assert!(
-        stderr.contains("running oneDNN's emulated bf16"),
+    // oneDNN's emulated product on an AVX-512 CPU, the bf16 values widened onto sgemm on one
+    // without (where oneDNN has no bf16 product at all).
+    assert_eq!(
+        stderr.matches("running bf16 numerics on").count(),
+        1,
         "one notice says so: {stderr}"
     );
+    assert!(!stderr.contains("running in float32"), "{stderr}");
     assert!(
         config.contains("precision = \"bf16\""),
         "the run records bf16: {config}"
     );
+    // bf16's rounding moved the policy away from float32's.
+    assert!(train(&fp32, "fp32").status.success());
+    let policy =
+        |dir: &std::path::Path| std::fs::read(dir.join("policy.latest.safetensors")).unwrap();
+    assert_ne!(policy(&run), policy(&fp32), "the bf16 run trained in bf16");
 }
 
 #[test]

@@ -39,45 +39,45 @@ pub enum Precision {
 
 impl Precision {
     /// The precision a network actually gets: bf16 only where oneDNN has a bf16 product on
-    /// this CPU and the CPU has bf16 instructions for it ([`dnnl::bf16_native`]), or where it
-    /// emulates them and [`EMULATE_BF16`] is 1; otherwise float32, with a one-line notice on
-    /// stderr (once per process) saying which is missing.
+    /// this CPU and the CPU has bf16 instructions for it ([`dnnl::bf16_native`]), or anywhere
+    /// when [`EMULATE_BF16`] is 1 (oneDNN's emulated product on AVX-512 CPUs without bf16
+    /// instructions; on others, where oneDNN has none, the bf16 values widened onto float32's
+    /// `sgemm`, the same numerics); otherwise float32, with a one-line notice
+    /// on stderr (once per process) saying which is missing.
     pub fn effective(self) -> Precision {
-        if self == Precision::Fp32 {
+        if self == Precision::Fp32 || dnnl::bf16_native() && dnnl::bf16_support().is_ok() {
             return self;
         }
-        let missing = match dnnl::bf16_support() {
-            Err(status) => Some(format!(
-                "oneDNN has no bf16 matrix product on this CPU (ISA {}, status {})",
-                dnnl::effective_isa(),
-                status.0
-            )),
-            Ok(()) if !dnnl::bf16_native() && emulation_allowed() => {
-                static EMULATED: Once = Once::new();
-                EMULATED.call_once(|| {
-                    crate::errln!(
-                        "notice: {EMULATE_BF16}=1: this CPU has no bf16 instructions (ISA {}); \
-                         running oneDNN's emulated bf16 (bf16 numerics, slower than float32)",
-                        dnnl::effective_isa()
-                    )
-                });
-                None
-            }
-            Ok(()) if !dnnl::bf16_native() => Some(format!(
-                "this CPU has no bf16 instructions (ISA {}: oneDNN would emulate bf16, slower \
-                 than float32)",
-                dnnl::effective_isa()
-            )),
-            Ok(()) => None,
+        let isa = dnnl::effective_isa();
+        let (how, missing) = match dnnl::bf16_support() {
+            Err(status) => (
+                "float32's sgemm, the bf16 values widened",
+                format!(
+                    "oneDNN has no bf16 matrix product on this CPU (ISA {isa}, status {})",
+                    status.0
+                ),
+            ),
+            Ok(()) => (
+                "oneDNN's emulated bf16 product",
+                format!(
+                    "this CPU has no bf16 instructions (ISA {isa}: oneDNN would emulate bf16, \
+                     slower than float32)"
+                ),
+            ),
         };
-        match missing {
-            Some(why) => {
-                static NOTICE: Once = Once::new();
-                NOTICE.call_once(|| crate::errln!("notice: {why}; running in float32"));
-                Precision::Fp32
-            }
-            None => self,
+        if emulation_allowed() {
+            static EMULATED: Once = Once::new();
+            EMULATED.call_once(|| {
+                crate::errln!(
+                    "notice: {EMULATE_BF16}=1: {missing}; running bf16 numerics on {how} (not \
+                     bf16's speed)"
+                )
+            });
+            return self;
         }
+        static NOTICE: Once = Once::new();
+        NOTICE.call_once(|| crate::errln!("notice: {missing}; running in float32"));
+        Precision::Fp32
     }
 
     /// Whether this is float32, the default: settings records written before bf16 existed
