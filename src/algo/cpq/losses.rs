@@ -3,6 +3,7 @@
 //! actor loss and the entropy-temperature loss, and Polyak averaging. Every function works on
 //! batches: rows are transitions, z is already concatenated to s by the caller.
 
+use crate::nn::whole::WeightGrads;
 use crate::nn::{repeat_rows, Activation, Mlp};
 use candle_core::{DType, Result, Tensor, Var, D};
 use rand_chacha::ChaCha8Rng;
@@ -36,7 +37,11 @@ impl TanhGaussianActor {
 
     /// Mean and clamped log-std of the pre-tanh Gaussian, each (n, act).
     pub fn distribution(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let out = self.net.forward(x)?;
+        self.split(&self.net.forward(x)?)
+    }
+
+    /// The network's output (n, 2 act) as mean and clamped log-std.
+    fn split(&self, out: &Tensor) -> Result<(Tensor, Tensor)> {
         let mean = out.narrow(D::Minus1, 0, self.act_dim)?;
         let log_std = out
             .narrow(D::Minus1, self.act_dim, self.act_dim)?
@@ -51,12 +56,35 @@ impl TanhGaussianActor {
         sample_from(&mean, &log_std, noise)
     }
 
+    /// [`TanhGaussianActor::sample`] with the network as one whole-network node
+    /// ([`Mlp::forward_whole`]; in a bf16 network its hidden outputs kept as bf16 bits): the
+    /// weights' gradients are not in the loss's store but in the returned [`WeightGrads`],
+    /// which the caller adds to it after the backward pass.
+    pub fn sample_whole(
+        &self,
+        x: &Tensor,
+        noise: &Tensor,
+    ) -> Result<(Tensor, Tensor, WeightGrads)> {
+        let (out, weight_grads) = self.net.forward_whole(x, true)?;
+        let (mean, log_std) = self.split(&out)?;
+        let (action, log_prob) = sample_from(&mean, &log_std, noise)?;
+        Ok((action, log_prob, weight_grads))
+    }
+
+    /// The detached action of [`TanhGaussianActor::sample`] (n, act), the network run as one
+    /// whole-network node with its weights as constants.
+    pub fn sample_detached(&self, x: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        let (mean, log_std) = self.split(&self.net.forward_whole(&x.detach(), false)?.0)?;
+        Ok(sample_from(&mean, &log_std, noise)?.0)
+    }
+
     /// `k` reparameterised actions per state of `x` (n, in), detached, as (n k, act) in
-    /// [`repeat_rows`] order: the network runs once per state, not once per draw, and its mean
-    /// and log-std are repeated; `noise` (n k, act).
+    /// [`repeat_rows`] order: the network runs once per state, not once per draw (as one
+    /// whole-network node, its weights constants), and its mean and log-std are repeated;
+    /// `noise` (n k, act).
     pub fn sample_repeated(&self, x: &Tensor, k: usize, noise: &Tensor) -> Result<Tensor> {
-        let (mean, log_std) = self.distribution(x)?;
-        let repeated = |t: &Tensor| repeat_rows(&t.detach(), k);
+        let (mean, log_std) = self.split(&self.net.forward_whole(&x.detach(), false)?.0)?;
+        let repeated = |t: &Tensor| repeat_rows(t, k);
         Ok(sample_from(&repeated(&mean)?, &repeated(&log_std)?, noise)?.0)
     }
 

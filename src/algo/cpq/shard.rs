@@ -174,10 +174,7 @@ impl Shard {
         // One distribution, drawn once: CQL's current-policy actions and the OOD candidates.
         let current_actions = actor.sample_repeated(&self.x, k, &self.rows(&noise.current, k)?)?;
         let ood_mask = ood.flags(&repeat_rows(&self.obs, k)?, &current_actions)?;
-        let next_actions = actor
-            .sample(&self.x_next, &self.rows(&noise.next, 1)?)?
-            .0
-            .detach();
+        let next_actions = actor.sample_detached(&self.x_next, &self.rows(&noise.next, 1)?)?;
         let xa_next = critic_input(&self.x_next, &next_actions)?;
         let next_value = learner.targets.reward_value(&xa_next)?;
         let next_cost_value = learner.targets.cost.forward(&xa_next)?;
@@ -241,14 +238,17 @@ impl Shard {
         noise: &UpdateNoise,
         alpha: f64,
     ) -> Result<(Loss, Tensor, Tensor)> {
-        let (a_pi, log_prob) = learner.actor.sample(&self.x, &self.rows(&noise.pi, 1)?)?;
+        let (a_pi, log_prob, actor_grads) = learner
+            .actor
+            .sample_whole(&self.x, &self.rows(&noise.pi, 1)?)?;
         let xa = critic_input(&self.x, &a_pi)?;
         let frozen = |q: &Mlp| Ok::<_, candle_core::Error>(q.forward_whole(&xa, false)?.0);
         let [reward0, reward1] = &learner.critics.reward;
         let q_pi = frozen(reward0)?.minimum(&frozen(reward1)?)?;
         let qc_pi = frozen(&learner.critics.cost)?;
         let value = (actor_loss(&qc_pi, &q_pi, &log_prob, alpha, learner.budget)? * self.share)?;
-        let grads = value.backward()?;
+        let mut grads = value.backward()?;
+        actor_grads.add_into(&learner.actor.net.vars(), &mut grads)?;
         Ok((Loss { value, grads }, log_prob.detach(), qc_pi))
     }
 
