@@ -2,8 +2,8 @@
 # The demo's training in bf16 beside float32 (issue 16's evidence that bf16 learns as float32
 # does): the demo's CheetahWalk datasets (collected in float32 by demo.sh, or here), then
 # `train --profile demo` once per precision, COSTA's adaptation, and a report per precision.
-# On a CPU without bf16 instructions set COSTA_EMULATE_BF16=1 to keep bf16 on oneDNN's
-# emulated product (its numerics, not its speed). Runs resume; a finished stage is skipped.
+# On a CPU without bf16 instructions set COSTA_EMULATE_BF16=1 to keep bf16 (oneDNN's emulated
+# product, or on AVX2 the bf16 values widened onto sgemm: its numerics, not its speed). Runs resume; a finished stage is skipped.
 # Usage: scripts/precision-demo.sh [THREADS per run] (the two runs go side by side)
 set -euo pipefail
 cd "$(dirname "$0")/.."
