@@ -74,8 +74,13 @@ impl TanhGaussianActor {
     /// The detached action of [`TanhGaussianActor::sample`] (n, act), the network run as one
     /// whole-network node with its weights as constants.
     pub fn sample_detached(&self, x: &Tensor, noise: &Tensor) -> Result<Tensor> {
-        let (mean, log_std) = self.split(&self.net.forward_whole(&x.detach(), false)?.0)?;
+        let (mean, log_std) = self.constant_distribution(x)?;
         Ok(sample_from(&mean, &log_std, noise)?.0)
+    }
+
+    /// [`TanhGaussianActor::distribution`] without gradient, through the whole-network node.
+    fn constant_distribution(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.split(&self.net.forward_whole(&x.detach(), false)?.0)
     }
 
     /// `k` reparameterised actions per state of `x` (n, in), detached, as (n k, act) in
@@ -83,7 +88,7 @@ impl TanhGaussianActor {
     /// whole-network node, its weights constants), and its mean and log-std are repeated;
     /// `noise` (n k, act).
     pub fn sample_repeated(&self, x: &Tensor, k: usize, noise: &Tensor) -> Result<Tensor> {
-        let (mean, log_std) = self.split(&self.net.forward_whole(&x.detach(), false)?.0)?;
+        let (mean, log_std) = self.constant_distribution(x)?;
         let repeated = |t: &Tensor| repeat_rows(t, k);
         Ok(sample_from(&repeated(&mean)?, &repeated(&log_std)?, noise)?.0)
     }

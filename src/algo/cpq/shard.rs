@@ -176,8 +176,10 @@ impl Shard {
         let ood_mask = ood.flags(&repeat_rows(&self.obs, k)?, &current_actions)?;
         let next_actions = actor.sample_detached(&self.x_next, &self.rows(&noise.next, 1)?)?;
         let xa_next = critic_input(&self.x_next, &next_actions)?;
-        let next_value = learner.targets.reward_value(&xa_next)?;
-        let next_cost_value = learner.targets.cost.forward(&xa_next)?;
+        let target = |q: &Mlp| Ok::<_, candle_core::Error>(q.forward_whole(&xa_next, false)?.0);
+        let [reward0, reward1] = &learner.targets.reward;
+        let next_value = target(reward0)?.minimum(&target(reward1)?)?;
+        let next_cost_value = target(&learner.targets.cost)?;
         let cql_actions = match &noise.cql {
             Some((uniform, next_noise)) => {
                 let next_policy =
