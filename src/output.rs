@@ -87,3 +87,19 @@ pub fn exit_on(error: std::io::Error) -> ! {
     crate::errln!("error: writing standard output: {error}");
     std::process::exit(1)
 }
+
+/// A binary's exit for its command's `result`: success, or the error on standard error as
+/// `error: ...` with status 2 where `usage` calls it a usage error (a bad choice on the command
+/// line, as clap's own), 1 otherwise.
+pub fn exit_code<E: std::fmt::Display>(
+    result: Result<(), E>,
+    usage: impl FnOnce(&E) -> bool,
+) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            crate::errln!("error: {e}");
+            std::process::ExitCode::from(if usage(&e) { 2 } else { 1 })
+        }
+    }
+}

@@ -55,13 +55,7 @@ fn main() -> ExitCode {
     costa::grid::local::exit_when_the_runner_ends();
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(1)
-        }
-    }
+    costa::output::exit_code(run(cli), |_| false)
 }
 
 fn run(cli: Cli) -> Result<(), RunError> {

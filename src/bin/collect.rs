@@ -105,11 +105,9 @@ enum CliError {
 
 impl From<EnvError> for CliError {
     fn from(e: EnvError) -> Self {
-        match e {
-            EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. } => {
-                CliError::Usage(e.to_string())
-            }
-            other => CliError::Collect(other.into()),
+        match e.is_usage() {
+            true => CliError::Usage(e.to_string()),
+            false => CliError::Collect(e.into()),
         }
     }
 }
@@ -134,17 +132,7 @@ fn main() -> ExitCode {
         }) => import_npz(&input, &env, task, &out, force),
         None => run(cli.run),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(if matches!(e, CliError::Usage(_)) {
-                2
-            } else {
-                1
-            })
-        }
-    }
+    costa::output::exit_code(result, |e| matches!(e, CliError::Usage(_)))
 }
 
 /// The collection's display; the first epoch reported after a resume sets its start.

@@ -102,18 +102,7 @@ impl Robot {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    match run(cli.command) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            // A bad choice on the command line is a usage error, like clap's own.
-            let usage = matches!(
-                e,
-                EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. }
-            );
-            ExitCode::from(if usage { 2 } else { 1 })
-        }
-    }
+    costa::output::exit_code(run(cli.command), EnvError::is_usage)
 }
 
 fn run(command: Command) -> Result<(), EnvError> {

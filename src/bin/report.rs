@@ -24,13 +24,7 @@ struct Cli {
 
 fn main() -> ExitCode {
     costa::grid::local::exit_when_the_runner_ends();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(1)
-        }
-    }
+    costa::output::exit_code(run(Cli::parse()), |_| false)
 }
 
 fn run(cli: Cli) -> Result<(), RunError> {

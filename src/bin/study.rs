@@ -60,13 +60,7 @@ enum Study {
 fn main() -> ExitCode {
     costa::grid::local::exit_when_the_runner_ends();
     std::env::set_var("RAYON_NUM_THREADS", "1");
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(1)
-        }
-    }
+    costa::output::exit_code(run(Cli::parse()), |_| false)
 }
 
 fn run(cli: Cli) -> Result<(), RunError> {

@@ -82,11 +82,9 @@ enum CliError {
 
 impl From<EnvError> for CliError {
     fn from(e: EnvError) -> Self {
-        match e {
-            EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. } => {
-                CliError::Usage(e.to_string())
-            }
-            other => CliError::Train(other.into()),
+        match e.is_usage() {
+            true => CliError::Usage(e.to_string()),
+            false => CliError::Train(e.into()),
         }
     }
 }
@@ -102,17 +100,7 @@ fn main() -> ExitCode {
     // the four losses of a CPQ update, evaluation episodes), which scales better at these
     // sizes and makes the results independent of the thread count.
     std::env::set_var("RAYON_NUM_THREADS", "1");
-    match run(cli, threads) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(if matches!(e, CliError::Usage(_)) {
-                2
-            } else {
-                1
-            })
-        }
-    }
+    costa::output::exit_code(run(cli, threads), |e| matches!(e, CliError::Usage(_)))
 }
 
 fn run(cli: Cli, threads: usize) -> Result<(), CliError> {

@@ -398,3 +398,14 @@ pub enum EnvError {
         value: f64,
     },
 }
+
+impl EnvError {
+    /// Whether it is a bad choice on the command line (an unknown env or task): a usage error,
+    /// status 2 as clap's own.
+    pub fn is_usage(&self) -> bool {
+        matches!(
+            self,
+            EnvError::UnknownEnv { .. } | EnvError::UnknownTask { .. }
+        )
+    }
+}

@@ -190,13 +190,7 @@ fn main() -> ExitCode {
             .try_for_each(|&p| bench_value_fit(threads, epochs, p)),
         Command::PolicyStep { threads, updates } => bench_policy_step(threads, updates),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            costa::errln!("error: {e}");
-            ExitCode::from(1)
-        }
-    }
+    costa::output::exit_code(result, |_| false)
 }
 
 impl Sizes {
