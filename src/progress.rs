@@ -189,3 +189,17 @@ impl CsvRow {
         self.values.join(",")
     }
 }
+
+/// The rows of a per-epoch CSV's text (header skipped) whose first column is an epoch <=
+/// `epoch`, each with its newline: what a stage resumed after that epoch keeps of its curve.
+pub fn rows_through_epoch(csv: &str, epoch: u64) -> String {
+    let mut kept = String::new();
+    for line in csv.lines().skip(1) {
+        let row_epoch: Option<u64> = line.split(',').next().and_then(|f| f.parse().ok());
+        if row_epoch.is_some_and(|e| e <= epoch) {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    kept
+}

@@ -371,3 +371,14 @@ fn a_task_without_costly_validation_transitions_is_written_as_undefined_and_read
     assert!(task1["safe_accuracy"].as_f64().is_some());
     assert!(figures[0]["costly_accuracy"].as_f64().is_some());
 }
+
+#[test]
+fn a_resumed_curve_keeps_the_rows_up_to_its_checkpoint_epoch() {
+    use costa::progress::rows_through_epoch;
+    let csv = "epoch,loss\n1,0.5\n2,0.4\n3,0.3\nnot a row\n10,0.1\n";
+    assert_eq!(rows_through_epoch(csv, 2), "1,0.5\n2,0.4\n");
+    // Epoch 10 is not a prefix match of epoch 1, and the header is never a row.
+    assert_eq!(rows_through_epoch(csv, 9), "1,0.5\n2,0.4\n3,0.3\n");
+    assert_eq!(rows_through_epoch(csv, 0), "");
+    assert_eq!(rows_through_epoch("", 5), "");
+}

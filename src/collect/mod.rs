@@ -436,19 +436,14 @@ fn state_io(path: &Path, e: std::io::Error) -> CollectError {
 
 /// Keeps the header and the rows of epochs <= `epoch`.
 fn truncate_progress(path: &Path, epoch: u64) -> Result<(), CollectError> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|_| EpochStats::csv_header() + "\n");
-    let mut kept = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let keep = i == 0
-            || line
-                .split(',')
-                .next()
-                .and_then(|e| e.parse::<u64>().ok())
-                .is_some_and(|e| e <= epoch);
-        if keep {
-            kept.push_str(line);
-            kept.push('\n');
-        }
-    }
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let header = text
+        .lines()
+        .next()
+        .map_or_else(EpochStats::csv_header, str::to_string);
+    let kept = format!(
+        "{header}\n{}",
+        crate::progress::rows_through_epoch(&text, epoch)
+    );
     crate::fsio::write_atomic(path, kept.as_bytes()).map_err(|e| state_io(path, e))
 }

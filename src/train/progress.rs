@@ -36,14 +36,11 @@ impl ProgressCsv {
             Some(file) => file,
             None => {
                 let old = std::fs::read_to_string(path).unwrap_or_default();
-                let mut text = format!("{}\n", row.header());
-                for line in old.lines().skip(1) {
-                    let epoch: Option<usize> = line.split(',').next().and_then(|f| f.parse().ok());
-                    if epoch.is_some_and(|e| e <= self.kept) {
-                        text += line;
-                        text.push('\n');
-                    }
-                }
+                let text = format!(
+                    "{}\n{}",
+                    row.header(),
+                    crate::progress::rows_through_epoch(&old, self.kept as u64)
+                );
                 write_atomic(path, text.as_bytes()).map_err(|e| run_error(path, e))?;
                 let file = std::fs::OpenOptions::new()
                     .append(true)
