@@ -356,6 +356,25 @@ fn a_failed_job_stops_its_dependants_and_not_the_rest() {
         "{status}"
     );
     assert!(status.contains("9 jobs: done 6, running 0, failed 1, interrupted 0, pending 2"));
+
+    // A finished job whose output was damaged since: status names the file and what is wrong.
+    let policy = root.join("runs/smoke/cheetah-walk/costa/seed0/policy.latest.safetensors");
+    let mut bytes = std::fs::read(&policy).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
+    std::fs::write(&policy, bytes).unwrap();
+    let status = text(&grid(&["status"], &file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains("train-cheetah-walk-costa-seed0"))
+        .unwrap();
+    assert!(
+        line.contains(&format!(
+            "failed (exit 0, but its outputs are incomplete: {}: corrupt: its content checksum",
+            policy.display()
+        )),
+        "{status}"
+    );
 }
 
 #[test]

@@ -8,6 +8,11 @@ use crate::eval::EvalFile;
 use crate::run::{Checkpoint, RunPaths};
 use std::path::Path;
 
+/// The reason an output at `path` that does not exist gives.
+fn missing(path: &Path) -> String {
+    format!("{} is missing", path.display())
+}
+
 /// When `path` was last modified, if it exists.
 fn modified(path: &Path) -> Option<std::time::SystemTime> {
     std::fs::metadata(path).and_then(|m| m.modified()).ok()
@@ -16,7 +21,7 @@ fn modified(path: &Path) -> Option<std::time::SystemTime> {
 impl Plan {
     /// Whether job `i`'s outputs are complete (then running it again changes nothing).
     pub fn is_done(&self, i: usize) -> bool {
-        self.complete(i, &|d| self.is_done(d))
+        self.incomplete(i, &|d| self.is_done(d)).is_none()
     }
 
     /// [`Plan::is_done`] of every job, each checked once (dependencies first, so a per-task
@@ -24,46 +29,76 @@ impl Plan {
     pub fn done(&self) -> Vec<bool> {
         let mut done = Vec::with_capacity(self.jobs.len());
         for i in 0..self.jobs.len() {
-            let complete = self.complete(i, &|d| done[d]);
+            let complete = self.incomplete(i, &|d| done[d]).is_none();
             done.push(complete);
         }
         done
     }
 
-    /// Whether job `i`'s outputs are complete, `deps_done` answering for its dependencies.
-    fn complete(&self, i: usize, deps_done: &dyn Fn(usize) -> bool) -> bool {
+    /// What job `i`'s outputs lack (`None` when they are complete), `deps_done` answering for
+    /// its dependencies: the first check that fails, naming its file.
+    fn incomplete(&self, i: usize, deps_done: &dyn Fn(usize) -> bool) -> Option<String> {
         match &self.jobs[i].done {
             // Done means verified: the dataset reads back whole (its checksum) and the
             // collection that wrote it says it finished.
-            Done::Dataset(file) => {
-                file.is_file() && crate::collect::finished(file) && crate::data::read(file).is_ok()
-            }
+            Done::Dataset(file) if !file.is_file() => Some(missing(file)),
+            Done::Dataset(file) if !crate::collect::finished(file) => Some(format!(
+                "{}: its collection has not finished",
+                file.display()
+            )),
+            Done::Dataset(file) => crate::data::read(file).err().map(|e| e.to_string()),
             Done::PerTask { env, data, seed } => {
-                let datasets_done = self.jobs[i].deps.iter().all(|&d| deps_done(d));
-                datasets_done && self.per_task_done(env, data, *seed)
+                match self.jobs[i].deps.iter().all(|&d| deps_done(d)) {
+                    true => self.per_task_incomplete(env, data, *seed),
+                    false => Some("its datasets are incomplete".into()),
+                }
             }
             Done::Run { dir, epochs } => {
                 let paths = RunPaths { root: dir.clone() };
-                !paths.failed().exists()
-                    && crate::fsio::read_json::<EvalFile>(&paths.eval(), "")
-                        .is_ok_and(|e| e.latest.epoch >= *epochs)
-                    && crate::nn::checkpoint::load(&paths.policy(Checkpoint::Final)).is_ok()
+                if paths.failed().exists() {
+                    return Some(format!("{} marks it failed", paths.failed().display()));
+                }
+                match crate::fsio::read_json::<EvalFile>(&paths.eval(), "") {
+                    Err(e) => return Some(e.to_string()),
+                    Ok(e) if e.latest.epoch < *epochs => {
+                        return Some(format!(
+                            "{}: epoch {} of {epochs}",
+                            paths.eval().display(),
+                            e.latest.epoch
+                        ))
+                    }
+                    Ok(_) => {}
+                }
+                crate::nn::checkpoint::load(&paths.policy(Checkpoint::Final))
+                    .err()
+                    .map(|e| e.to_string())
             }
-            Done::File(file) => crate::fsio::read_json::<AdaptFile>(file, "").is_ok(),
+            Done::File(file) => crate::fsio::read_json::<AdaptFile>(file, "")
+                .err()
+                .map(|e| e.to_string()),
             Done::Report { out, inputs } => {
-                let Some(table) = modified(&out.join("table.md")) else {
-                    return false;
+                let table = out.join("table.md");
+                let Some(written) = modified(&table) else {
+                    return Some(missing(&table));
                 };
                 inputs
                     .iter()
-                    .all(|input| modified(input).is_some_and(|t| t <= table))
+                    .find(|input| modified(input).is_none_or(|t| t > written))
+                    .map(|input| {
+                        format!(
+                            "{} is missing or newer than {}",
+                            input.display(),
+                            table.display()
+                        )
+                    })
             }
         }
     }
 
-    fn per_task_done(&self, env: &str, data: &Path, seed: u64) -> bool {
-        let Ok(meta) = MetaEnv::load(env) else {
-            return false;
+    fn per_task_incomplete(&self, env: &str, data: &Path, seed: u64) -> Option<String> {
+        let meta = match MetaEnv::load(env) {
+            Ok(meta) => meta,
+            Err(e) => return Some(e.to_string()),
         };
         let request = crate::train::TrainRequest {
             meta: &meta,
@@ -78,7 +113,11 @@ impl Plan {
             init_from: None,
             set: &crate::config::CommandLineSettings::default(),
         };
-        crate::train::resolve(&request).is_ok_and(|r| r.per_task.summary().is_file())
+        match crate::train::resolve(&request) {
+            Err(e) => Some(e.to_string()),
+            Ok(r) if !r.per_task.summary().is_file() => Some(missing(&r.per_task.summary())),
+            Ok(_) => None,
+        }
     }
 
     /// The state of job `i` from whether its outputs are `done` and from its log.
@@ -104,7 +143,11 @@ impl Plan {
             .map_or(String::new(), |l| l.trim().to_string());
         match marked(EXIT_MARK).map(str::trim) {
             Some("0") => JobState::Failed {
-                status: "0, but its outputs are incomplete".into(),
+                status: format!(
+                    "0, but its outputs are incomplete: {}",
+                    self.incomplete(i, &|d| self.is_done(d))
+                        .unwrap_or_else(|| "they were, but changed while being checked".into())
+                ),
                 last_line,
             },
             Some(status) => JobState::Failed {
