@@ -357,6 +357,30 @@ fn a_failed_job_stops_its_dependants_and_not_the_rest() {
     );
     assert!(status.contains("9 jobs: done 6, running 0, failed 1, interrupted 0, pending 2"));
 
+    // A job the grid never ran whose output is there but unfinished: pending, and why.
+    let stray_dir = dir.join("stray");
+    std::fs::create_dir_all(&stray_dir).unwrap();
+    let stray = stray_dir.join("out");
+    let stray_file = grid_file(&stray_dir, &stray, SMOKE);
+    let dataset = stray.join("data/smoke/cheetah-walk/task0.hdf5");
+    std::fs::create_dir_all(dataset.parent().unwrap()).unwrap();
+    std::fs::write(&dataset, b"not a dataset").unwrap();
+    let status = text(&grid(&["status"], &stray_file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains("collect-cheetah-walk-task0"))
+        .unwrap();
+    assert!(
+        line.contains(&format!(
+            "pending (outputs found that fail a check: {}: cannot read",
+            dataset
+                .with_file_name("task0.learner.safetensors")
+                .display()
+        )),
+        "{status}"
+    );
+    assert!(status.contains("collect-cheetah-walk-task1") && status.contains("pending\n"));
+
     // A finished job whose output was damaged since: status names the file and what is wrong.
     let policy = root.join("runs/smoke/cheetah-walk/costa/seed0/policy.latest.safetensors");
     let mut bytes = std::fs::read(&policy).unwrap();

@@ -274,7 +274,10 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                     JobState::Interrupted => {
                         format!("interrupted (log {})", plan.log(i).display())
                     }
-                    JobState::Pending => "pending".to_string(),
+                    JobState::Pending { found: None } => "pending".to_string(),
+                    JobState::Pending { found: Some(what) } => {
+                        format!("pending (outputs found that fail a check: {what})")
+                    }
                 };
                 let _ = writeln!(lines, "  {:<48} {text}", job.id);
             }
@@ -288,7 +291,7 @@ fn run(cli: Cli) -> Result<ExitCode, GridError> {
                 n(&|s| *s == JobState::Running),
                 n(&|s| matches!(s, JobState::Failed { .. })),
                 n(&|s| *s == JobState::Interrupted),
-                n(&|s| *s == JobState::Pending)
+                n(&|s| matches!(s, JobState::Pending { .. }))
             );
             out!("{lines}");
             Ok(ExitCode::SUCCESS)

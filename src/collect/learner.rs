@@ -9,12 +9,24 @@ use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// The counters of the learner state `<stem>.learner.safetensors` beside `dataset`, when it
-/// has a readable one (imported or copied datasets have none).
-fn learner_counters(dataset: &Path) -> Option<Counters> {
+/// The learner state `<stem>.learner.safetensors` beside `dataset`.
+fn learner_path(dataset: &Path) -> Option<std::path::PathBuf> {
     let stem = dataset.file_stem()?.to_string_lossy().into_owned();
-    let learner = dataset.with_file_name(format!("{stem}.learner.safetensors"));
-    Counters::read(&checkpoint::load(&learner).ok()?)
+    Some(dataset.with_file_name(format!("{stem}.learner.safetensors")))
+}
+
+/// The counters of the learner state beside `dataset`, or why there are none readable
+/// (imported or copied datasets have no learner state).
+fn read_counters(dataset: &Path) -> Result<Counters, String> {
+    let learner = learner_path(dataset)
+        .ok_or_else(|| format!("{}: not a dataset's name", dataset.display()))?;
+    let tensors = checkpoint::load(&learner).map_err(|e| e.to_string())?;
+    Counters::read(&tensors).ok_or_else(|| format!("{}: no collection counters", learner.display()))
+}
+
+/// The counters of the learner state beside `dataset`, when it has a readable one.
+fn learner_counters(dataset: &Path) -> Option<Counters> {
+    read_counters(dataset).ok()
 }
 
 /// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
@@ -30,7 +42,21 @@ pub fn unfinished(dataset: &Path) -> Option<String> {
 
 /// Whether the collection writing `dataset` finished: its learner state beside it says so.
 pub fn finished(dataset: &Path) -> bool {
-    learner_counters(dataset).is_some_and(|c| c.finished)
+    why_not_finished(dataset).is_none()
+}
+
+/// Why the collection writing `dataset` is not known to have finished (its learner state
+/// missing, unreadable, or short of the end); none when it finished.
+pub fn why_not_finished(dataset: &Path) -> Option<String> {
+    match read_counters(dataset) {
+        Err(why) => Some(why),
+        Ok(c) if !c.finished => Some(format!(
+            "{}: its collection stopped after CPO epoch {}",
+            dataset.display(),
+            c.epoch
+        )),
+        Ok(_) => None,
+    }
 }
 
 /// The learner's counters, saved with its networks (the tensor `counters`, 5 values).

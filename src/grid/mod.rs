@@ -167,7 +167,11 @@ pub enum JobState {
     },
     /// Its log has no exit line and nothing is running it (an interrupted run).
     Interrupted,
-    Pending,
+    /// Never run by the grid; `found` says what is wrong with outputs already there (written
+    /// outside the grid, or by older binaries).
+    Pending {
+        found: Option<String>,
+    },
 }
 
 fn strings(items: &[&str]) -> Vec<String> {

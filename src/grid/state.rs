@@ -42,11 +42,8 @@ impl Plan {
             // Done means verified: the dataset reads back whole (its checksum) and the
             // collection that wrote it says it finished.
             Done::Dataset(file) if !file.is_file() => Some(missing(file)),
-            Done::Dataset(file) if !crate::collect::finished(file) => Some(format!(
-                "{}: its collection has not finished",
-                file.display()
-            )),
-            Done::Dataset(file) => crate::data::read(file).err().map(|e| e.to_string()),
+            Done::Dataset(file) => crate::collect::why_not_finished(file)
+                .or_else(|| crate::data::read(file).err().map(|e| e.to_string())),
             Done::PerTask { env, data, seed } => {
                 match self.jobs[i].deps.iter().all(|&d| deps_done(d)) {
                     true => self.per_task_incomplete(env, data, *seed),
@@ -95,6 +92,18 @@ impl Plan {
         }
     }
 
+    /// Whether job `i`'s main output (its dataset, run directory, adaptation file or table)
+    /// exists, complete or not.
+    fn output_exists(&self, i: usize) -> bool {
+        match &self.jobs[i].done {
+            Done::Dataset(file) | Done::File(file) => file.exists(),
+            Done::Run { dir, .. } => dir.exists(),
+            Done::Report { out, .. } => out.join("table.md").exists(),
+            // Its models live under a key of the data and settings: none to point at.
+            Done::PerTask { .. } => false,
+        }
+    }
+
     fn per_task_incomplete(&self, env: &str, data: &Path, seed: u64) -> Option<String> {
         let meta = match MetaEnv::load(env) {
             Ok(meta) => meta,
@@ -126,7 +135,11 @@ impl Plan {
             return JobState::Done;
         }
         let Ok(text) = std::fs::read_to_string(self.log(i)) else {
-            return JobState::Pending;
+            let found = match self.output_exists(i) {
+                true => self.incomplete(i, &|d| self.is_done(d)),
+                false => None,
+            };
+            return JobState::Pending { found };
         };
         // Only the last run counts (a log keeps every run of its job).
         let lines: Vec<&str> = text.lines().collect();
