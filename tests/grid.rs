@@ -23,6 +23,17 @@ fn grid_file(dir: &Path, root: &Path, body: &str) -> PathBuf {
     path
 }
 
+/// `grid status`'s output for `file`, and its line for job `id`.
+fn status_line(file: &Path, id: &str) -> (String, String) {
+    let status = text(&grid(&["status"], file).stdout);
+    let line = status
+        .lines()
+        .find(|l| l.contains(id))
+        .unwrap_or_else(|| panic!("no line for {id}: {status}"))
+        .to_string();
+    (status, line)
+}
+
 fn grid(args: &[&str], file: &Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_grid"))
         .args(args)
@@ -289,11 +300,7 @@ fn a_killed_grid_run_takes_its_jobs_with_it_and_status_tells_a_live_job_as_runni
         text_of_log.contains("the `grid run` that started this job has ended"),
         "{text_of_log}"
     );
-    let status = text(&grid(&["status"], &file).stdout);
-    let line = status
-        .lines()
-        .find(|l| l.contains("collect-cheetah-walk-task0"))
-        .unwrap();
+    let (status, line) = status_line(&file, "collect-cheetah-walk-task0");
     assert!(line.contains("interrupted"), "{status}");
 
     // A job whose own process still lives (its runner gone) is running: here the log names
@@ -309,11 +316,7 @@ fn a_killed_grid_run_takes_its_jobs_with_it_and_status_tells_a_live_job_as_runni
         ),
     )
     .unwrap();
-    let status = text(&grid(&["status"], &file).stdout);
-    let line = status
-        .lines()
-        .find(|l| l.contains("collect-cheetah-walk-task0"))
-        .unwrap();
+    let (status, line) = status_line(&file, "collect-cheetah-walk-task0");
     assert!(line.contains("running"), "{status}");
 }
 
@@ -346,11 +349,7 @@ fn a_failed_job_stops_its_dependants_and_not_the_rest() {
     assert!(root
         .join("runs/smoke/cheetah-walk/costa/seed0/adapt.json")
         .is_file());
-    let status = text(&grid(&["status"], &file).stdout);
-    let line = status
-        .lines()
-        .find(|l| l.contains("train-cheetah-walk-costa-seed1"))
-        .unwrap();
+    let (status, line) = status_line(&file, "train-cheetah-walk-costa-seed1");
     assert!(
         line.contains("failed (exit 1)") && line.contains("config.toml"),
         "{status}"
@@ -365,11 +364,7 @@ fn a_failed_job_stops_its_dependants_and_not_the_rest() {
     let dataset = stray.join("data/smoke/cheetah-walk/task0.hdf5");
     std::fs::create_dir_all(dataset.parent().unwrap()).unwrap();
     std::fs::write(&dataset, b"not a dataset").unwrap();
-    let status = text(&grid(&["status"], &stray_file).stdout);
-    let line = status
-        .lines()
-        .find(|l| l.contains("collect-cheetah-walk-task0"))
-        .unwrap();
+    let (status, line) = status_line(&stray_file, "collect-cheetah-walk-task0");
     assert!(
         line.contains(&format!(
             "pending (outputs found that fail a check: {}: cannot read",
@@ -387,11 +382,7 @@ fn a_failed_job_stops_its_dependants_and_not_the_rest() {
     let last = bytes.len() - 1;
     bytes[last] ^= 0x40;
     std::fs::write(&policy, bytes).unwrap();
-    let status = text(&grid(&["status"], &file).stdout);
-    let line = status
-        .lines()
-        .find(|l| l.contains("train-cheetah-walk-costa-seed0"))
-        .unwrap();
+    let (status, line) = status_line(&file, "train-cheetah-walk-costa-seed0");
     assert!(
         line.contains(&format!(
             "failed (exit 0, but its outputs are incomplete: {}: corrupt: its content checksum",

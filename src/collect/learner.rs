@@ -24,16 +24,11 @@ fn read_counters(dataset: &Path) -> Result<Counters, String> {
     Counters::read(&tensors).ok_or_else(|| format!("{}: no collection counters", learner.display()))
 }
 
-/// The counters of the learner state beside `dataset`, when it has a readable one.
-fn learner_counters(dataset: &Path) -> Option<Counters> {
-    read_counters(dataset).ok()
-}
-
 /// Why `dataset` cannot be used yet, when the collection that wrote it (its learner state
 /// beside it) has not finished; none for finished collections and for files without a
 /// learner state (imported or copied datasets).
 pub fn unfinished(dataset: &Path) -> Option<String> {
-    let counters = learner_counters(dataset).filter(|c| !c.finished)?;
+    let counters = read_counters(dataset).ok().filter(|c| !c.finished)?;
     Some(format!(
         "an unfinished collection (stopped after CPO epoch {}); `collect --resume` continues it",
         counters.epoch

@@ -24,15 +24,21 @@ impl Plan {
         self.incomplete(i, &|d| self.is_done(d)).is_none()
     }
 
-    /// [`Plan::is_done`] of every job, each checked once (dependencies first, so a per-task
-    /// job reuses its datasets' answers and reads the datasets only when they are complete).
+    /// [`Plan::is_done`] of every job, each checked once (see [`Plan::what_lacks`]).
     pub fn done(&self) -> Vec<bool> {
-        let mut done = Vec::with_capacity(self.jobs.len());
+        self.what_lacks().iter().map(Option::is_none).collect()
+    }
+
+    /// What each job's outputs lack (`None` for a complete job), each checked once,
+    /// dependencies first, so a per-task job reuses its datasets' answers and reads the
+    /// datasets only when they are complete.
+    fn what_lacks(&self) -> Vec<Option<String>> {
+        let mut lacks: Vec<Option<String>> = Vec::with_capacity(self.jobs.len());
         for i in 0..self.jobs.len() {
-            let complete = self.incomplete(i, &|d| done[d]).is_none();
-            done.push(complete);
+            let lack = self.incomplete(i, &|d| lacks[d].is_none());
+            lacks.push(lack);
         }
-        done
+        lacks
     }
 
     /// What job `i`'s outputs lack (`None` when they are complete), `deps_done` answering for
@@ -129,16 +135,13 @@ impl Plan {
         }
     }
 
-    /// The state of job `i` from whether its outputs are `done` and from its log.
-    fn state(&self, i: usize, done: bool) -> JobState {
-        if done {
+    /// The state of job `i` from what its outputs lack (`None`: done) and from its log.
+    fn state(&self, i: usize, lacks: Option<&str>) -> JobState {
+        let Some(lacks) = lacks else {
             return JobState::Done;
-        }
+        };
         let Ok(text) = std::fs::read_to_string(self.log(i)) else {
-            let found = match self.output_exists(i) {
-                true => self.incomplete(i, &|d| self.is_done(d)),
-                false => None,
-            };
+            let found = self.output_exists(i).then(|| lacks.to_string());
             return JobState::Pending { found };
         };
         // Only the last run counts (a log keeps every run of its job).
@@ -156,11 +159,7 @@ impl Plan {
             .map_or(String::new(), |l| l.trim().to_string());
         match marked(EXIT_MARK).map(str::trim) {
             Some("0") => JobState::Failed {
-                status: format!(
-                    "0, but its outputs are incomplete: {}",
-                    self.incomplete(i, &|d| self.is_done(d))
-                        .unwrap_or_else(|| "they were, but changed while being checked".into())
-                ),
+                status: format!("0, but its outputs are incomplete: {lacks}"),
                 last_line,
             },
             Some(status) => JobState::Failed {
@@ -234,8 +233,8 @@ fn slurm_job_alive(id: &str) -> bool {
 
 /// The states of every job of `plan`.
 pub fn status(plan: &Plan) -> Vec<JobState> {
-    let done = plan.done();
+    let lacks = plan.what_lacks();
     (0..plan.jobs.len())
-        .map(|i| plan.state(i, done[i]))
+        .map(|i| plan.state(i, lacks[i].as_deref()))
         .collect()
 }
