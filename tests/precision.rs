@@ -4,6 +4,7 @@
 //! one (`ONEDNN_MAX_CPU_ISA=AVX512_CORE`). The numerical tests run bf16 on every CPU: on
 //! oneDNN's bf16 product where it has one (emulated or not: its rounding is the same), else on
 //! the bf16 values widened to float32 (the same products, exact in float32, and float32 sums).
+//! And the float32 product placed for a weight gradient to read ([`costa::nn::dnnl::Staggered`]).
 
 mod common;
 
@@ -390,4 +391,37 @@ fn bf16_learns_as_float32_does_on_a_fixed_batch() {
         let (first, last) = (run[0][2], run[UPDATES - 1][2]);
         assert!(last < 0.8 * first, "cost critic: {first} -> {last}");
     }
+}
+
+#[test]
+fn a_staggered_product_sits_16_bytes_past_32_and_equals_the_plain_one() {
+    use costa::nn::dnnl::{sgemm, sgemm_staggered, Staggered};
+    let (m, k, n) = (37, 19, 23);
+    let values = |len: usize, seed: usize| -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * 7919 + seed) % 1000) as f32 * 1e-3 - 0.5)
+            .collect()
+    };
+    let (a, b) = (values(m * k, 1), values(n * k, 2));
+    let placed = |s: &Staggered| s.as_ptr() as usize % 32;
+    // The dX product a b^T, as the backward pass forms a hidden layer's gradient.
+    let plain = sgemm((false, true), (m, n, k), &a, &b, 1).unwrap();
+    let staggered = sgemm_staggered((false, true), (m, n, k), &a, &b, 1).unwrap();
+    assert_eq!(placed(&staggered), 16);
+    assert_eq!(staggered.len(), m * n);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&plain), bits(&staggered));
+    // A weight gradient reading it: the same bits as from the plain copy.
+    let x = values(m * 11, 3);
+    assert_eq!(
+        bits(&sgemm((true, false), (11, n, m), &x, &plain, 1).unwrap()),
+        bits(&sgemm((true, false), (11, n, m), &x, &staggered, 1).unwrap())
+    );
+    for len in [0, 1, 5, 1000] {
+        let copy = Staggered::copy_of(&values(len, 4));
+        assert_eq!(placed(&copy), 16);
+        assert_eq!(&copy[..], &values(len, 4)[..]);
+    }
+    let empty = sgemm_staggered((false, false), (0, 4, 3), &[], &values(12, 5), 1).unwrap();
+    assert!(empty.is_empty());
 }

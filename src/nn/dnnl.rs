@@ -5,6 +5,7 @@
 
 use std::cell::Cell;
 use std::ffi::{c_char, c_int};
+use std::mem::MaybeUninit;
 use std::sync::OnceLock;
 
 /// The bindgen-generated part of oneDNN's C API (`oneapi/dnnl/dnnl.h`).
@@ -68,24 +69,26 @@ type Kernel<T> = unsafe extern "C" fn(
 
 /// Row-major `op(a) op(b)` with float32 output, where `op(a)` is (m, k) and `op(b)` is (k, n):
 /// `a` holds (m, k), or (k, m) when `trans_a`; `b` holds (k, n), or (n, k) when `trans_b`.
-/// Returns the (m, n) product; oneDNN runs it on `threads` OpenMP threads.
-fn gemm<T>(
+/// Writes the (m, n) product into `c`'s first m x n values, which it need not have
+/// initialised; oneDNN runs it on `threads` OpenMP threads.
+fn gemm_into<T>(
     kernel: Kernel<T>,
     (trans_a, trans_b): (bool, bool),
     (m, n, k): (usize, usize, usize),
     a: &[T],
     b: &[T],
     threads: usize,
-) -> Result<Vec<f32>, DnnlStatus> {
+    c: &mut [MaybeUninit<f32>],
+) -> Result<(), DnnlStatus> {
     assert_eq!(a.len(), m * k, "gemm: a holds m x k values");
     assert_eq!(b.len(), k * n, "gemm: b holds k x n values");
-    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    assert!(c.len() >= m * n, "gemm: c has room for m x n values");
     if m == 0 || n == 0 {
-        return Ok(c);
+        return Ok(());
     }
     if k == 0 {
-        c.resize(m * n, 0.0);
-        return Ok(c);
+        c[..m * n].fill(MaybeUninit::new(0.0));
+        return Ok(());
     }
     set_threads(threads);
     let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
@@ -93,8 +96,8 @@ fn gemm<T>(
     let lda = if trans_a { m } else { k };
     let ldb = if trans_b { k } else { n };
     // SAFETY: `a` and `b` hold exactly the m x k and k x n values the leading dimensions
-    // describe (asserted above) and `c` has room for m x n; both kernels read a and b, write
-    // c and keep no pointer after returning.
+    // describe and `c` has room for m x n (asserted above); with beta = 0 both kernels only
+    // write c (never read it), read a and b, and keep no pointer after returning.
     let status = unsafe {
         kernel(
             flag(trans_a),
@@ -108,17 +111,115 @@ fn gemm<T>(
             b.as_ptr(),
             dim(ldb),
             0.0,
-            c.as_mut_ptr(),
+            c.as_mut_ptr().cast::<f32>(),
             dim(n),
         )
     };
     if status != ffi::dnnl_status_t_dnnl_success {
         return Err(DnnlStatus(status));
     }
-    // SAFETY: with beta = 0 a successful product has written every one of the m x n values
-    // (C is write-only then, so it was never read uninitialised).
+    Ok(())
+}
+
+/// [`gemm_into`]'s product in a new vector of m x n values.
+fn gemm<T>(
+    kernel: Kernel<T>,
+    trans: (bool, bool),
+    (m, n, k): (usize, usize, usize),
+    a: &[T],
+    b: &[T],
+    threads: usize,
+) -> Result<Vec<f32>, DnnlStatus> {
+    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    gemm_into(
+        kernel,
+        trans,
+        (m, n, k),
+        a,
+        b,
+        threads,
+        c.spare_capacity_mut(),
+    )?;
+    // SAFETY: a successful product has written every one of the m x n values.
     unsafe { c.set_len(m * n) };
     Ok(c)
+}
+
+/// Float32 values that start 16 bytes past a 32-byte boundary, where an allocation this size
+/// starts on one. On AVX2, oneDNN's `sgemm` forms a weight gradient `x^T g` about 20 % faster
+/// with `g` so placed, bit for bit the same (docs/benchmarks.md, issue 31's fourth pass); the
+/// other products do not mind.
+pub struct Staggered {
+    values: Vec<f32>,
+    start: usize,
+}
+
+/// Floats past the start of a float32 allocation at `address` that land 16 bytes past a
+/// 32-byte boundary.
+fn staggered_start(address: usize) -> usize {
+    (48 - address % 32) % 32 / std::mem::size_of::<f32>()
+}
+
+impl Staggered {
+    /// Room for `len` values placed so, and their first index in it.
+    fn with_room(len: usize) -> (Vec<f32>, usize) {
+        let mut values = Vec::with_capacity(len + 7);
+        let start = staggered_start(values.as_ptr() as usize);
+        values.resize(start, 0.0);
+        (values, start)
+    }
+
+    /// A copy of `values`.
+    pub fn copy_of(values: &[f32]) -> Staggered {
+        let (mut buffer, start) = Staggered::with_room(values.len());
+        buffer.extend_from_slice(values);
+        Staggered {
+            values: buffer,
+            start,
+        }
+    }
+
+    /// Values that are already somewhere: not moved, so maybe not staggered.
+    pub fn from_vec(values: Vec<f32>) -> Staggered {
+        Staggered { values, start: 0 }
+    }
+}
+
+impl std::ops::Deref for Staggered {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.values[self.start..]
+    }
+}
+
+impl std::ops::DerefMut for Staggered {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        &mut self.values[self.start..]
+    }
+}
+
+/// [`sgemm`]'s product, placed as [`Staggered`] says.
+pub fn sgemm_staggered(
+    trans: (bool, bool),
+    (m, n, k): (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+    threads: usize,
+) -> Result<Staggered, DnnlStatus> {
+    let (mut values, start) = Staggered::with_room(m * n);
+    gemm_into(
+        ffi::dnnl_sgemm,
+        trans,
+        (m, n, k),
+        a,
+        b,
+        threads,
+        values.spare_capacity_mut(),
+    )?;
+    // SAFETY: the first `start` values were set, and a successful product has written the m x n
+    // after them.
+    unsafe { values.set_len(start + m * n) };
+    Ok(Staggered { values, start })
 }
 
 /// [`gemm`]'s product with bf16 inputs (their bits, as [`to_bf16_bits`] makes them) and float32

@@ -212,6 +212,17 @@ pub(crate) fn sgemm(
         .map_err(|e| error(e.to_string()))
 }
 
+/// [`sgemm`]'s product placed as [`dnnl::Staggered`] says, for a weight gradient to read.
+pub(crate) fn sgemm_staggered(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: &[f32],
+    b: &[f32],
+) -> Result<dnnl::Staggered> {
+    dnnl::sgemm_staggered(trans, dims, a, b, candle_core::utils::get_num_threads())
+        .map_err(|e| error(e.to_string()))
+}
+
 impl candle_core::CustomOp3 for Dense {
     fn name(&self) -> &'static str {
         "dense"

@@ -94,6 +94,20 @@ fn product(
     }
 }
 
+/// [`product`] placed as [`dnnl::Staggered`] says: a gradient that a weight gradient's product
+/// reads next.
+fn product_staggered(
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: Operand,
+    b: Operand,
+) -> Result<dnnl::Staggered> {
+    match (a, b) {
+        (Operand::F32(a), Operand::F32(b)) => super::precision::sgemm_staggered(trans, dims, a, b),
+        _ => product(trans, dims, a, b).map(dnnl::Staggered::from_vec),
+    }
+}
+
 /// What the backward pass needs from the forward one.
 struct Saved {
     /// Per layer, its input (for a first layer over shared states, the states); the last
@@ -225,6 +239,13 @@ impl Node {
     }
 }
 
+/// The gradient a layer's backward step passes on: the previous layer's output's, or the
+/// node's input's.
+enum Next {
+    Hidden(dnnl::Staggered),
+    Input(Vec<f32>),
+}
+
 impl candle_core::CustomOp2 for Node {
     fn name(&self) -> &'static str {
         "mlp"
@@ -328,7 +349,7 @@ impl candle_core::CustomOp2 for Node {
         let mut grads: Vec<Tensor> = Vec::with_capacity(2 * layers);
         // The gradient with respect to the current layer's output, then (in place, or as bf16
         // bits) its pre-activation.
-        let mut g = with_values(grad, |g| Ok(g.to_vec()))?;
+        let mut g = with_values(grad, |g| Ok(dnnl::Staggered::copy_of(g)))?;
         let mut dx = None;
         for i in (0..layers).rev() {
             let layer = &self.weights[i];
@@ -375,27 +396,40 @@ impl candle_core::CustomOp2 for Node {
                         true => Some(product((true, false), (k, out, m), input, g_op)?),
                         false => None,
                     };
-                    let next = match i > 0 || x.track_op() {
-                        true => Some(product((false, true), (m, k, out), g_op, w_op)?),
-                        false => None,
+                    let dims = (m, k, out);
+                    let next = match (i > 0, x.track_op()) {
+                        (true, _) => Some(Next::Hidden(product_staggered(
+                            (false, true),
+                            dims,
+                            g_op,
+                            w_op,
+                        )?)),
+                        (false, true) => {
+                            Some(Next::Input(product((false, true), dims, g_op, w_op)?))
+                        }
+                        (false, false) => None,
                     };
                     (dw, next)
                 }
                 Some(shared) => {
                     // Each state's rows summed first: its part of dW and its gradient.
                     let width = k - shared.width;
-                    let g_values = match &bits {
-                        Some(bits) => bits.iter().map(|&b| dnnl::bf16_value(b)).collect(),
-                        None => std::mem::take(&mut g),
+                    let widened: Vec<f32>;
+                    let g_values: &[f32] = match &bits {
+                        Some(bits) => {
+                            widened = bits.iter().map(|&b| dnnl::bf16_value(b)).collect();
+                            &widened
+                        }
+                        None => &g,
                     };
-                    let per_state = shared.sum_over_states(&g_values, n, out);
+                    let per_state = shared.sum_over_states(g_values, n, out);
                     let per_state_bits = bits.as_ref().map(|_| dnnl::to_bf16_bits(&per_state));
                     let s_op = per_state_bits
                         .as_deref()
                         .map_or(Operand::F32(&per_state), Operand::Bf16);
                     let g_op = bits
                         .as_deref()
-                        .map_or(Operand::F32(&g_values), Operand::Bf16);
+                        .map_or(Operand::F32(g_values), Operand::Bf16);
                     let a_op = action_bits
                         .as_deref()
                         .map_or(Operand::F32(&shared.actions), Operand::Bf16);
@@ -408,12 +442,12 @@ impl candle_core::CustomOp2 for Node {
                         false => None,
                     };
                     let next = match x.track_op() {
-                        true => Some(product(
+                        true => Some(Next::Input(product(
                             (false, true),
                             (n, width, out),
                             s_op,
                             w_op.part(0..width * out),
-                        )?),
+                        )?)),
                         false => None,
                     };
                     (dw, next)
@@ -423,13 +457,13 @@ impl candle_core::CustomOp2 for Node {
                 grads.push(Tensor::from_vec(bias_grad, out, x.device())?);
                 grads.push(Tensor::from_vec(dw, (k, out), x.device())?);
             }
-            match (i, next) {
-                (0, Some(next)) => {
+            match next {
+                Some(Next::Input(next)) => {
                     let width = next.len() / n.max(1);
                     dx = Some(Tensor::from_vec(next, (n, width), x.device())?);
                 }
-                (_, Some(next)) => g = next,
-                (_, None) => {}
+                Some(Next::Hidden(next)) => g = next,
+                None => {}
             }
         }
         if self.train {
