@@ -6,6 +6,7 @@
 use std::cell::Cell;
 use std::ffi::{c_char, c_int};
 use std::mem::MaybeUninit;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::OnceLock;
 
 /// The bindgen-generated part of oneDNN's C API (`oneapi/dnnl/dnnl.h`).
@@ -67,6 +68,16 @@ type Kernel<T> = unsafe extern "C" fn(
     ffi::dnnl_dim_t,
 ) -> ffi::dnnl_status_t;
 
+/// Floating-point operations (2 m n k) of every product [`gemm_into`] has formed in this
+/// process, for the benchmarks' rates.
+static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// The floating-point operations of every oneDNN product so far in this process (each m x n x k
+/// product counts 2 m n k).
+pub fn product_flops() -> u64 {
+    PRODUCT_FLOPS.load(Ordering::Relaxed)
+}
+
 /// Row-major `op(a) op(b)` with float32 output, where `op(a)` is (m, k) and `op(b)` is (k, n):
 /// `a` holds (m, k), or (k, m) when `trans_a`; `b` holds (k, n), or (n, k) when `trans_b`.
 /// Writes the (m, n) product into `c`'s first m x n values, which it need not have
@@ -91,6 +102,7 @@ fn gemm_into<T>(
         return Ok(());
     }
     set_threads(threads);
+    PRODUCT_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
     let dim = |d: usize| d as ffi::dnnl_dim_t;
     let lda = if trans_a { m } else { k };

@@ -268,16 +268,21 @@ pub(super) fn bench_cpq(
         update(base, &mut rng)?;
     }
     let mut seconds = 0.0;
+    let flops_before = costa::nn::dnnl::product_flops();
     for _ in 0..updates {
         let base = base_batch(&mut rng)?;
         let clock = Instant::now();
         update(base, &mut rng)?;
         seconds += clock.elapsed().as_secs_f64();
     }
+    // The batches' draws between the timed updates form no products.
+    let flops = (costa::nn::dnnl::product_flops() - flops_before) as f64;
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update)",
         precision_used.name(),
-        updates as f64 / seconds
+        updates as f64 / seconds,
+        flops / updates as f64 / 1e9,
+        flops / seconds / 1e9
     );
     Ok(())
 }

@@ -4,10 +4,11 @@
 //! CQL with 10 repeated actions, 10 OOD samples per state); `bench encoder` one training step
 //! of the context encoder at the env's sizes; `bench value-fit` one CPO epoch's value fitting
 //! at Ant sizes (the yardstick's `valuefit`). Each takes `--precision fp32,bf16` to measure
-//! both back to back.
+//! both back to back. `bench gemm` times oneDNN's float32 product alone at the update's shapes.
 
 mod cpo;
 mod cpq;
+mod gemm;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use costa::nn::Precision;
@@ -15,6 +16,7 @@ use costa::outln;
 use costa::rng::derived_rng;
 use cpo::{bench_policy_step, bench_value_fit};
 use cpq::{bench_cpq, bench_drift};
+use gemm::bench_gemm;
 use rand::Rng;
 use std::process::ExitCode;
 use std::time::Instant;
@@ -117,6 +119,19 @@ enum Command {
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 5)]
         updates: usize,
     },
+    /// GFLOP/s of oneDNN's float32 product alone, on one thread, at the CPQ update's
+    /// hidden-layer shapes: the forward product, the input gradient and the weight gradient
+    /// (its gradient operand 32-byte aligned, and placed as the update places it). The default
+    /// rows are one shard's of the AntDir update: a reward critic's 512 x 31, the cost
+    /// critic's 512 x 11.
+    Gemm {
+        #[arg(long, value_delimiter = ',', value_parser = costa::config::parse_positive, default_value = "15872,5632")]
+        rows: Vec<usize>,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 256)]
+        width: usize,
+        #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 11)]
+        reps: usize,
+    },
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -189,6 +204,7 @@ fn main() -> ExitCode {
             .iter()
             .try_for_each(|&p| bench_value_fit(threads, epochs, p)),
         Command::PolicyStep { threads, updates } => bench_policy_step(threads, updates),
+        Command::Gemm { rows, width, reps } => bench_gemm(&rows, width, reps),
     };
     costa::output::exit_code(result, |_| false)
 }
