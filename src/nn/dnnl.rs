@@ -157,10 +157,10 @@ fn gemm<T>(
     Ok(c)
 }
 
-/// Float32 values that start 16 bytes past a 32-byte boundary, where an allocation this size
-/// starts on one. On AVX2, oneDNN's `sgemm` forms a weight gradient `x^T g` about 20 % faster
-/// with `g` so placed, bit for bit the same (docs/benchmarks.md, issue 31's fourth pass); the
-/// other products do not mind.
+/// Float32 values placed 16 bytes past a 32-byte boundary (a fresh allocation this size starts
+/// on one). On AVX2, oneDNN's `sgemm` forms a weight gradient `x^T g` about 17 % faster with `g`
+/// so placed, bit for bit the same (`bench gemm`; docs/benchmarks.md, issue 31's fourth pass);
+/// the other products do not mind.
 pub struct Staggered {
     values: Vec<f32>,
     start: usize,
