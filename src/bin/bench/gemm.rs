@@ -43,10 +43,10 @@ pub fn bench_gemm(rows: &[usize], width: usize, reps: usize) -> candle_core::Res
         let (x, g) = (&x[x_at..], &g[g_at..]);
         let staggered =
             sgemm_staggered((false, false), (m, width, width), g, &weight, 1).map_err(status)?;
-        let (aligned, at) = aligned(m * width, 0);
-        let mut aligned = aligned;
-        aligned[at..].copy_from_slice(&staggered);
-        let aligned = &aligned[at..];
+        // The same gradient values, 32-byte aligned.
+        let (mut g_aligned, at) = aligned(m * width, 0);
+        g_aligned[at..].copy_from_slice(&staggered);
+        let g_aligned = &g_aligned[at..];
         let mut check = Ok(());
         let mut run = |trans, dims, a: &[f32], b: &[f32]| {
             if let Err(e) = sgemm(trans, dims, a, b, 1) {
@@ -60,7 +60,7 @@ pub fn bench_gemm(rows: &[usize], width: usize, reps: usize) -> candle_core::Res
             run((false, true), (m, width, width), g, &weight)
         });
         let dw_aligned = median_rate(reps, flops, || {
-            run((true, false), (width, width, m), x, aligned)
+            run((true, false), (width, width, m), x, g_aligned)
         });
         let dw_staggered = median_rate(reps, flops, || {
             run((true, false), (width, width, m), x, &staggered)
