@@ -35,11 +35,6 @@ pub fn unfinished(dataset: &Path) -> Option<String> {
     ))
 }
 
-/// Whether the collection writing `dataset` finished: its learner state beside it says so.
-pub fn finished(dataset: &Path) -> bool {
-    why_not_finished(dataset).is_none()
-}
-
 /// Why the collection writing `dataset` is not known to have finished (its learner state
 /// missing, unreadable, or short of the end); none when it finished.
 pub fn why_not_finished(dataset: &Path) -> Option<String> {

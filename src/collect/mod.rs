@@ -8,7 +8,7 @@ mod learner;
 mod rollout;
 mod settings;
 
-pub use learner::{finished, load_policy, unfinished, why_not_finished, Counters, Learner};
+pub use learner::{load_policy, unfinished, why_not_finished, Counters, Learner};
 pub use settings::{CollectSettings, Schedule};
 
 use crate::algo::cpo;
