@@ -133,16 +133,21 @@ fn gemm_into<T>(
     Ok(())
 }
 
-/// [`gemm_into`]'s product in a new vector of m x n values.
-fn gemm<T>(
+/// [`gemm_into`]'s product in a new vector: the m x n values from index `start` on, and
+/// `start` values of 0 before them, where `start` is what `place` gives for the vector's
+/// address (room for 7 more values is kept).
+fn gemm_placed<T>(
     kernel: Kernel<T>,
     trans: (bool, bool),
     (m, n, k): (usize, usize, usize),
     a: &[T],
     b: &[T],
     threads: usize,
-) -> Result<Vec<f32>, DnnlStatus> {
-    let mut c: Vec<f32> = Vec::with_capacity(m * n);
+    place: fn(usize) -> usize,
+) -> Result<(Vec<f32>, usize), DnnlStatus> {
+    let mut c: Vec<f32> = Vec::with_capacity(m * n + 7);
+    let start = place(c.as_ptr() as usize);
+    c.resize(start, 0.0);
     gemm_into(
         kernel,
         trans,
@@ -152,9 +157,22 @@ fn gemm<T>(
         threads,
         c.spare_capacity_mut(),
     )?;
-    // SAFETY: a successful product has written every one of the m x n values.
-    unsafe { c.set_len(m * n) };
-    Ok(c)
+    // SAFETY: the first `start` values were set, and a successful product has written the
+    // m x n after them.
+    unsafe { c.set_len(start + m * n) };
+    Ok((c, start))
+}
+
+/// [`gemm_into`]'s product in a new vector of m x n values.
+fn gemm<T>(
+    kernel: Kernel<T>,
+    trans: (bool, bool),
+    dims: (usize, usize, usize),
+    a: &[T],
+    b: &[T],
+    threads: usize,
+) -> Result<Vec<f32>, DnnlStatus> {
+    Ok(gemm_placed(kernel, trans, dims, a, b, threads, |_| 0)?.0)
 }
 
 /// Float32 values placed 16 bytes past a 32-byte boundary (a fresh allocation this size starts
@@ -173,17 +191,11 @@ fn staggered_start(address: usize) -> usize {
 }
 
 impl Staggered {
-    /// Room for `len` values placed so, and their first index in it.
-    fn with_room(len: usize) -> (Vec<f32>, usize) {
-        let mut values = Vec::with_capacity(len + 7);
-        let start = staggered_start(values.as_ptr() as usize);
-        values.resize(start, 0.0);
-        (values, start)
-    }
-
     /// A copy of `values`.
     pub fn copy_of(values: &[f32]) -> Staggered {
-        let (mut buffer, start) = Staggered::with_room(values.len());
+        let mut buffer = Vec::with_capacity(values.len() + 7);
+        let start = staggered_start(buffer.as_ptr() as usize);
+        buffer.resize(start, 0.0);
         buffer.extend_from_slice(values);
         Staggered {
             values: buffer,
@@ -213,24 +225,13 @@ impl std::ops::DerefMut for Staggered {
 /// [`sgemm`]'s product, placed as [`Staggered`] says.
 pub fn sgemm_staggered(
     trans: (bool, bool),
-    (m, n, k): (usize, usize, usize),
+    dims: (usize, usize, usize),
     a: &[f32],
     b: &[f32],
     threads: usize,
 ) -> Result<Staggered, DnnlStatus> {
-    let (mut values, start) = Staggered::with_room(m * n);
-    gemm_into(
-        ffi::dnnl_sgemm,
-        trans,
-        (m, n, k),
-        a,
-        b,
-        threads,
-        values.spare_capacity_mut(),
-    )?;
-    // SAFETY: the first `start` values were set, and a successful product has written the m x n
-    // after them.
-    unsafe { values.set_len(start + m * n) };
+    let (values, start) =
+        gemm_placed(ffi::dnnl_sgemm, trans, dims, a, b, threads, staggered_start)?;
     Ok(Staggered { values, start })
 }
 
