@@ -133,9 +133,9 @@ fn gemm_into<T>(
     Ok(())
 }
 
-/// [`gemm_into`]'s product in a new vector: the m x n values from index `start` on, and
-/// `start` values of 0 before them, where `start` is what `place` gives for the vector's
-/// address (room for 7 more values is kept).
+/// [`gemm_into`]'s product in a vector (a kept one where one fits, [`super::buffers::take`]):
+/// the m x n values from index `start` on, and `start` values of 0 before them, where `start`
+/// is what `place` gives for the vector's address (room for 7 more values is kept).
 fn gemm_placed<T>(
     kernel: Kernel<T>,
     trans: (bool, bool),
@@ -145,7 +145,7 @@ fn gemm_placed<T>(
     threads: usize,
     place: fn(usize) -> usize,
 ) -> Result<(Vec<f32>, usize), DnnlStatus> {
-    let mut c: Vec<f32> = Vec::with_capacity(m * n + 7);
+    let mut c = super::buffers::take(m * n + 7);
     let start = place(c.as_ptr() as usize);
     c.resize(start, 0.0);
     gemm_into(
@@ -180,7 +180,7 @@ fn gemm<T>(
 /// so placed, bit for bit the same (`bench gemm`; docs/benchmarks.md, issue 31's fourth pass);
 /// the other products do not mind.
 pub struct Staggered {
-    values: Vec<f32>,
+    values: super::buffers::Pooled,
     start: usize,
 }
 
@@ -193,19 +193,22 @@ fn staggered_start(address: usize) -> usize {
 impl Staggered {
     /// A copy of `values`.
     pub fn copy_of(values: &[f32]) -> Staggered {
-        let mut buffer = Vec::with_capacity(values.len() + 7);
+        let mut buffer = super::buffers::take(values.len() + 7);
         let start = staggered_start(buffer.as_ptr() as usize);
         buffer.resize(start, 0.0);
         buffer.extend_from_slice(values);
         Staggered {
-            values: buffer,
+            values: buffer.into(),
             start,
         }
     }
 
     /// Values that are already somewhere: not moved, so maybe not staggered.
     pub fn from_vec(values: Vec<f32>) -> Staggered {
-        Staggered { values, start: 0 }
+        Staggered {
+            values: values.into(),
+            start: 0,
+        }
     }
 }
 
@@ -232,7 +235,10 @@ pub fn sgemm_staggered(
 ) -> Result<Staggered, DnnlStatus> {
     let (values, start) =
         gemm_placed(ffi::dnnl_sgemm, trans, dims, a, b, threads, staggered_start)?;
-    Ok(Staggered { values, start })
+    Ok(Staggered {
+        values: values.into(),
+        start,
+    })
 }
 
 /// [`gemm`]'s product with bf16 inputs (their bits, as [`to_bf16_bits`] makes them) and float32

@@ -3,6 +3,7 @@
 //! products' precision (float32, or bf16 on oneDNN).
 
 pub mod adam;
+pub mod buffers;
 pub mod checkpoint;
 #[allow(unsafe_code)]
 pub mod dnnl;

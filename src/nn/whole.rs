@@ -12,6 +12,7 @@
 //! [`GradStore`]. [`Linearised`] keeps one forward pass of such a network for repeated
 //! Gauss-Newton products (CPO's Fisher-vector products).
 
+use super::buffers::{self, Pooled};
 use super::dnnl::{self, Fused};
 use super::parallel::{run_tasks, shard_ranges, Task};
 use super::precision::{with_values, Precision};
@@ -50,7 +51,7 @@ fn error(message: impl Into<String>) -> candle_core::Error {
 /// A layer's input as the backward pass reads it: float32 values, or in a bf16 network the
 /// bits the product took (half the values' size, rounded once, in the pass that made them).
 enum Kept {
-    Values(Vec<f32>),
+    Values(Pooled),
     Bits(Vec<u16>),
 }
 
@@ -226,14 +227,18 @@ fn epilogue(activation: Fused, mut y: Vec<f32>, bias: &RowBias, bits: bool) -> K
         return Kept::Bits(out);
     }
     bias.each(len, |r, b| dnnl::bias_activation(activation, &mut y[r], b));
-    Kept::Values(y)
+    Kept::Values(y.into())
 }
 
 impl Node {
     /// `values` as this network's products take them.
     fn keep(&self, values: &[f32]) -> Kept {
         match self.precision {
-            Precision::Fp32 => Kept::Values(values.to_vec()),
+            Precision::Fp32 => {
+                let mut copy = buffers::take(values.len());
+                copy.extend_from_slice(values);
+                Kept::Values(copy.into())
+            }
             Precision::Bf16 => Kept::Bits(dnnl::to_bf16_bits(values)),
         }
     }
@@ -323,7 +328,7 @@ impl candle_core::CustomOp2 for Node {
             return Err(error("the last layer's output is float32"));
         };
         *self.saved.lock().expect("not poisoned") = Some(saved);
-        Ok((CpuStorage::F32(output), Shape::from((m, width))))
+        Ok((CpuStorage::F32(output.into_vec()), Shape::from((m, width))))
     }
 
     fn bwd(
@@ -334,7 +339,7 @@ impl candle_core::CustomOp2 for Node {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let Saved {
-            inputs,
+            mut inputs,
             weight_bits,
             action_bits,
         } = self
@@ -385,6 +390,9 @@ impl candle_core::CustomOp2 for Node {
                     }
                 })
             })?;
+            // The layer's output is read for the last time: its buffer can hold the gradient
+            // passed on below.
+            inputs.truncate(i + 1);
             let g_op = bits.as_deref().map_or(Operand::F32(&g), Operand::Bf16);
             let w_op = weight_bits
                 .get(i)

@@ -278,11 +278,12 @@ pub(super) fn bench_cpq(
     // The batches' draws between the timed updates form no products.
     let flops = (costa::nn::dnnl::product_flops() - flops_before) as f64;
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update)",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {} MiB of buffers kept for reuse",
         precision_used.name(),
         updates as f64 / seconds,
         flops / updates as f64 / 1e9,
-        flops / seconds / 1e9
+        flops / seconds / 1e9,
+        (costa::nn::buffers::kept_values() * std::mem::size_of::<f32>()) >> 20
     );
     Ok(())
 }
