@@ -224,6 +224,7 @@ fn epilogue(activation: Fused, mut y: Vec<f32>, bias: &RowBias, bits: bool) -> K
         bias.each(len, |r, b| {
             dnnl::bias_activation_bits(activation, &y[r.clone()], b, &mut out[r])
         });
+        buffers::give(y);
         return Kept::Bits(out);
     }
     bias.each(len, |r, b| dnnl::bias_activation(activation, &mut y[r], b));
