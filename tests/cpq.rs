@@ -349,23 +349,29 @@ fn learner_state_round_trips_and_continues_identically() {
 
 #[test]
 fn an_update_on_two_threads_equals_one_on_one_thread() {
-    let ((mut a, cvae), (mut b, _)) = (small_learner(5), small_learner(5));
-    b.threads = 2;
-    let batch = small_batch(3);
-    for seed in 0..3 {
-        let ma = a
-            .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
-            .unwrap();
-        let mb = b
-            .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
-            .unwrap();
-        assert_eq!(ma.actor_loss, mb.actor_loss);
-        assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
+    // The default two shards, and three (each thread then takes the next shard left).
+    for (shards, threads) in [(2, 2), (3, 2), (3, 3)] {
+        let ((mut a, cvae), (mut b, _)) = (small_learner(5), small_learner(5));
+        a.config.shards = shards;
+        b.config.shards = shards;
+        b.threads = threads;
+        let batch = small_batch(3);
+        for seed in 0..3 {
+            let ma = a
+                .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
+                .unwrap();
+            let mb = b
+                .update(&batch, &cvae, &mut derived_rng(seed, 0, 0))
+                .unwrap();
+            assert_eq!(ma.actor_loss, mb.actor_loss);
+            assert_eq!(ma.reward_critic_loss, mb.reward_critic_loss);
+        }
+        assert_eq!(
+            costa::nn::flatten(&a.targets.cost.vars()).unwrap(),
+            costa::nn::flatten(&b.targets.cost.vars()).unwrap(),
+            "{shards} shards on {threads} threads"
+        );
     }
-    assert_eq!(
-        costa::nn::flatten(&a.targets.cost.vars()).unwrap(),
-        costa::nn::flatten(&b.targets.cost.vars()).unwrap()
-    );
 }
 
 #[test]
@@ -403,10 +409,12 @@ fn max_weight_difference(a: &Mlp, b: &Mlp) -> f64 {
 fn the_sharded_update_equals_the_reference_graph() {
     // With and without CQL, z as a leaf (CORRO, PEARL): two threads over the row shards
     // against one graph over the whole batch, from the same noise, for three updates.
-    for cql_weight in [0.0, 1.0] {
+    // Two shards, and four (`cpq.shards`).
+    for (cql_weight, shards) in [(0.0, 2), (1.0, 2), (1.0, 4)] {
         let ((mut sharded, cvae), (mut reference, _)) = (small_learner(21), small_learner(21));
         sharded.config.cql_weight = cql_weight;
         reference.config.cql_weight = cql_weight;
+        sharded.config.shards = shards;
         sharded.threads = 2;
         let mut batch = small_batch(5);
         let n = batch.x.dims2().unwrap().0;
@@ -448,7 +456,7 @@ fn the_sharded_update_equals_the_reference_graph() {
             ] {
                 assert!(
                     close(a, b),
-                    "cql {cql_weight} step {step}: {name} {a} vs {b}"
+                    "cql {cql_weight} shards {shards} step {step}: {name} {a} vs {b}"
                 );
             }
             assert_eq!((ms.ood_share, ms.safe_share), (mr.ood_share, mr.safe_share));

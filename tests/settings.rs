@@ -73,8 +73,22 @@ fn train_set_comes_after_the_method_file_and_is_recorded() {
         .to_toml()
         .contains(r#"set = ["encoder.alpha_cc=0.5", "cpq.epochs=1"]"#));
 
+    // An update's row shards: 2 is what every run before the key had, and is not written, so
+    // older runs' config.toml read as they were written; another count is recorded.
+    assert_eq!(plain.cpq.shards, 2);
+    assert!(!plain.to_toml().contains("shards"));
+    let old: TrainSettings = toml::from_str(&plain.to_toml()).unwrap();
+    assert_eq!(old.cpq.shards, 2);
+    let four =
+        CommandLineSettings::parse(&given(&["cpq.shards=4"]), &TrainSettings::SECTIONS).unwrap();
+    let four = TrainSettings::resolve_method(&meta, "smoke", &method("costa"), 0, &four).unwrap();
+    assert!(four.to_toml().contains("shards = 4"));
+    let read_back: TrainSettings = toml::from_str(&four.to_toml()).unwrap();
+    assert_eq!(read_back.cpq.shards, 4);
+
     for (item, key) in [
         ("cpq.epochs=0", "cpq.epochs"),
+        ("cpq.shards=0", "cpq.shards"),
         ("cpq.nope=1", "cpq.nope"),
         ("cvae.ood_quantile=many", "cvae.ood_quantile"),
     ] {

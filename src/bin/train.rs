@@ -56,9 +56,9 @@ struct Cli {
     /// of an experiment grid, shared by every method on the same data and seed.
     #[arg(long)]
     per_task_only: bool,
-    /// Threads for independent work: per-task models, the encoder step's shards, the losses of
-    /// a CPQ update, evaluation episodes (default: the cores this process may use, its CPU
-    /// affinity).
+    /// Threads for independent work: per-task models, the encoder step's shards, the row
+    /// shards of a CPQ update (`cpq.shards`, 2 unless set), evaluation episodes (default: the
+    /// cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
     /// Matrix products of every stage: fp32, or bf16 (oneDNN; float32 with a notice where the

@@ -42,6 +42,20 @@ pub struct CpqConfig {
     /// Precision of the actor's and critics' matrix products.
     #[serde(default, skip_serializing_if = "crate::nn::Precision::is_fp32")]
     pub precision: crate::nn::Precision,
+    /// Row shards of an update: an update's threads at most, and (unlike the thread count) a
+    /// part of its float32 summation order, so of its results. Runs from before this key
+    /// read as 2, and 2 is not written to a run's config.toml, which stays as it was.
+    #[serde(default = "two_shards", skip_serializing_if = "is_two")]
+    pub shards: usize,
+}
+
+/// The update's row shards before they could be set.
+fn two_shards() -> usize {
+    2
+}
+
+fn is_two(shards: &usize) -> bool {
+    *shards == 2
 }
 
 impl CpqConfig {
@@ -97,6 +111,7 @@ impl CpqConfig {
             ("epochs", self.epochs),
             ("steps_per_epoch", self.steps_per_epoch),
             ("eval_episodes", self.eval_episodes),
+            ("shards", self.shards),
         ])
     }
 }

@@ -152,8 +152,8 @@ pub struct CpqLearner {
     pub cost_cap: f64,
     pub config: CpqConfig,
     /// Threads for an update's work (1: in turn): its row shards side by side, then the four
-    /// networks' optimiser steps. At most [`super::shard::SHARDS`] are used, and the result does not depend
-    /// on it.
+    /// networks' optimiser steps. At most `config.shards` are used, and the result does not
+    /// depend on it.
     pub threads: usize,
     optimisers: Optimisers,
 }
@@ -267,7 +267,7 @@ impl CpqLearner {
     ) -> Result<(CpqMetrics, Option<Tensor>)> {
         let alpha = self.alpha()?;
         let noise = self.draw_noise(b, rng)?;
-        let shards = Shard::split(b, self.config.ood_samples)?;
+        let shards = Shard::split(b, self.config.ood_samples, self.config.shards)?;
         let (learner, noise) = (&*self, &noise);
         let targets = run_tasks(
             self.threads,

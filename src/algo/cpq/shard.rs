@@ -1,5 +1,5 @@
-//! A CPQ update in row shards: the batch's states in [`SHARDS`] equal ranges, each computed on
-//! its own (one thread per shard) and the gradients summed in shard order, so that an
+//! A CPQ update in row shards: the batch's states in `cpq.shards` equal ranges, each computed
+//! on its own (one thread per shard) and the gradients summed in shard order, so that an
 //! update's result does not depend on the thread count. Every loss below is a sum over
 //! states (a mean over the shard scaled by its share of the batch), so the shards' gradients
 //! add up to the whole batch's: [`super::CpqLearner::reference_update`] is the same update as
@@ -12,9 +12,6 @@ use crate::nn::whole::WeightGrads;
 use crate::nn::{repeat_rows, Mlp};
 use candle_core::{backprop::GradStore, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
-
-/// Row shards per update (and so the update's threads at most).
-pub const SHARDS: usize = 2;
 
 /// The noise of one update, drawn from the caller's RNG before any work starts, in this
 /// order; rows per state: 1 for `pi` and `next`, k for the others.
@@ -129,10 +126,10 @@ pub struct ShardLosses {
 }
 
 impl Shard {
-    /// The batch `b` in [`SHARDS`] row ranges (none empty), with `k` samples per state.
-    pub fn split(b: &CpqBatch, k: usize) -> Result<Vec<Shard>> {
+    /// The batch `b` in `shards` row ranges (none empty), with `k` samples per state.
+    pub fn split(b: &CpqBatch, k: usize, shards: usize) -> Result<Vec<Shard>> {
         let n = b.x.dims2()?.0;
-        crate::nn::parallel::shard_ranges(n, SHARDS)
+        crate::nn::parallel::shard_ranges(n, shards)
             .into_iter()
             .filter(|range| !range.is_empty())
             .map(|range| {

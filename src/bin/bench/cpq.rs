@@ -166,7 +166,7 @@ pub(super) fn bench_cpq(
     let (config, cvae_cfg): (CpqConfig, CvaeConfig) = (settings.cpq, settings.cvae);
     let latent = encoder.latent();
     let batch_size = config.batch_size;
-    let (hidden, ood_samples) = (config.hidden.clone(), config.ood_samples);
+    let (hidden, ood_samples, shards) = (config.hidden.clone(), config.ood_samples, config.shards);
     let mut rng = derived_rng(0, 0, 0);
     let cvae = table_test(
         Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?,
@@ -278,7 +278,7 @@ pub(super) fn bench_cpq(
     // The batches' draws between the timed updates form no products.
     let flops = (costa::nn::dnnl::product_flops() - flops_before) as f64;
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {} MiB of buffers kept for reuse",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} shards={shards} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {} MiB of buffers kept for reuse",
         precision_used.name(),
         updates as f64 / seconds,
         flops / updates as f64 / 1e9,

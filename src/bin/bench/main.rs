@@ -58,6 +58,10 @@ enum Command {
         /// `cpq.ood_samples` (the demo: 4).
         #[arg(long, value_parser = costa::config::parse_positive)]
         ood_samples: Option<usize>,
+        /// Row shards of the update, instead of the profile's `cpq.shards` (2): the most
+        /// threads it uses, and part of its float32 summation order.
+        #[arg(long, value_parser = costa::config::parse_positive)]
+        shards: Option<usize>,
         /// Methods (assets/methods/), measured back to back: each update embeds a context of
         /// the method's size with its encoder, in the update's graph for CORRO and PEARL
         /// (their encoder's step included), as a constant otherwise.
@@ -159,6 +163,7 @@ fn main() -> ExitCode {
             batch,
             hidden,
             ood_samples,
+            shards,
             method,
             precision,
         } => {
@@ -167,6 +172,7 @@ fn main() -> ExitCode {
                 batch.map(|n| format!("cpq.batch_size={n}")),
                 hidden.map(|h| format!("cpq.hidden={h:?}")),
                 ood_samples.map(|n| format!("cpq.ood_samples={n}")),
+                shards.map(|n| format!("cpq.shards={n}")),
             ]
             .into_iter()
             .flatten()
