@@ -77,13 +77,12 @@ pub fn give(mut buffer: Vec<f32>) {
     drop(freed);
 }
 
-/// The values (and capacity) kept now, for the tests.
+/// The room (values) of the buffers kept now: for the tests, and `bench cpq` prints it.
 pub fn kept_values() -> usize {
     kept().values
 }
 
 /// A float32 vector that goes back to [`give`] when it is dropped.
-#[derive(Default)]
 pub struct Pooled(Vec<f32>);
 
 impl Pooled {
