@@ -133,9 +133,17 @@ fn gemm_into<T>(
     Ok(())
 }
 
-/// [`gemm_into`]'s product in a vector (a kept one where one fits, [`super::buffers::take`]):
-/// the m x n values from index `start` on, and `start` values of 0 before them, where `start`
-/// is what `place` gives for the vector's address (room for 7 more values is kept).
+/// A vector (a kept one where one fits, [`super::buffers::take`]) holding `start` values of 0
+/// and room for `len` more after them, where `start` (at most 7) is what `place` gives for its
+/// address.
+fn placed(len: usize, place: fn(usize) -> usize) -> (Vec<f32>, usize) {
+    let mut values = super::buffers::take(len + 7);
+    let start = place(values.as_ptr() as usize);
+    values.resize(start, 0.0);
+    (values, start)
+}
+
+/// [`gemm_into`]'s product placed as [`placed`] says: the m x n values from index `start` on.
 fn gemm_placed<T>(
     kernel: Kernel<T>,
     trans: (bool, bool),
@@ -145,9 +153,7 @@ fn gemm_placed<T>(
     threads: usize,
     place: fn(usize) -> usize,
 ) -> Result<(Vec<f32>, usize), DnnlStatus> {
-    let mut c = super::buffers::take(m * n + 7);
-    let start = place(c.as_ptr() as usize);
-    c.resize(start, 0.0);
+    let (mut c, start) = placed(m * n, place);
     gemm_into(
         kernel,
         trans,
@@ -193,9 +199,7 @@ fn staggered_start(address: usize) -> usize {
 impl Staggered {
     /// A copy of `values`.
     pub fn copy_of(values: &[f32]) -> Staggered {
-        let mut buffer = super::buffers::take(values.len() + 7);
-        let start = staggered_start(buffer.as_ptr() as usize);
-        buffer.resize(start, 0.0);
+        let (mut buffer, start) = placed(values.len(), staggered_start);
         buffer.extend_from_slice(values);
         Staggered {
             values: buffer.into(),
