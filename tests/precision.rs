@@ -168,7 +168,7 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
                 .arg(data)
                 .arg("--out")
                 .arg(&fp32)
-                .args(["--precision", "fp32"])
+                .args(["--precision", "fp32", "--threads", "2"])
                 // oneDNN's float32 product picks its kernels by ISA too: the same limit for both.
                 .env("ONEDNN_MAX_CPU_ISA", isa),
         );
@@ -177,7 +177,8 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
             .arg(data)
             .arg("--out")
             .arg(&fallback)
-            .args(["--precision", "bf16"])
+            // Two threads, as many as the update's shards: no notice of idle threads.
+            .args(["--precision", "bf16", "--threads", "2"])
             .env("ONEDNN_MAX_CPU_ISA", isa)
             .env_remove(costa::nn::precision::EMULATE_BF16)
             .output()

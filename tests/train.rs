@@ -382,3 +382,32 @@ fn a_resumed_curve_keeps_the_rows_up_to_its_checkpoint_epoch() {
     assert_eq!(rows_through_epoch(csv, 0), "");
     assert_eq!(rows_through_epoch("", 5), "");
 }
+
+#[test]
+fn more_threads_than_the_updates_shards_are_named_once_and_more_shards_use_them() {
+    let root = temp_dir("train-idle-threads");
+    let notices = |dir: &Path, extra: &[&str]| -> Vec<String> {
+        let out = run(&mut train(None, smoke_data(), dir, extra));
+        let stderr = text(&out.stderr);
+        assert!(out.status.success(), "{stderr}");
+        stderr
+            .lines()
+            .filter(|l| l.starts_with("notice: CPQ"))
+            .map(str::to_string)
+            .collect()
+    };
+    let three = root.join("three-threads");
+    assert_eq!(
+        notices(&three, &["--threads", "3"]),
+        [
+            "notice: CPQ's updates use 2 of the 3 threads (cpq.shards = 2); --set cpq.shards=3 \
+          uses them all, and changes the results by rounding"
+        ]
+    );
+    // A finished run trains no CPQ again, so it has nothing to say.
+    assert!(notices(&three, &["--threads", "3"]).is_empty());
+    let matched = root.join("three-shards");
+    assert!(notices(&matched, &["--threads", "3", "--set", "cpq.shards=3"]).is_empty());
+    // As many threads as shards (the train helper's own 2): nothing either.
+    assert!(notices(&root.join("two"), &[]).is_empty());
+}
