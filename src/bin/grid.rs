@@ -30,7 +30,8 @@ enum Command {
         #[arg(long)]
         rates: Option<PathBuf>,
     },
-    /// Run the jobs here, at most K at once, each with its share of the cores.
+    /// Run the jobs here, at most K at once, each with its share of the cores (CPQ's updates
+    /// use at most `cpq.shards` of them, 2 by default: K = cores / 2 keeps every core busy).
     Run {
         file: PathBuf,
         #[arg(long, value_parser = costa::config::parse_positive, default_value_t = 1)]
