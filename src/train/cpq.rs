@@ -269,15 +269,12 @@ pub fn train_cpq<E: ContextEncoder + ?Sized>(
     let mut policy_vars = checkpoint::named("actor", &learner.actor.net.vars());
     policy_vars.extend(checkpoint::named(CONTEXT_PREFIX, &encoder.cpq_vars()));
     let mut progress = resume(ctx, &mut learner, &mut through_critics)?;
-    if progress.start < cfg.epochs && ctx.threads > cfg.shards {
+    let (shards, threads) = (cfg.shards, ctx.threads);
+    if progress.start < cfg.epochs && threads > shards {
         // CPQ is nearly all of a run's time: say so when most of the cores would idle in it.
         crate::errln!(
-            "notice: CPQ's updates use {} of the {} threads (cpq.shards = {}); \
-             --set cpq.shards={} uses them all, and changes the results by rounding",
-            cfg.shards,
-            ctx.threads,
-            cfg.shards,
-            ctx.threads
+            "notice: CPQ's updates use {shards} of the {threads} threads (cpq.shards = {shards}); \
+             --set cpq.shards={threads} uses them all, and changes the results by rounding"
         );
     }
     if progress.start == 0 {
