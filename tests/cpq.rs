@@ -411,7 +411,9 @@ fn the_sharded_update_equals_the_reference_graph() {
     // against one graph over the whole batch, from the same noise, for three updates.
     // Two shards, and four (`cpq.shards`).
     for (cql_weight, shards) in [(0.0, 2), (1.0, 2), (1.0, 4)] {
-        let ((mut sharded, cvae), (mut reference, _)) = (small_learner(21), small_learner(21));
+        let ((mut sharded, mut cvae), (mut reference, _)) = (small_learner(21), small_learner(21));
+        // About the median score here, so that the OOD penalty has flagged and unflagged samples.
+        cvae.threshold = 0.15;
         sharded.config.cql_weight = cql_weight;
         reference.config.cql_weight = cql_weight;
         sharded.config.shards = shards;
@@ -460,6 +462,12 @@ fn the_sharded_update_equals_the_reference_graph() {
                 );
             }
             assert_eq!((ms.ood_share, ms.safe_share), (mr.ood_share, mr.safe_share));
+            // The sharded cost critic evaluates the flagged samples alone: some are, some not.
+            assert!(
+                ms.ood_share > 0.0 && ms.ood_share < 1.0,
+                "step {step}: OOD share {}",
+                ms.ood_share
+            );
             let (gs, gr) = (
                 values(&gs.unwrap().flatten_all().unwrap()),
                 values(&gr.unwrap().flatten_all().unwrap()),

@@ -208,11 +208,13 @@ fn the_whole_mlp_node_equals_the_layer_by_layer_graph() {
 
 /// Rows that share their states against the same rows written out: the output and the
 /// gradients of states, weights and biases equal up to float rounding (the first layer's state
-/// part is summed once per state), for ReLU and tanh, blocks of 1 and several rows per state,
-/// float32 and bf16, and a frozen pass; moving actions are refused.
+/// part is summed once per state), for ReLU and tanh, blocks of 1 and several rows per state
+/// and of counts per state (some none, or none at all), float32 and bf16, and a frozen pass;
+/// moving actions and blocks of other lengths are refused.
 #[test]
 fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
-    use costa::nn::{repeat_rows, Activation, Mlp, Precision};
+    use costa::nn::whole::StateRows;
+    use costa::nn::{Activation, Mlp, Precision};
     use rand::Rng;
     use rand_chacha::rand_core::SeedableRng;
     let bf16 = Precision::Bf16;
@@ -223,7 +225,15 @@ fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
             .collect();
         Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap()
     };
-    // (activation, precision, tolerance, states, state width, action width, rows per state)
+    // Per block, its rows per state: k each, or counts per state (a subset, such as the
+    // flagged OOD samples: some states none, or no rows at all).
+    enum Block {
+        Each(usize),
+        Counts(Vec<usize>),
+    }
+    use Block::{Counts, Each};
+    let some = |n: usize| Counts((0..n).map(|s| (s * 7 + 3) % 4).collect());
+    // (activation, precision, tolerance, states, state width, action width, blocks)
     let cases = [
         (
             Activation::Relu,
@@ -232,12 +242,46 @@ fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
             37,
             29,
             8,
-            vec![1, 10, 10, 10],
+            vec![Each(1), Each(10), Each(10), Each(10)],
         ),
-        (Activation::Tanh, Precision::Fp32, 2e-5, 5, 3, 2, vec![4, 1]),
-        (Activation::Relu, bf16, 3e-2, 64, 21, 6, vec![1, 4]),
+        (
+            Activation::Relu,
+            Precision::Fp32,
+            2e-5,
+            37,
+            29,
+            8,
+            vec![Each(1), some(37)],
+        ),
+        (
+            Activation::Relu,
+            Precision::Fp32,
+            2e-5,
+            6,
+            5,
+            2,
+            vec![Each(1), Counts(vec![0; 6])],
+        ),
+        (
+            Activation::Tanh,
+            Precision::Fp32,
+            2e-5,
+            5,
+            3,
+            2,
+            vec![Each(4), Each(1)],
+        ),
+        (
+            Activation::Relu,
+            bf16,
+            3e-2,
+            64,
+            21,
+            6,
+            vec![Each(1), Each(4), some(64)],
+        ),
     ];
-    for (activation, precision, tolerance, n, width, act, repeats) in cases {
+    for (activation, precision, tolerance, n, width, act, spec) in cases {
         let mut net = Mlp::new(
             &[width + act, 32, 16, 1],
             activation,
@@ -247,14 +291,34 @@ fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
         .unwrap();
         net.precision = precision;
         let states = Var::from_tensor(&random(n, width)).unwrap();
-        let actions: Vec<Tensor> = repeats.iter().map(|&k| random(n * k, act)).collect();
-        let blocks: Vec<(&Tensor, usize)> = actions.iter().zip(repeats.iter().copied()).collect();
+        let counts: Vec<Vec<usize>> = spec
+            .iter()
+            .map(|b| match b {
+                Each(k) => vec![*k; n],
+                Counts(c) => c.clone(),
+            })
+            .collect();
+        let actions: Vec<Tensor> = counts.iter().map(|c| random(c.iter().sum(), act)).collect();
+        let blocks: Vec<(&Tensor, StateRows)> = actions
+            .iter()
+            .zip(&spec)
+            .map(|(a, b)| match b {
+                Each(k) => (a, StateRows::Each(*k)),
+                Counts(c) => (a, StateRows::Counts(c)),
+            })
+            .collect();
+        // Each block's rows written out: state s's row counts[s] times, then its actions.
         let written_out = Tensor::cat(
-            &blocks
+            &actions
                 .iter()
-                .map(|(a, k)| {
-                    let s = repeat_rows(states.as_tensor(), *k).unwrap();
-                    Tensor::cat(&[&s, *a], 1).unwrap()
+                .zip(&counts)
+                .map(|(a, c)| {
+                    let index: Vec<u32> = (0..n as u32)
+                        .flat_map(|s| std::iter::repeat_n(s, c[s as usize]))
+                        .collect();
+                    let index = Tensor::new(index.as_slice(), &Device::Cpu).unwrap();
+                    let s = states.as_tensor().index_select(&index, 0).unwrap();
+                    Tensor::cat(&[&s, a], 1).unwrap()
                 })
                 .collect::<Vec<_>>(),
             0,
@@ -262,7 +326,7 @@ fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
         .unwrap();
         let rows = written_out.dim(0).unwrap();
         let r = random(rows, 1);
-        let what = format!("{activation:?} {precision:?} {n} states, repeats {repeats:?}");
+        let what = format!("{activation:?} {precision:?} {n} states, rows per state {counts:?}");
         let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
         let close = |a: &[f32], b: &[f32], what: &str| {
             assert_eq!(a.len(), b.len(), "{what}");
@@ -318,17 +382,33 @@ fn rows_sharing_their_states_give_the_written_out_rows_values_and_gradients() {
     let states = random(2, 3);
     let moving = Var::from_tensor(&random(4, 2)).unwrap();
     let err = net
-        .forward_whole_shared(&states, &[(moving.as_tensor(), 2)], true)
+        .forward_whole_shared(&states, &[(moving.as_tensor(), StateRows::Each(2))], true)
         .err()
         .expect("moving actions are refused")
         .to_string();
     assert!(err.contains("must be constants"), "{err}");
     let err = net
-        .forward_whole_shared(&states, &[(&random(3, 2), 2)], true)
+        .forward_whole_shared(&states, &[(&random(3, 2), StateRows::Each(2))], true)
         .err()
         .expect("a block of the wrong length is refused")
         .to_string();
-    assert!(err.contains("3 actions for 2 states 2 times"), "{err}");
+    assert!(err.contains("3 actions for 4 rows of 2 states"), "{err}");
+    let err = net
+        .forward_whole_shared(
+            &states,
+            &[(&random(3, 2), StateRows::Counts(&[1, 1]))],
+            true,
+        )
+        .err()
+        .expect("counts of other rows are refused")
+        .to_string();
+    assert!(err.contains("3 actions for 2 rows of 2 states"), "{err}");
+    let err = net
+        .forward_whole_shared(&states, &[(&random(3, 2), StateRows::Counts(&[3]))], true)
+        .err()
+        .expect("counts for other states are refused")
+        .to_string();
+    assert!(err.contains("1 row counts for 2 states"), "{err}");
 }
 
 /// Eq. 3's pooling as candle's graph: x (groups n, d + 1) -> (groups, d).

@@ -120,35 +120,50 @@ struct Saved {
     action_bits: Option<Vec<u16>>,
 }
 
+/// Which states the rows of a block of [`Mlp::forward_whole_shared`] pair with, in order.
+#[derive(Clone, Copy, Debug)]
+pub enum StateRows<'a> {
+    /// k rows for every state: row `r` pairs with state `r / k`.
+    Each(usize),
+    /// `counts[s]` rows for state `s` (one count per state), states in order: a subset of a
+    /// block of `Each` rows, such as the OOD penalty's flagged samples.
+    Counts(&'a [usize]),
+}
+
+impl StateRows<'_> {
+    /// The rows per state for `states` states.
+    fn counts(self, states: usize) -> Vec<usize> {
+        match self {
+            StateRows::Each(k) => vec![k; states],
+            StateRows::Counts(counts) => counts.to_vec(),
+        }
+    }
+}
+
 /// The first layer's second input when rows share their states ([`Mlp::forward_whole_shared`]).
 struct SharedStates {
     /// Every row's action, blocks in order (rows, `width`), row-major.
     actions: Vec<f32>,
     width: usize,
-    /// Per block, its rows per state k: the block has `states * k` rows, row `r` of it pairs
-    /// state `r / k` with its action.
-    repeats: Vec<usize>,
+    /// Per block, its rows per state: the block's rows are state 0's, then state 1's, and so
+    /// on.
+    counts: Vec<Vec<usize>>,
 }
 
 impl SharedStates {
-    /// Rows in all blocks for `states` states.
-    fn rows(&self, states: usize) -> usize {
-        states * self.repeats.iter().sum::<usize>()
+    /// Rows in all blocks.
+    fn rows(&self) -> usize {
+        self.counts.iter().flatten().sum()
     }
 
     /// `f(values, state)` for each state's rows, blocks in order: the range of their values
     /// (`per_row` a row) and the state's index.
-    fn for_each_state(
-        &self,
-        states: usize,
-        per_row: usize,
-        mut f: impl FnMut(std::ops::Range<usize>, usize),
-    ) {
+    fn for_each_state(&self, per_row: usize, mut f: impl FnMut(std::ops::Range<usize>, usize)) {
         let mut start = 0;
-        for &k in &self.repeats {
-            for state in 0..states {
-                f(start..start + k * per_row, state);
-                start += k * per_row;
+        for counts in &self.counts {
+            for (state, &count) in counts.iter().enumerate() {
+                f(start..start + count * per_row, state);
+                start += count * per_row;
             }
         }
     }
@@ -156,7 +171,7 @@ impl SharedStates {
     /// The (states, h) sums of the (rows, h) gradient `g` over each state's rows.
     fn sum_over_states(&self, g: &[f32], states: usize, h: usize) -> Vec<f32> {
         let mut sums = vec![0.0f32; states * h];
-        self.for_each_state(states, h, |rows, state| {
+        self.for_each_state(h, |rows, state| {
             let sum = &mut sums[state * h..(state + 1) * h];
             for row in g[rows].chunks_exact(h) {
                 dnnl::add_assign(sum, row);
@@ -186,7 +201,7 @@ impl RowBias<'_> {
                 shared,
                 values,
                 out,
-            } => shared.for_each_state(values.len() / out, out, |rows, state| {
+            } => shared.for_each_state(out, |rows, state| {
                 f(rows, &values[state * out..(state + 1) * out])
             }),
         }
@@ -270,7 +285,7 @@ impl candle_core::CustomOp2 for Node {
             return Err(error("inputs must be f32"));
         };
         let (n, inputs) = l1.shape().dims2()?;
-        let m = self.shared.as_ref().map_or(n, |s| s.rows(n));
+        let m = self.shared.as_ref().map_or(n, SharedStates::rows);
         let bf16 = self.precision == Precision::Bf16;
         let last = self.weights.len() - 1;
         let mut saved = Saved {
@@ -350,7 +365,7 @@ impl candle_core::CustomOp2 for Node {
             .take()
             .ok_or_else(|| error("backward before forward, or twice"))?;
         let n = x.dim(0)?;
-        let m = self.shared.as_ref().map_or(n, |s| s.rows(n));
+        let m = self.shared.as_ref().map_or(n, SharedStates::rows);
         let layers = self.weights.len();
         let mut grads: Vec<Tensor> = Vec::with_capacity(2 * layers);
         // The gradient with respect to the current layer's output, then (in place, or as bf16
@@ -493,21 +508,22 @@ impl Mlp {
         self.whole_node(x, None, train)
     }
 
-    /// [`Mlp::forward_whole`] of the rows `[states[r / k], actions[r]]` of blocks that share
-    /// the states (n, s): per block its actions (n k, act) and its k; the output (rows, out)
-    /// has the blocks' rows in order, as `forward_whole` of the blocks' rows concatenated
-    /// would (up to float rounding: the first layer's state part is one product per state, not
-    /// per row, added to each row's). Gradients reach the states and the weights; the actions
-    /// must be constants.
+    /// [`Mlp::forward_whole`] of the rows `[state, action]` of blocks that share the states
+    /// (n, s): per block its actions (rows, act) and which state each row pairs with; the
+    /// output (rows, out) has the blocks' rows in order, as `forward_whole` of the blocks' rows
+    /// concatenated would (up to float rounding: the first layer's state part is one product
+    /// per state, not per row, added to each row's). Gradients reach the states and the
+    /// weights; the actions must be constants.
     pub fn forward_whole_shared(
         &self,
         states: &Tensor,
-        blocks: &[(&Tensor, usize)],
+        blocks: &[(&Tensor, StateRows)],
         train: bool,
     ) -> Result<(Tensor, WeightGrads)> {
         let n = states.dim(0)?;
         let width = blocks.first().map_or(Ok(0), |(a, _)| a.dim(1))?;
-        for (actions, k) in blocks {
+        let mut counts = Vec::with_capacity(blocks.len());
+        for (actions, rows) in blocks {
             if actions.dim(1)? != width {
                 return Err(error(format!(
                     "blocks of {} and {width} action values",
@@ -517,18 +533,33 @@ impl Mlp {
             if actions.track_op() {
                 return Err(error("the actions of shared-state rows must be constants"));
             }
-            if actions.dim(0)? != n * k {
+            if let StateRows::Counts(c) = rows {
+                if c.len() != n {
+                    return Err(error(format!("{} row counts for {n} states", c.len())));
+                }
+            }
+            let block = rows.counts(n);
+            let total: usize = block.iter().sum();
+            if actions.dim(0)? != total {
                 return Err(error(format!(
-                    "a block of {} actions for {n} states {k} times",
+                    "a block of {} actions for {total} rows of {n} states ({rows:?})",
                     actions.dim(0)?
                 )));
             }
+            counts.push(block);
         }
         if !self.fuses(states) {
             let rows = blocks
                 .iter()
-                .map(|(a, k)| {
-                    let repeated = super::repeat_rows(states, *k)?;
+                .zip(&counts)
+                .map(|((a, _), block)| {
+                    let index: Vec<u32> = block
+                        .iter()
+                        .enumerate()
+                        .flat_map(|(state, &count)| std::iter::repeat_n(state as u32, count))
+                        .collect();
+                    let index = Tensor::from_vec(index, a.dim(0)?, states.device())?;
+                    let repeated = states.index_select(&index, 0)?;
                     Tensor::cat(&[&repeated, *a], candle_core::D::Minus1)
                 })
                 .collect::<Result<Vec<_>>>()?;
@@ -541,7 +572,7 @@ impl Mlp {
         let shared = SharedStates {
             width,
             actions,
-            repeats: blocks.iter().map(|(_, k)| *k).collect(),
+            counts,
         };
         self.whole_node(states, Some(shared), train)
     }

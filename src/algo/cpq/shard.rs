@@ -8,9 +8,9 @@
 use super::learner::{critic_input, CpqBatch, CpqLearner};
 use super::losses::{actor_loss, cost_critic_loss, cost_target, gated_reward_target};
 use crate::algo::cvae::OodDetector;
-use crate::nn::whole::WeightGrads;
+use crate::nn::whole::{StateRows, WeightGrads};
 use crate::nn::{repeat_rows, Mlp};
-use candle_core::{backprop::GradStore, Result, Tensor, D};
+use candle_core::{backprop::GradStore, DType, Result, Tensor, D};
 use rand_chacha::ChaCha8Rng;
 
 /// The noise of one update, drawn from the caller's RNG before any work starts, in this
@@ -94,6 +94,8 @@ pub struct ShardTargets {
     /// Current-state policy samples (len k, act) and their CVAE OOD flags (len k, 1).
     current_actions: Tensor,
     pub ood_mask: Tensor,
+    /// The flagged samples: their rows (u32) and how many each state has.
+    flagged: Flagged,
     /// CQL's actions at the current states: uniform, current-policy, next-state-policy.
     cql_actions: Option<[Tensor; 3]>,
 }
@@ -201,6 +203,7 @@ impl Shard {
                 cfg.cost_gamma,
                 learner.cost_cap,
             )?,
+            flagged: Flagged::of(&ood_mask, self.len, k)?,
             current_actions,
             ood_mask,
             cql_actions,
@@ -256,9 +259,9 @@ impl Shard {
     /// once per state).
     fn reward_loss(&self, learner: &CpqLearner, q: &Mlp, t: &ShardTargets) -> Result<Loss> {
         let (len, k) = (self.len, self.k);
-        let mut blocks = vec![(&self.actions, 1)];
+        let mut blocks = vec![(&self.actions, StateRows::Each(1))];
         if let Some(actions) = &t.cql_actions {
-            blocks.extend(actions.iter().map(|a| (a, k)));
+            blocks.extend(actions.iter().map(|a| (a, StateRows::Each(k))));
         }
         let (out, weight_grads) = q.forward_whole_shared(&self.x, &blocks, true)?;
         let q_data = out.narrow(0, 0, len)?;
@@ -275,22 +278,65 @@ impl Shard {
         Loss::of_critic((loss * self.share)?, q, &weight_grads)
     }
 
-    /// Eq. 10: the cost critic's Bellman error and its OOD penalty, in one pass.
+    /// Eq. 10: the cost critic's Bellman error and its OOD penalty, in one pass. An unflagged
+    /// sample's penalty term is 0 with no gradient, so only the flagged samples are evaluated
+    /// (in training a few per cent of them): the others' values are zeros.
     fn cost_loss(&self, learner: &CpqLearner, t: &ShardTargets) -> Result<Loss> {
         let qc = &learner.critics.cost;
         let cfg = &learner.config;
-        let blocks = [(&self.actions, 1), (&t.current_actions, self.k)];
-        let (out, weight_grads) = qc.forward_whole_shared(&self.x, &blocks, true)?;
         let (len, k) = (self.len, self.k);
+        let flagged = &t.flagged;
+        let flagged_actions = t.current_actions.index_select(&flagged.rows, 0)?;
+        let blocks = [
+            (&self.actions, StateRows::Each(1)),
+            (&flagged_actions, StateRows::Counts(&flagged.counts)),
+        ];
+        let (out, weight_grads) = qc.forward_whole_shared(&self.x, &blocks, true)?;
+        let ood_values = Tensor::zeros((len * k, 1), DType::F32, out.device())?.index_add(
+            &flagged.rows,
+            &out.narrow(0, len, flagged_actions.dim(0)?)?,
+            0,
+        )?;
         let loss = cost_critic_loss(
             &out.narrow(0, 0, len)?,
             &t.cost_target,
-            &out.narrow(0, len, len * k)?,
+            &ood_values,
             &t.ood_mask,
             cfg.alpha_cpq,
             learner.cost_cap,
             cfg.ood_penalty,
         )?;
         Loss::of_critic((loss * self.share)?, qc, &weight_grads)
+    }
+}
+
+/// The samples of a shard that the CVAE flagged OOD.
+struct Flagged {
+    /// Their rows among the shard's (len k) samples, ascending (u32).
+    rows: Tensor,
+    /// Per state, how many of its k samples are flagged.
+    counts: Vec<usize>,
+}
+
+impl Flagged {
+    /// From the (states k, 1) mask of 0 and 1, `k` samples per state.
+    fn of(mask: &Tensor, states: usize, k: usize) -> Result<Flagged> {
+        let mask = mask.flatten_all()?.to_vec1::<f32>()?;
+        let rows: Vec<u32> = (0..mask.len() as u32)
+            .filter(|&r| mask[r as usize] != 0.0)
+            .collect();
+        let counts = (0..states)
+            .map(|s| {
+                mask[s * k..(s + 1) * k]
+                    .iter()
+                    .filter(|&&m| m != 0.0)
+                    .count()
+            })
+            .collect();
+        let len = rows.len();
+        Ok(Flagged {
+            rows: Tensor::from_vec(rows, len, &candle_core::Device::Cpu)?,
+            counts,
+        })
     }
 }

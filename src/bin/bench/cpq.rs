@@ -3,8 +3,8 @@
 
 use super::{msg, Sizes};
 use candle_core::{Device, Tensor};
-use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner};
-use costa::algo::cvae::{Cvae, CvaeConfig, OodDetector, OodScore};
+use costa::algo::cpq::{CpqBatch, CpqConfig, CpqLearner, OodThreshold};
+use costa::algo::cvae::{quantile, Cvae, CvaeConfig, OodDetector};
 use costa::config::CommandLineSettings;
 use costa::nn::Precision;
 use costa::outln;
@@ -71,11 +71,13 @@ pub(super) fn bench_drift(
         let mut s = settings.clone();
         s.resolve_precision(Some(precision));
         let mut init = derived_rng(0, 0, 0);
-        let cvae = table_test(
+        let cvae = ood_test(
             Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?,
             &s.cvae,
             &s.cpq,
-        );
+            &batch.obs,
+            &batch.actions,
+        )?;
         let mut learner = CpqLearner::new(
             s_dim + latent,
             a_dim,
@@ -168,11 +170,7 @@ pub(super) fn bench_cpq(
     let batch_size = config.batch_size;
     let (hidden, ood_samples, shards) = (config.hidden.clone(), config.ood_samples, config.shards);
     let mut rng = derived_rng(0, 0, 0);
-    let cvae = table_test(
-        Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?,
-        &cvae_cfg,
-        &config,
-    );
+    let cvae_model = Cvae::new(&cvae_cfg, s_dim, a_dim, &mut rng)?;
     let mut learner = CpqLearner::new(
         s_dim + latent,
         a_dim,
@@ -201,6 +199,14 @@ pub(super) fn bench_cpq(
     let dones: Vec<f32> = (0..buf)
         .map(|_| f32::from(u8::from(rng.random_bool(0.01))))
         .collect();
+    let heldout = 5000;
+    let cvae = ood_test(
+        cvae_model,
+        &cvae_cfg,
+        &learner.config,
+        &Tensor::from_slice(&states[..heldout * s_dim], (heldout, s_dim), &Device::Cpu)?,
+        &Tensor::from_slice(&actions[..heldout * a_dim], (heldout, a_dim), &Device::Cpu)?,
+    )?;
     // A context of the method's size: (1, n, [s, a, c, s']).
     let (n, width) = (settings.encoder.context_size, 2 * s_dim + a_dim + 1);
     let contexts = Tensor::from_vec(normal(&mut rng, n * width), (1, n, width), &Device::Cpu)?;
@@ -238,11 +244,12 @@ pub(super) fn bench_cpq(
         Ok(b)
     };
     // Timed: the embedding, the update (and the encoder's step); not the batch's gathering.
+    // Each update's share of policy samples flagged OOD: the cost critic evaluates only those.
     let mut update =
-        |base: CpqBatch, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<()> {
-            match &mut through_critics {
-                Some(t) => {
-                    t.update(
+        |base: CpqBatch, rng: &mut rand_chacha::ChaCha8Rng| -> candle_core::Result<f64> {
+            let metrics = match &mut through_critics {
+                Some(t) => t
+                    .update(
                         &mut learner,
                         encoder.as_ref(),
                         &contexts,
@@ -254,48 +261,68 @@ pub(super) fn bench_cpq(
                             Ok(b)
                         },
                     )
-                    .map_err(|e| msg(e.to_string()))?;
-                }
+                    .map_err(|e| msg(e.to_string()))?,
                 None => {
                     let z = encoder.encode(&contexts)?.detach();
-                    learner.update(&attach(base, &z)?, &cvae, rng)?;
+                    learner.update(&attach(base, &z)?, &cvae, rng)?
                 }
-            }
-            Ok(())
+            };
+            Ok(metrics.ood_share)
         };
     for _ in 0..3 {
         let base = base_batch(&mut rng)?;
         update(base, &mut rng)?;
     }
-    let mut seconds = 0.0;
+    let (mut seconds, mut ood_share) = (0.0, 0.0);
     let flops_before = costa::nn::dnnl::product_flops();
     for _ in 0..updates {
         let base = base_batch(&mut rng)?;
         let clock = Instant::now();
-        update(base, &mut rng)?;
+        ood_share += update(base, &mut rng)?;
         seconds += clock.elapsed().as_secs_f64();
     }
     // The batches' draws between the timed updates form no products.
     let flops = (costa::nn::dnnl::product_flops() - flops_before) as f64;
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} shards={shards} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {} MiB of buffers kept for reuse",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} shards={shards} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {:.1} % of policy samples flagged OOD, {} MiB of buffers kept for reuse",
         precision_used.name(),
         updates as f64 / seconds,
         flops / updates as f64 / 1e9,
         flops / seconds / 1e9,
+        100.0 * ood_share / updates as f64,
         (costa::nn::buffers::kept_values() * std::mem::size_of::<f32>()) >> 20
     );
     Ok(())
 }
 
-/// A CVAE as the OOD test of Table 6 (the KL score, the env's d): the benchmarks' CVAEs are
-/// untrained, so a calibrated threshold would mean nothing, and the workload stays the same
-/// whatever `cvae.ood_score` says.
-fn table_test(cvae: Cvae, cvae_cfg: &CvaeConfig, cpq: &CpqConfig) -> OodDetector {
-    OodDetector {
+/// The OOD test as training sets it (`cvae.ood_score`, and d by `cpq.ood_threshold`): Table
+/// 6's d, or the `cvae.ood_quantile` quantile of the score at the benchmark's own `states` and
+/// `actions` (standing in for a task's held-out data). The cost critic evaluates only the
+/// policy samples the test flags, so the flagged share is part of the workload.
+fn ood_test(
+    cvae: Cvae,
+    cvae_cfg: &CvaeConfig,
+    cpq: &CpqConfig,
+    states: &Tensor,
+    actions: &Tensor,
+) -> candle_core::Result<OodDetector> {
+    let score = cvae_cfg.ood_score;
+    let threshold = match cpq.ood_threshold {
+        OodThreshold::Table => cpq.kl_threshold,
+        OodThreshold::Calibrated => {
+            let scores = cvae.scores(score, states, actions, cvae_cfg.kl_weight)?;
+            let scores: Vec<f64> = scores
+                .to_vec1::<f32>()?
+                .into_iter()
+                .map(f64::from)
+                .collect();
+            quantile(&scores, cvae_cfg.ood_quantile)
+        }
+    };
+    Ok(OodDetector {
         cvae,
-        score: OodScore::Kl,
-        threshold: cpq.kl_threshold,
+        score,
+        threshold,
         kl_weight: cvae_cfg.kl_weight,
-    }
+    })
 }
