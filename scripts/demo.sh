@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the built-in default: CheetahWalk end to end on the `demo` budget (CPO dataset
 # collection, offline training, online adaptation with the sids-bank, ts and no-trunc
-# ablations beside COSTA, report), about 14 minutes on 2 cores after a 6-minute build.
+# ablations beside COSTA, report), about 12 minutes on 2 cores after a 5-minute build.
 # Every stage resumes where it stopped and a finished stage is skipped, so a second run takes
 # seconds.
 set -euo pipefail
