@@ -94,8 +94,6 @@ pub struct ShardTargets {
     /// Current-state policy samples (len k, act) and their CVAE OOD flags (len k, 1).
     current_actions: Tensor,
     pub ood_mask: Tensor,
-    /// The flagged samples: their rows (u32) and how many each state has.
-    flagged: Flagged,
     /// CQL's actions at the current states: uniform, current-policy, next-state-policy.
     cql_actions: Option<[Tensor; 3]>,
 }
@@ -203,7 +201,6 @@ impl Shard {
                 cfg.cost_gamma,
                 learner.cost_cap,
             )?,
-            flagged: Flagged::of(&ood_mask, self.len, k)?,
             current_actions,
             ood_mask,
             cql_actions,
@@ -285,7 +282,7 @@ impl Shard {
         let qc = &learner.critics.cost;
         let cfg = &learner.config;
         let (len, k) = (self.len, self.k);
-        let flagged = &t.flagged;
+        let flagged = Flagged::of(&t.ood_mask, len, k)?;
         let flagged_actions = t.current_actions.index_select(&flagged.rows, 0)?;
         let blocks = [
             (&self.actions, StateRows::Each(1)),

@@ -5,6 +5,7 @@
 //! difference between the two.
 
 use crate::gemm::{aligned, median_rate};
+use crate::msg;
 use costa::nn::buffers;
 use costa::nn::dnnl::matmul::{Matmul, MatmulShape};
 use costa::nn::dnnl::{
@@ -13,10 +14,6 @@ use costa::nn::dnnl::{
 };
 use costa::nn::Precision;
 use costa::outln;
-
-fn status(s: DnnlStatus) -> candle_core::Error {
-    candle_core::Error::Msg(s.to_string())
-}
 
 /// The largest absolute difference between two sets of values.
 fn max_difference(a: &[f32], b: &[f32]) -> f32 {
@@ -206,7 +203,7 @@ pub fn bench_matmul(
                 let operands = (x, weight, &g[..]);
                 compare_layer(operands, &bias, (m, w), reps, false, sgemm, values, |v| v)
             };
-            let [forward, input_grad, weight_grad] = figures.map_err(status)?;
+            let [forward, input_grad, weight_grad] = figures.map_err(|e| msg(e.to_string()))?;
             outln!(
                 "matmul {name} rows={m} width={w} threads=1 GFLOP/s (median of {reps}): forward with bias and ReLU: {forward}; input gradient: {input_grad}; weight gradient: {weight_grad}"
             );
