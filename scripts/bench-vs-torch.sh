@@ -3,7 +3,8 @@
 # float32 and bf16, alternating, twice each, for 1 and 2 threads at AntDir and CheetahWalk
 # sizes, with the paper's and the demo's batch, widths and OOD samples; then CPO's value fitting (`bench value-fit` against cpq_torch.py's `valuefit`) and the
 # encoder step (`bench encoder` against bench/encoder_torch.py).
-# Comparison only: PyTorch is not part of the product.
+# Comparison only: PyTorch is not part of the product. PyTorch picks its kernels by the CPU,
+# so ours run with `--isa native` too (the default, portable, holds oneDNN to AVX2).
 # Usage: scripts/bench-vs-torch.sh PYTHON [UPDATES]   (PYTHON: an interpreter with torch)
 # DTYPES="fp32" measures float32 alone (on a CPU without bf16 instructions ours runs bf16 as
 # float32 and PyTorch emulates it).
@@ -29,7 +30,7 @@ for shape in paper demo; do
         for dtype in $dtypes; do
           echo "round $round: $("$python" "$torch_script" --workloads cpq --threads "$threads" \
             --sizes "$sizes" --dtype "$dtype" --updates "$updates" "${torch_shape[@]}" | sed 's/^/torch /')"
-          echo "round $round: $($bench cpq --threads "$threads" --sizes "$sizes" --precision "$dtype" \
+          echo "round $round: $($bench --isa native cpq --threads "$threads" --sizes "$sizes" --precision "$dtype" \
             --updates "$updates" "${ours_shape[@]}" | sed 's/^/ours  /')"
         done
       done
@@ -41,7 +42,7 @@ for threads in 1 2; do
     for dtype in $dtypes; do
       echo "round $round: $("$python" "$torch_script" --workloads valuefit --threads "$threads" \
         --dtype "$dtype" | sed 's/^/torch /')"
-      echo "round $round: $($bench value-fit --threads "$threads" --precision "$dtype" \
+      echo "round $round: $($bench --isa native value-fit --threads "$threads" --precision "$dtype" \
         | sed 's/^/ours  /')"
     done
   done
@@ -52,7 +53,7 @@ for sizes in ant-dir cheetah-walk; do
       for dtype in $dtypes; do
         echo "round $round: $("$python" bench/encoder_torch.py --sizes "$sizes" --threads "$threads" \
           --dtype "$dtype" | sed 's/^/torch /')"
-        echo "round $round: $($bench encoder --sizes "$sizes" --threads "$threads" --precision "$dtype" \
+        echo "round $round: $($bench --isa native encoder --sizes "$sizes" --threads "$threads" --precision "$dtype" \
           | sed 's/^/ours  /')"
       done
     done

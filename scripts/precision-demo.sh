@@ -18,7 +18,7 @@ for precision in fp32 bf16; do
     run=runs/demo-$precision/cheetah-walk/costa/seed0
     start=$SECONDS
     $bin/train --env cheetah-walk --profile demo --data "$data" --out "$run" \
-      --precision "$precision" --threads "$threads"
+      --precision "$precision" --threads "$threads" --set compute.isa=native
     echo "$precision: train $((SECONDS - start)) s on $threads thread(s)"
     $bin/adapt --run "$run"
     $bin/report "$run" --out "reports/demo-$precision"

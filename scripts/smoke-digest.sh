@@ -2,8 +2,11 @@
 # The smoke pipeline and a digest of what it wrote, for checking that a refactor keeps every
 # result bit for bit:
 #
-#   bash scripts/smoke-digest.sh BIN_DIR OUT_DIR > digest.txt     (BIN_DIR: collect, train, adapt)
-#   diff before.txt after.txt                                     (no output: identical)
+#   bash scripts/smoke-digest.sh BIN_DIR OUT_DIR [ISA] > digest.txt   (BIN_DIR: collect, train, adapt)
+#   diff before.txt after.txt                                         (no output: identical)
+#
+# ISA is `compute.isa`: portable (the default, passed as nothing) or native. tests/golden.rs
+# compares the default mode's digest with tests/golden/smoke-digest.txt.
 #
 # It collects CheetahWalk on the smoke profile, trains six methods, adapts three ways, then
 # prints one sha256 per file: model, run and result files as they are; learning curves without
@@ -11,13 +14,16 @@
 set -euo pipefail
 bin=$(cd "$1" && pwd)
 out=$2
+isa=${3:-portable}
+set_isa=()
+[ "$isa" = portable ] || set_isa=(--set "compute.isa=$isa")
 rm -rf "$out"
 mkdir -p "$out"
 export RAYON_NUM_THREADS=1
-"$bin/collect" --env cheetah-walk --profile smoke --seed 0 --out "$out/data" > "$out/collect.log" 2>&1
+"$bin/collect" --env cheetah-walk --profile smoke --seed 0 --out "$out/data" "${set_isa[@]}" > "$out/collect.log" 2>&1
 for method in costa focal corro pearl vanilla costa-wo-cc; do
   "$bin/train" --env cheetah-walk --data "$out/data" --profile smoke --method "$method" --seed 0 \
-    --out "$out/runs/$method" > "$out/train-$method.log" 2>&1
+    --out "$out/runs/$method" "${set_isa[@]}" > "$out/train-$method.log" 2>&1
 done
 "$bin/adapt" --run "$out/runs/costa" --mode sids > "$out/adapt-sids.log" 2>&1
 "$bin/adapt" --run "$out/runs/costa" --mode ts > "$out/adapt-ts.log" 2>&1

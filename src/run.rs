@@ -15,6 +15,7 @@ use crate::env::{EnvError, MetaEnv};
 use crate::fsio::{read_json, read_text, write_atomic, write_json, FileError};
 use crate::method::{Method, MethodSpec};
 use crate::nn::checkpoint::CheckpointError;
+use crate::nn::ComputeConfig;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -67,6 +68,9 @@ pub struct TrainSettings {
     pub cpq: CpqConfig,
     /// The online adaptation's settings (the bank size m is fixed at training time).
     pub adapt: AdaptConfig,
+    /// The products' instruction set (written only where it is not the default).
+    #[serde(default, skip_serializing_if = "ComputeConfig::is_default")]
+    pub compute: ComputeConfig,
 }
 
 /// The identity of a run.
@@ -124,7 +128,14 @@ impl TrainSettings {
     }
 
     /// The sections `train --set` may set.
-    pub const SECTIONS: [&'static str; 5] = ["cost_model", "cvae", "encoder", "cpq", "adapt"];
+    pub const SECTIONS: [&'static str; 6] = [
+        "cost_model",
+        "cvae",
+        "encoder",
+        "cpq",
+        "adapt",
+        ComputeConfig::SECTION,
+    ];
 
     /// [`TrainSettings::resolve_method`] of method file `method` without command-line settings.
     pub fn resolve(
@@ -190,6 +201,7 @@ impl TrainSettings {
             encoder: value("encoder", layers("encoder"), EncoderConfig::validate)?,
             cpq: value("cpq", layers("cpq"), CpqConfig::validate)?,
             adapt: value("adapt", layers("adapt"), AdaptConfig::validate)?,
+            compute: ComputeConfig::resolve(command_line)?,
         };
         if settings.cpq.ood_threshold == crate::algo::cpq::OodThreshold::Table
             && settings.cvae.ood_score != crate::algo::cvae::OodScore::Kl
@@ -231,7 +243,26 @@ impl TrainSettings {
     /// Every stage's matrix products in `forced` (`train --precision`) or else its config's,
     /// as [`crate::nn::Precision::effective`] resolves it on this machine: a bf16 request
     /// where oneDNN has no bf16 product is recorded, keyed and run as float32.
-    pub fn resolve_precision(&mut self, forced: Option<crate::nn::Precision>) {
+    /// First holds this process's products to `compute.isa` (refusing bf16 with portable,
+    /// naming the layer of `command_line` that set it), since what bf16 resolves to depends on
+    /// it.
+    pub fn resolve_precision(
+        &mut self,
+        forced: Option<crate::nn::Precision>,
+        command_line: &CommandLineSettings,
+    ) -> Result<(), ConfigError> {
+        let requested = |key: &'static str, configured: crate::nn::Precision| {
+            (key, forced.unwrap_or(configured))
+        };
+        self.compute.apply(
+            &ComputeConfig::source(command_line),
+            &[
+                requested("cost_model.precision", self.cost_model.precision),
+                requested("cvae.precision", self.cvae.precision),
+                requested("encoder.precision", self.encoder.precision),
+                requested("cpq.precision", self.cpq.precision),
+            ],
+        )?;
         for precision in [
             &mut self.cost_model.precision,
             &mut self.cvae.precision,
@@ -240,6 +271,7 @@ impl TrainSettings {
         ] {
             *precision = forced.unwrap_or(*precision).effective();
         }
+        Ok(())
     }
 
     /// The TOML text of `config.toml`.
@@ -504,6 +536,10 @@ pub fn per_task_key(settings: &TrainSettings, dataset_checksums: &[u64]) -> Stri
         .expect("settings serialise");
     hasher.update(text.as_bytes());
     hasher.update(&settings.run.seed.to_le_bytes());
+    // Portable keeps the keys made before the setting existed.
+    if !settings.compute.is_default() {
+        hasher.update(settings.compute.isa.name().as_bytes());
+    }
     for checksum in dataset_checksums {
         hasher.update(&checksum.to_le_bytes());
     }

@@ -170,7 +170,9 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
                 .arg("--out")
                 .arg(&fp32)
                 .args(["--precision", "fp32", "--threads", "2"])
-                // oneDNN's float32 product picks its kernels by ISA too: the same limit for both.
+                // bf16 needs the native instruction set, which honours oneDNN's own limit;
+                // its float32 product picks its kernels by ISA too: the same for both.
+                .args(["--set", "compute.isa=native"])
                 .env("ONEDNN_MAX_CPU_ISA", isa),
         );
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_train"))
@@ -180,6 +182,7 @@ fn without_a_bf16_product_or_bf16_instructions_a_bf16_run_is_the_float32_run() {
             .arg(&fallback)
             // Two threads, as many as the update's shards: no notice of idle threads.
             .args(["--precision", "bf16", "--threads", "2"])
+            .args(["--set", "compute.isa=native"])
             .env("ONEDNN_MAX_CPU_ISA", isa)
             .env_remove(costa::nn::precision::EMULATE_BF16)
             .output()
@@ -227,7 +230,7 @@ fn with_emulation_asked_for_a_bf16_run_keeps_bf16_on_the_emulated_product() {
             .arg(data)
             .arg("--out")
             .arg(out)
-            .args(["--precision", precision])
+            .args(["--precision", precision, "--set", "compute.isa=native"])
             .env("ONEDNN_MAX_CPU_ISA", "AVX512_CORE")
             .env(costa::nn::precision::EMULATE_BF16, "1")
             .output()

@@ -56,6 +56,8 @@ impl TrainedRun {
         };
         let settings = TrainSettings::read(&paths)?;
         paths.check_not_failed()?;
+        // Its products on the instruction set it was trained on, so that they reproduce.
+        settings.compute.apply(&paths.config(), &[])?;
         let meta = MetaEnv::load(&settings.run.env)?;
         let (o, a) = (meta.obs_dim(), meta.act_dim());
         let encoder = load_encoder(&paths, &settings, o, a)?;

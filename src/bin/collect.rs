@@ -179,7 +179,9 @@ fn run(args: RunArgs) -> Result<(), CliError> {
     let mut settings =
         CollectSettings::resolve_with(&meta, &args.profile, args.seed, threads, &set)
             .map_err(CollectError::from)?;
-    settings.cpo.precision = args.precision.unwrap_or(settings.cpo.precision).effective();
+    settings
+        .resolve_precision(args.precision, &set)
+        .map_err(CollectError::from)?;
     let dir = args
         .out
         .unwrap_or_else(|| PathBuf::from(format!("data/{env}")));

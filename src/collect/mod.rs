@@ -241,6 +241,10 @@ fn resume_key(meta: &MetaEnv, task: usize, settings: &CollectSettings) -> String
     if cfg.precision.effective() == crate::nn::Precision::Bf16 {
         key.push_str(" precision=bf16");
     }
+    // Nor on another instruction set; portable keeps the key it had before the setting.
+    if !settings.compute.is_default() {
+        key.push_str(&format!(" isa={}", settings.compute.isa.name()));
+    }
     // Each task its own random streams (networks, resets, noise), so two tasks' datasets
     // never coincide; `streams=per-task` keeps states of the shared-stream version from
     // resuming into these.
@@ -274,6 +278,22 @@ fn check_resumable(
         .then(|| CollectSummary::of(c, true, RolloutClock::default(), 0.0)))
 }
 
+/// The dataset's `collector` attribute: CPO, with what is not the default of its products
+/// (bf16 value fitting, the native instruction set).
+fn collector_name(settings: &CollectSettings) -> String {
+    let mut notes = Vec::new();
+    if settings.cpo.precision == crate::nn::Precision::Bf16 {
+        notes.push("value fitting in bf16");
+    }
+    if settings.compute.isa == crate::nn::Isa::Native {
+        notes.push("native instruction set");
+    }
+    match notes.is_empty() {
+        true => "cpo".into(),
+        false => format!("cpo ({})", notes.join(", ")),
+    }
+}
+
 /// A new, empty dataset file with its attributes, and a learning curve with its header.
 fn create_dataset(
     meta: &MetaEnv,
@@ -288,10 +308,7 @@ fn create_dataset(
         budget: meta.spec.budget,
         obs_dim,
         act_dim,
-        collector: match settings.cpo.precision {
-            crate::nn::Precision::Fp32 => "cpo".into(),
-            crate::nn::Precision::Bf16 => "cpo (value fitting in bf16)".into(),
-        },
+        collector: collector_name(settings),
         schedule: format!(
             "{} x {} trajectories (profile {}{}; random streams per task)",
             settings.schedule_text,

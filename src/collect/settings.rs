@@ -4,6 +4,7 @@
 use crate::algo::cpo::CpoConfig;
 use crate::config::{self, CommandLineSettings, ConfigError};
 use crate::env::MetaEnv;
+use crate::nn::ComputeConfig;
 use std::path::Path;
 
 /// Checkpoints `start:end:spacing` in learner env steps.
@@ -74,6 +75,9 @@ pub struct CollectSettings {
     /// The `--set section.key=value` given, as given (part of the resume key and recorded in
     /// each dataset's schedule).
     pub set: Vec<String>,
+    /// The products' instruction set (part of the resume key and recorded in each dataset's
+    /// collector where it is not the default).
+    pub compute: ComputeConfig,
 }
 
 #[derive(serde::Deserialize, Default)]
@@ -85,7 +89,7 @@ struct ProfileCollect {
 
 impl CollectSettings {
     /// The sections `collect --set` may set.
-    pub const SECTIONS: [&'static str; 2] = ["collect", "cpo"];
+    pub const SECTIONS: [&'static str; 3] = ["collect", "cpo", ComputeConfig::SECTION];
 
     /// [`CollectSettings::resolve_with`] without command-line settings.
     pub fn resolve(
@@ -171,7 +175,25 @@ impl CollectSettings {
             seed,
             threads: threads.max(1),
             set: command_line.given.clone(),
+            compute: ComputeConfig::resolve(command_line)?,
         })
+    }
+
+    /// Holds this process's products to `compute.isa` (refusing bf16 with portable, naming the
+    /// layer of `command_line` that set it), then sets `cpo.precision` to `forced` or its
+    /// config's, as [`crate::nn::Precision::effective`] resolves it under that instruction set.
+    pub fn resolve_precision(
+        &mut self,
+        forced: Option<crate::nn::Precision>,
+        command_line: &CommandLineSettings,
+    ) -> Result<(), ConfigError> {
+        let requested = forced.unwrap_or(self.cpo.precision);
+        self.compute.apply(
+            &ComputeConfig::source(command_line),
+            &[("cpo.precision", requested)],
+        )?;
+        self.cpo.precision = requested.effective();
+        Ok(())
     }
 
     /// Number of CPO epochs (up to the last checkpoint).

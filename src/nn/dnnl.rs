@@ -71,6 +71,99 @@ type Kernel<T> = unsafe extern "C" fn(
     ffi::dnnl_dim_t,
 ) -> ffi::dnnl_status_t;
 
+/// The instruction sets oneDNN's products may use (`compute.isa`, assets/algos/compute.toml).
+/// Their kernels sum in different orders, so they round differently: the setting is part of a
+/// dataset's and a run's identity.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Deserialize,
+    serde::Serialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Isa {
+    /// oneDNN held to AVX2 (through `dnnl_set_max_cpu_isa`): the same bits on every x86-64
+    /// machine with AVX2, whatever else it has.
+    #[default]
+    Portable,
+    /// oneDNN's own choice (AVX-512, AMX where the CPU has them; `ONEDNN_MAX_CPU_ISA` is
+    /// honoured): the fastest, its bits depend on the CPU.
+    Native,
+}
+
+impl Isa {
+    /// Whether this is the default, portable: records written before the setting existed (on
+    /// machines without AVX-512, where both are the same) stay what they were, since portable
+    /// is not written out.
+    pub fn is_portable(&self) -> bool {
+        *self == Isa::Portable
+    }
+
+    /// Its name in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Native => "native",
+        }
+    }
+}
+
+/// A request for one instruction set in a process whose products already use the other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "this process's matrix products already run with compute.isa = \"{}\"; \"{}\" needs a process of its own",
+    applied.name(),
+    requested.name()
+)]
+pub struct IsaConflict {
+    pub applied: Isa,
+    pub requested: Isa,
+}
+
+/// The instruction set this process's products use, once chosen.
+static ISA: OnceLock<Isa> = OnceLock::new();
+
+/// Holds every later product of this process to `isa`. oneDNN fixes its limit once, before its
+/// first kernel, so the first choice stands: the first call (or the first product, which
+/// chooses portable) decides, and a later call asking for the other one is refused.
+pub fn use_isa(isa: Isa) -> Result<(), IsaConflict> {
+    let applied = *ISA.get_or_init(|| apply_isa(isa));
+    if applied == isa {
+        Ok(())
+    } else {
+        Err(IsaConflict {
+            applied,
+            requested: isa,
+        })
+    }
+}
+
+/// The instruction set this process's products use: the chosen one, or portable (chosen now)
+/// if none was.
+pub fn current_isa() -> Isa {
+    *ISA.get_or_init(|| apply_isa(Isa::Portable))
+}
+
+fn apply_isa(isa: Isa) -> Isa {
+    if isa == Isa::Portable {
+        // SAFETY: sets oneDNN's process-wide limit; called once, before any oneDNN call
+        // that reads it (every product and query here goes through `current_isa` first).
+        let status = unsafe { ffi::dnnl_set_max_cpu_isa(ffi::dnnl_cpu_isa_t_dnnl_cpu_isa_avx2) };
+        // Refused only once a kernel exists, which `current_isa` rules out.
+        assert_eq!(
+            status,
+            ffi::dnnl_status_t_dnnl_success,
+            "oneDNN refused its ISA limit"
+        );
+    }
+    isa
+}
+
 /// Floating-point operations (2 m n k) of every product [`gemm_into`] has formed in this
 /// process, for the benchmarks' rates.
 static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
@@ -104,6 +197,7 @@ fn gemm_into<T>(
         c[..m * n].fill(MaybeUninit::new(0.0));
         return Ok(());
     }
+    current_isa();
     set_threads(threads);
     PRODUCT_FLOPS.fetch_add(2 * (m * n * k) as u64, Ordering::Relaxed);
     let flag = |t: bool| (if t { b'T' } else { b'N' }) as c_char;
@@ -302,11 +396,35 @@ pub enum Fused {
     Tanh,
 }
 
-/// Whether the AVX-512 forms of the kernels below may run.
+/// Whether the CPU has what the AVX-512 forms of the kernels below are compiled for.
+pub fn wide_kernels_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+thread_local! {
+    static BASELINE_KERNELS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// `f` run with this thread's elementwise kernels in their baseline x86-64 form, never the
+/// AVX-512 one: for the test that both forms give the same bits (they follow neither
+/// `compute.isa` nor oneDNN, since they have no reductions across a vector's lanes).
+pub fn with_baseline_kernels<R>(f: impl FnOnce() -> R) -> R {
+    let before = BASELINE_KERNELS.with(|b| b.replace(true));
+    let result = f();
+    BASELINE_KERNELS.with(|b| b.set(before));
+    result
+}
+
+/// Whether the AVX-512 forms of the kernels below may run on this thread.
 #[cfg(target_arch = "x86_64")]
 fn avx512() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bw")
+    wide_kernels_available() && !BASELINE_KERNELS.with(Cell::get)
 }
 
 /// Defines `pub fn $name`, running `$body` compiled for AVX-512 where the CPU has it (the
@@ -589,6 +707,7 @@ pub fn bf16_support() -> Result<(), DnnlStatus> {
 /// AVX-512 CPUs, but an emulated one: about 3x slower than its float32 product (measured on a
 /// Skylake-class Xeon), so a bf16 run would be slower, not faster.
 pub fn bf16_native() -> bool {
+    current_isa();
     // SAFETY: a query without arguments; it reads oneDNN's process-wide setting.
     let isa = unsafe { ffi::dnnl_get_effective_cpu_isa() };
     // The ISA values are bit sets: each one contains the bits of those it extends.
@@ -598,6 +717,7 @@ pub fn bf16_native() -> bool {
 
 /// The instruction set oneDNN dispatches to, by name (e.g. `avx512_core_amx`).
 pub fn effective_isa() -> &'static str {
+    current_isa();
     // SAFETY: a query without arguments; it reads oneDNN's process-wide setting.
     let isa = unsafe { ffi::dnnl_get_effective_cpu_isa() };
     match isa {

@@ -1,10 +1,11 @@
 //! Neural-network building blocks on candle: MLPs initialised from our own seeded RNG (candle's
 //! CPU RNG cannot be seeded), flat parameter vectors, a checkpointable Adam, and the matrix
-//! products' precision (float32, or bf16 on oneDNN).
+//! products' precision (float32, or bf16 on oneDNN) and instruction set (`compute.isa`).
 
 pub mod adam;
 pub mod buffers;
 pub mod checkpoint;
+pub mod compute;
 #[allow(unsafe_code)]
 pub mod dnnl;
 pub mod ops;
@@ -12,6 +13,8 @@ pub mod parallel;
 pub mod precision;
 pub mod whole;
 
+pub use compute::ComputeConfig;
+pub use dnnl::Isa;
 pub use precision::Precision;
 
 use candle_core::{DType, Device, Result, Tensor, Var};

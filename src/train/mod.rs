@@ -169,7 +169,7 @@ pub fn resolve(request: &TrainRequest) -> Result<Resolved, RunError> {
     let method = crate::method::Method::load(request.method)?;
     let mut settings =
         TrainSettings::resolve_method(meta, request.profile, &method, request.seed, request.set)?;
-    settings.resolve_precision(request.precision);
+    settings.resolve_precision(request.precision, request.set)?;
     for &task in request.tasks {
         meta.spec.check_task(task)?;
     }

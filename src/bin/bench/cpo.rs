@@ -96,9 +96,10 @@ pub(super) fn bench_value_fit(
         epoch()?;
     }
     outln!(
-        "value-fit sizes=ant-dir states={n} iters={} threads={threads} precision={} {:.3} s/epoch",
+        "value-fit sizes=ant-dir states={n} iters={} threads={threads} precision={} isa={} {:.3} s/epoch",
         cfg.value_iters,
         precision.name(),
+        costa::nn::dnnl::current_isa().name(),
         clock.elapsed().as_secs_f64() / epochs as f64
     );
     Ok(())

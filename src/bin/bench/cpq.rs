@@ -69,7 +69,9 @@ pub(super) fn bench_drift(
     };
     let run = |precision: Precision| -> candle_core::Result<Vec<[f64; 3]>> {
         let mut s = settings.clone();
-        s.resolve_precision(Some(precision));
+        s.compute.isa = costa::nn::dnnl::current_isa();
+        s.resolve_precision(Some(precision), &CommandLineSettings::default())
+            .map_err(|e| msg(e.to_string()))?;
         let mut init = derived_rng(0, 0, 0);
         let cvae = ood_test(
             Cvae::new(&s.cvae, s_dim, a_dim, &mut init)?,
@@ -160,7 +162,10 @@ pub(super) fn bench_cpq(
     let mut settings =
         costa::run::TrainSettings::resolve_method(&meta, profile, &method_file, 0, set)
             .map_err(|e| msg(e.to_string()))?;
-    settings.resolve_precision(Some(precision));
+    settings.compute.isa = costa::nn::dnnl::current_isa();
+    settings
+        .resolve_precision(Some(precision), set)
+        .map_err(|e| msg(e.to_string()))?;
     let encoder = costa::train::encoder::new_encoder(&settings, s_dim, a_dim)
         .map_err(|e| msg(e.to_string()))?;
     let mut through_critics = EncoderThroughCritics::new(encoder.as_ref(), &settings);
@@ -284,8 +289,9 @@ pub(super) fn bench_cpq(
     // The batches' draws between the timed updates form no products.
     let flops = (costa::nn::dnnl::product_flops() - flops_before) as f64;
     outln!(
-        "cpq method={method} sizes={name} profile={profile} threads={threads} shards={shards} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {:.1} % of policy samples flagged OOD, {} MiB of buffers kept for reuse",
+        "cpq method={method} sizes={name} profile={profile} threads={threads} shards={shards} batch={batch_size} hidden={hidden:?} ood={ood_samples} precision={} isa={} {:.2} updates/s, products {:.1} GFLOP per update ({:.1} GFLOP/s over the update), {:.1} % of policy samples flagged OOD, {} MiB of buffers kept for reuse",
         precision_used.name(),
+        costa::nn::dnnl::current_isa().name(),
         updates as f64 / seconds,
         flops / updates as f64 / 1e9,
         flops / seconds / 1e9,

@@ -13,7 +13,7 @@ mod gemm;
 mod matmul;
 
 use clap::{Parser, Subcommand, ValueEnum};
-use costa::nn::Precision;
+use costa::nn::{Isa, Precision};
 use costa::outln;
 use costa::rng::derived_rng;
 use cpo::{bench_policy_step, bench_value_fit};
@@ -32,6 +32,11 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// The instruction set of oneDNN's products (`compute.isa`): portable (held to AVX2, the
+    /// same bits on every x86-64 machine) or native (oneDNN's choice, the fastest); bf16 needs
+    /// native.
+    #[arg(long, global = true, value_enum, default_value_t = Isa::Portable)]
+    isa: Isa,
 }
 
 #[derive(Subcommand)]
@@ -198,6 +203,21 @@ fn main() -> ExitCode {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
+    let bf16 = match &cli.command {
+        Command::Cpq { precision, .. }
+        | Command::Encoder { precision, .. }
+        | Command::ValueFit { precision, .. }
+        | Command::Matmul { precision, .. } => precision.contains(&Precision::Bf16),
+        Command::Drift { .. } => true,
+        Command::PolicyStep { .. } | Command::Gemm { .. } => false,
+    };
+    if bf16 && cli.isa == Isa::Portable {
+        costa::errln!(
+            "bench: bf16 needs --isa native (portable holds oneDNN to AVX2, which has no bf16 product)"
+        );
+        return ExitCode::from(2);
+    }
+    costa::nn::dnnl::use_isa(cli.isa).expect("the first choice of the process");
     let result = match cli.command {
         Command::Cpq {
             threads,
@@ -342,8 +362,9 @@ fn bench_encoder(
         step(&mut opt, &mut rng)?;
     }
     outln!(
-        "encoder sizes={name} tasks={tasks} threads={threads} precision={} {:.2} steps/s",
+        "encoder sizes={name} tasks={tasks} threads={threads} precision={} isa={} {:.2} steps/s",
         precision.effective().name(),
+        costa::nn::dnnl::current_isa().name(),
         steps as f64 / clock.elapsed().as_secs_f64()
     );
     Ok(())

@@ -84,6 +84,7 @@ impl Matmul {
             primitive_desc: ptr::null_mut(),
             primitive: ptr::null_mut(),
         };
+        super::current_isa();
         // SAFETY: every handle is created into a field of `matmul` before it is used, and
         // `Drop` destroys the non-null ones; the descriptors outlive the calls that read
         // them; the attribute and post-ops are destroyed here once the primitive descriptor

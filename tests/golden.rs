@@ -1,0 +1,66 @@
+//! The golden digest: the smoke pipeline (`scripts/smoke-digest.sh`: CheetahWalk collected,
+//! six methods trained, three adaptations) in the default mode, `compute.isa = "portable"`,
+//! must give exactly the digests of `tests/golden/smoke-digest.txt`, on any x86-64 machine
+//! with AVX2. A change that moves a number fails here; if it is meant to, it updates the file
+//! in the same commit (the command below) and says why in the commit message.
+
+use std::path::Path;
+use std::process::Command;
+
+mod common;
+
+#[test]
+fn smoke_pipeline_reproduces_the_golden_digest() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let bin = Path::new(env!("CARGO_BIN_EXE_collect")).parent().unwrap();
+    let out = common::temp_dir("golden");
+    let digest = Command::new("bash")
+        .arg(root.join("scripts/smoke-digest.sh"))
+        .arg(bin)
+        .arg(out.join("smoke"))
+        // oneDNN's own limit must not matter in the default mode (it sets its own).
+        .env_remove("ONEDNN_MAX_CPU_ISA")
+        .output()
+        .unwrap();
+    assert!(
+        digest.status.success(),
+        "smoke-digest.sh failed: {}",
+        String::from_utf8_lossy(&digest.stderr)
+    );
+    let golden_path = root.join("tests/golden/smoke-digest.txt");
+    let golden = std::fs::read_to_string(&golden_path).unwrap();
+    let now = String::from_utf8(digest.stdout).unwrap();
+    let files = |text: &str| -> Vec<(String, String)> {
+        text.lines()
+            .map(|line| {
+                let (sum, file) = line.split_once("  ").expect("`sum  file` lines");
+                (file.to_string(), sum.to_string())
+            })
+            .collect()
+    };
+    let (golden_files, now_files) = (files(&golden), files(&now));
+    let names = |v: &[(String, String)]| v.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>();
+    assert_eq!(
+        names(&golden_files),
+        names(&now_files),
+        "the smoke pipeline writes other files than {}",
+        golden_path.display()
+    );
+    let moved: Vec<&str> = golden_files
+        .iter()
+        .zip(&now_files)
+        .filter(|(g, n)| g.1 != n.1)
+        .map(|(g, _)| g.0.as_str())
+        .collect();
+    assert!(
+        moved.is_empty(),
+        "{} of {} files differ from {} (first: {}); if the change is meant to move numbers, \
+         write the file anew with `bash scripts/smoke-digest.sh target/release /tmp/smoke > \
+         tests/golden/smoke-digest.txt` and give the reason in the commit message",
+        moved.len(),
+        golden_files.len(),
+        golden_path.display(),
+        moved.join(", ")
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
