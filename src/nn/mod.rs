@@ -137,14 +137,20 @@ impl Mlp {
                     layer.bias.as_tensor().clone(),
                 )
             };
-            // One fused node per layer where the activation allows it.
+            // One fused node per layer where the activation allows it; swish after a fused
+            // product and bias, so that every float32 product runs on oneDNN (held by
+            // `compute.isa`; candle's own matmul picks its kernels by the CPU).
             let fused = match i < last {
                 true => self.activation.fused(),
                 false => Some(precision::Fused::Identity),
             };
             // (f32 only: the f64 networks of the tests keep candle's exact path.)
-            if let (Some(fused), 2, DType::F32) = (fused, h.rank(), h.dtype()) {
-                h = precision::dense(&h, &weight, &bias, fused, self.precision)?;
+            if let (2, DType::F32) = (h.rank(), h.dtype()) {
+                let kernel = fused.unwrap_or(precision::Fused::Identity);
+                h = precision::dense(&h, &weight, &bias, kernel, self.precision)?;
+                if fused.is_none() {
+                    h = self.activation.apply(&h)?;
+                }
                 continue;
             }
             let pre = precision::matmul(&h, &weight, self.precision)?;
