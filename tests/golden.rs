@@ -30,37 +30,26 @@ fn smoke_pipeline_reproduces_the_golden_digest() {
     let golden_path = root.join("tests/golden/smoke-digest.txt");
     let golden = std::fs::read_to_string(&golden_path).unwrap();
     let now = String::from_utf8(digest.stdout).unwrap();
-    let files = |text: &str| -> Vec<(String, String)> {
-        text.lines()
-            .map(|line| {
-                let (sum, file) = line.split_once("  ").expect("`sum  file` lines");
-                (file.to_string(), sum.to_string())
-            })
-            .collect()
-    };
-    let (golden_files, now_files) = (files(&golden), files(&now));
-    let names = |v: &[(String, String)]| v.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>();
-    assert_eq!(
-        names(&golden_files),
-        names(&now_files),
-        "the smoke pipeline writes other files than {}",
-        golden_path.display()
-    );
-    let moved: Vec<&str> = golden_files
+    let (golden_lines, now_lines): (Vec<&str>, Vec<&str>) =
+        (golden.lines().collect(), now.lines().collect());
+    let moved: Vec<(&str, &str)> = golden_lines
         .iter()
-        .zip(&now_files)
-        .filter(|(g, n)| g.1 != n.1)
-        .map(|(g, _)| g.0.as_str())
+        .zip(&now_lines)
+        .filter(|(g, n)| g != n)
+        .map(|(g, n)| (*g, *n))
         .collect();
     assert!(
-        moved.is_empty(),
-        "{} of {} files differ from {} (first: {}); if the change is meant to move numbers, \
-         write the file anew with `bash scripts/smoke-digest.sh target/release /tmp/smoke > \
-         tests/golden/smoke-digest.txt` and give the reason in the commit message",
+        moved.is_empty() && golden_lines.len() == now_lines.len(),
+        "{} of {} digest lines differ from {} ({} lines now; first: `{}` became `{}`); if the \
+         change is meant to move numbers, write the file anew with `bash \
+         scripts/smoke-digest.sh target/release /tmp/smoke > tests/golden/smoke-digest.txt` \
+         and give the reason in the commit message",
         moved.len(),
-        golden_files.len(),
+        golden_lines.len(),
         golden_path.display(),
-        moved.join(", ")
+        now_lines.len(),
+        moved.first().map_or("", |m| m.0),
+        moved.first().map_or("", |m| m.1),
     );
     let _ = std::fs::remove_dir_all(&out);
 }
