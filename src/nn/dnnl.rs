@@ -121,7 +121,9 @@ impl Isa {
     requested.name()
 )]
 pub struct IsaConflict {
+    /// The instruction set the process's products use.
     pub applied: Isa,
+    /// The one asked for.
     pub requested: Isa,
 }
 
