@@ -148,9 +148,9 @@ enum Command {
     Matmul {
         #[command(flatten)]
         layer: LayerShapes,
-        /// Precisions, measured back to back: fp32, bf16 (a line saying so where the CPU has
-        /// no bf16 product).
-        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32,bf16")]
+        /// Precisions, measured back to back: fp32, bf16 (with `--isa native`; a line saying
+        /// so where the CPU has no bf16 product).
+        #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
         precision: Vec<Precision>,
     },
 }
