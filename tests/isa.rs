@@ -31,15 +31,20 @@ fn the_first_product_holds_the_process_to_portable() {
 fn bf16_with_portable_is_refused_naming_the_setting() {
     let data = common::smoke_cheetah_data();
     let out = common::temp_dir("isa-bf16");
-    let train = Command::new(env!("CARGO_BIN_EXE_train"))
-        .args([
+    // A smoke CheetahWalk command of `bin` asking for bf16 in the default (portable) mode.
+    let bf16 = |bin: &str| {
+        let mut command = Command::new(bin);
+        command.args([
             "--env",
             "cheetah-walk",
             "--profile",
             "smoke",
             "--precision",
             "bf16",
-        ])
+        ]);
+        command
+    };
+    let train = bf16(env!("CARGO_BIN_EXE_train"))
         .arg("--data")
         .arg(data)
         .arg("--out")
@@ -48,15 +53,7 @@ fn bf16_with_portable_is_refused_naming_the_setting() {
         .unwrap();
     common::one_line_error(&train, &["compute.isa", "bf16", "--set compute.isa=native"]);
     assert!(!out.join("run").exists(), "nothing written");
-    let collect = Command::new(env!("CARGO_BIN_EXE_collect"))
-        .args([
-            "--env",
-            "cheetah-walk",
-            "--profile",
-            "smoke",
-            "--precision",
-            "bf16",
-        ])
+    let collect = bf16(env!("CARGO_BIN_EXE_collect"))
         .arg("--out")
         .arg(out.join("data"))
         .output()

@@ -52,12 +52,13 @@ struct RunArgs {
     /// affinity; the two value fits run side by side whatever it is).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
-    /// Matrix products of CPO's value fitting: fp32, or bf16 (oneDNN; float32 with a notice
-    /// where the CPU has no bf16 product). Default: cpo.toml's `precision`.
+    /// Matrix products of CPO's value fitting: fp32, or bf16 (oneDNN, with `--set
+    /// compute.isa=native`; float32 with a notice where the CPU has no bf16 product). Default:
+    /// cpo.toml's `precision`.
     #[arg(long, value_enum)]
     precision: Option<costa::nn::Precision>,
     /// A setting over the env's and the profile's, `section.key=value` with a TOML value
-    /// (repeatable; sections collect, cpo), e.g. `--set collect.trajectories=5`. Part of the
+    /// (repeatable; sections collect, cpo, compute), e.g. `--set collect.trajectories=5`. Part of the
     /// resume key, and recorded in each dataset's schedule.
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     set: Vec<String>,

@@ -61,12 +61,13 @@ struct Cli {
     /// cores this process may use, its CPU affinity).
     #[arg(long, value_parser = costa::config::parse_positive)]
     threads: Option<usize>,
-    /// Matrix products of every stage: fp32, or bf16 (oneDNN; float32 with a notice where the
-    /// CPU has no bf16 product). Default: each config's `precision`.
+    /// Matrix products of every stage: fp32, or bf16 (oneDNN, with `--set compute.isa=native`;
+    /// float32 with a notice where the CPU has no bf16 product). Default: each config's
+    /// `precision`.
     #[arg(long, value_enum)]
     precision: Option<costa::nn::Precision>,
     /// A setting over the env's, the profile's and the method's, `section.key=value` with a
-    /// TOML value (repeatable; sections cost_model, cvae, encoder, cpq, adapt), e.g.
+    /// TOML value (repeatable; sections cost_model, cvae, encoder, cpq, adapt, compute), e.g.
     /// `--set cpq.ood_threshold=table`. Recorded in the run's config.toml.
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     set: Vec<String>,

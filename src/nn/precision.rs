@@ -1,6 +1,7 @@
 //! The arithmetic of the networks' matrix products: float32, or bf16 inputs with float32
 //! accumulation and output (mixed precision), both on oneDNN for the fused dense layers
-//! ([`dense`]; other products in float32 stay on candle's gemm). Weights, gradients and
+//! ([`dense`]: every float32 network's layers; only float64 networks, in tests, stay on
+//! candle's gemm). Weights, gradients and
 //! Adam's state stay float32 either way; only the products' inputs are rounded to bf16.
 
 use super::dnnl;

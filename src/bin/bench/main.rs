@@ -76,7 +76,8 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "costa")]
         method: Vec<String>,
         /// Precisions of the matrix products, measured back to back (per method): fp32, bf16
-        /// (oneDNN; float32 with a notice where the CPU has no bf16 product).
+        /// (oneDNN, with `--isa native`; float32 with a notice where the CPU has no bf16
+        /// product).
         #[arg(long, value_enum, value_delimiter = ',', default_value = "fp32")]
         precision: Vec<Precision>,
     },
